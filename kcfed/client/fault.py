@@ -1,0 +1,264 @@
+"""The default client: robot fault diagnosis on one factory's data folder (the KCFed paper).
+
+:class:`FaultDiagnosisClient` loads and validates a factory folder once (``docs/DATA_FORMAT.md``),
+splits its runs into train/test per state before augmenting (section 4.1.3), builds the 36 × 36
+images and the CNN of Table 1, and then answers the server:
+
+- ``fit``: merge the received arrays into the local model (the server may send only some layers;
+  the client keeps the others as its own, the paper's Fig. 3), measure the received model, train,
+  measure again, and keep the fine-tuned model if its test accuracy beats the best so far
+  (the A_max rule of Algorithm 1, lines 13-15) in ``<state_dir>/best_model.npz``.
+- ``evaluate``: test the given arrays on a copy of the local model (used by KCFed's SCM to test
+  every base model); local state is not touched.
+
+Every fit and evaluate appends a JSON line to ``<state_dir>/history.jsonl``. A restarted client
+reads its kept model back, so it keeps its A_max (if the data and split are the same).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from kcfed.client.api import Arrays, Config, Metrics, NumPyClient
+from kcfed.data import CLIENT_DIR_NAME, Dataset, FactoryData, load_factory, make_dataset, split_runs
+from kcfed.errors import DataError
+from kcfed.nn import (
+    FaultCNN,
+    evaluate,
+    get_arrays,
+    load_model,
+    save_model,
+    set_arrays,
+    train_epochs,
+)
+
+__all__ = ["BEST_MODEL_NAME", "HISTORY_NAME", "FaultDiagnosisClient", "make_client"]
+
+logger = logging.getLogger(__name__)
+
+BEST_MODEL_NAME = "best_model.npz"
+HISTORY_NAME = "history.jsonl"
+
+
+def _config_number(config: Config, key: str, default: float, kind: type) -> Any:
+    """``config[key]`` as ``kind`` (int or float), > 0; ``default`` when absent."""
+    if key not in config:
+        return default
+    value = config[key]
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if kind is int:
+        ok = ok and float(value).is_integer()
+    if not ok or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"config {key!r} must be a positive {kind.__name__}, got {value!r}")
+    return kind(value)
+
+
+class FaultDiagnosisClient(NumPyClient):
+    """Fault-diagnosis client on the factory folder ``data_dir``.
+
+    Args:
+        data_dir: the factory data folder (validated on construction; :class:`DataError` if bad).
+        test_fraction, train_runs, seed: the split (:func:`kcfed.data.split_runs`).
+        augment: augmented draws per run, train and test (:func:`kcfed.data.make_dataset`).
+        lr, batch_size, local_epochs: local training defaults; the fit config may override them.
+        state_dir: where the kept model and history go (default ``<data_dir>/kcfed-client``).
+        num_threads: ``torch.set_num_threads`` value (``None``: leave torch's setting alone).
+    """
+
+    def __init__(
+        self,
+        data_dir: str | os.PathLike[str],
+        *,
+        test_fraction: float = 0.25,
+        train_runs: int | None = None,
+        augment: int = 10,
+        seed: int = 0,
+        lr: float = 1e-3,
+        batch_size: int = 32,
+        local_epochs: int = 1,
+        state_dir: str | os.PathLike[str] | None = None,
+        num_threads: int | None = 1,
+    ) -> None:
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        self.data_dir = Path(data_dir)
+        self.state_dir = (
+            Path(state_dir) if state_dir is not None else self.data_dir / CLIENT_DIR_NAME
+        )
+        self.seed = seed
+        self.defaults: dict[str, Any] = {
+            "lr": lr,
+            "batch_size": batch_size,
+            "local_epochs": local_epochs,
+        }
+        for key, kind in (("lr", float), ("batch_size", int), ("local_epochs", int)):
+            _config_number(self.defaults, key, 0, kind)  # same checks as a fit config
+        self.factory: FactoryData = load_factory(self.data_dir)
+        train, test = split_runs(
+            self.factory.runs, test_fraction=test_fraction, train_runs=train_runs, seed=seed
+        )
+        if not train or not test:
+            raise DataError(
+                f"{self.data_dir}: need at least one training and one test run "
+                f"(got {len(train)} and {len(test)}); add runs or use train/ and test/ folders"
+            )
+        self.dataset: Dataset = make_dataset(train, test, augment=augment, seed=seed)
+        self.fingerprint = self._fingerprint(augment)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.model = FaultCNN()
+        self._best: float | None = None
+        self._fits = 0
+        self._load_best()
+        logger.info(
+            "%s: %d train runs (%d images), %d test runs (%d images), best so far %s",
+            self.data_dir,
+            len(train),
+            len(self.dataset.y_train),
+            len(test),
+            len(self.dataset.y_test),
+            self._best,
+        )
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def best_accuracy(self) -> float | None:
+        """A_max: the best test accuracy of a kept model, ``None`` before the first fit."""
+        return self._best
+
+    @property
+    def best_model_path(self) -> Path:
+        return self.state_dir / BEST_MODEL_NAME
+
+    @property
+    def history_path(self) -> Path:
+        return self.state_dir / HISTORY_NAME
+
+    def _fingerprint(self, augment: int) -> str:
+        """Identifies the train/test images: a kept A_max is only comparable on the same ones."""
+        ds = self.dataset
+        blob = json.dumps(
+            {
+                "train": ds.train_keys,
+                "test": ds.test_keys,
+                "seed": self.seed,
+                "augment": augment,
+                "mean": ds.stats.mean.tobytes().hex(),
+                "std": ds.stats.std.tobytes().hex(),
+            }
+        )
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def _load_best(self) -> None:
+        path = self.best_model_path
+        if not path.exists():
+            return
+        arrays, _stats, meta = load_model(path)
+        if meta.get("fingerprint") != self.fingerprint:
+            logger.warning(
+                "%s: kept model was measured on other data or another split; starting a new A_max",
+                path,
+            )
+            return
+        try:
+            set_arrays(self.model, arrays)
+        except ValueError as exc:
+            raise DataError(f"{path}: kept model does not fit the CNN: {exc}") from exc
+        self._best = float(meta["accuracy"])
+        logger.info("%s: resumed with A_max = %.4f", path, self._best)
+
+    def _record(self, op: str, round_: int | None, metrics: Metrics) -> None:
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        line = {"time": time.time(), "op": op, "round": round_, **metrics}
+        with self.history_path.open("a", encoding="utf-8") as f:
+            f.write(json.dumps(line) + "\n")
+
+    def _test(self, model: torch.nn.Module) -> tuple[float, float]:
+        return evaluate(model, self.dataset.x_test, self.dataset.y_test)
+
+    # ------------------------------------------------------------------ Client API
+
+    def get_parameters(self, config: Config) -> Arrays:
+        """All arrays of the local model (``conv1.weight`` … ``fc3.bias``), float32 copies."""
+        return get_arrays(self.model)
+
+    def fit(self, parameters: Arrays, config: Config) -> tuple[Arrays, int, Metrics]:
+        """Merge ``parameters`` into the local model, train, keep it if best; return the same names.
+
+        Config (all optional): ``local_epochs``, ``lr``, ``batch_size``, ``server_round``.
+        """
+        epochs = _config_number(config, "local_epochs", self.defaults["local_epochs"], int)
+        lr = _config_number(config, "lr", self.defaults["lr"], float)
+        batch_size = _config_number(config, "batch_size", self.defaults["batch_size"], int)
+        round_ = config.get("server_round", self._fits + 1)
+        if isinstance(round_, bool) or not isinstance(round_, int) or round_ < 0:
+            raise ValueError(f"config 'server_round' must be an int >= 0, got {round_!r}")
+        set_arrays(self.model, parameters)
+        self._fits += 1
+        _, received_acc = self._test(self.model)
+        ds = self.dataset
+        train_seed = int(np.random.SeedSequence([self.seed, round_]).generate_state(1)[0])
+        train_epochs(
+            self.model,
+            ds.x_train,
+            ds.y_train,
+            epochs=epochs,
+            lr=lr,
+            batch_size=batch_size,
+            seed=train_seed,
+        )
+        train_loss, train_acc = evaluate(self.model, ds.x_train, ds.y_train)
+        test_loss, test_acc = self._test(self.model)
+        improved = self._best is None or test_acc > self._best
+        if improved:
+            meta = {
+                "round": round_,
+                "accuracy": test_acc,
+                "test_loss": test_loss,
+                "task": self.factory.manifest.task,
+                "timestamp": time.time(),
+                "fingerprint": self.fingerprint,
+            }
+            save_model(self.best_model_path, get_arrays(self.model), ds.stats, meta)
+            self._best = test_acc
+        assert self._best is not None
+        metrics: Metrics = {
+            "received_test_accuracy": received_acc,
+            "train_loss": train_loss,
+            "train_accuracy": train_acc,
+            "test_loss": test_loss,
+            "test_accuracy": test_acc,
+            "best_test_accuracy": self._best,
+            "improved": improved,
+            "local_epochs": epochs,
+        }
+        self._record("fit", round_, metrics)
+        arrays = get_arrays(self.model)
+        return {name: arrays[name] for name in parameters}, len(ds.y_train), metrics
+
+    def evaluate(self, parameters: Arrays, config: Config) -> tuple[float, int, Metrics]:
+        """Test ``parameters`` merged onto a copy of the local model; local state is unchanged."""
+        model = copy.deepcopy(self.model)
+        set_arrays(model, parameters)
+        loss, acc = self._test(model)
+        metrics: Metrics = {"accuracy": acc, "num_test_runs": len(self.dataset.test_keys)}
+        server_round = config.get("server_round")
+        self._record("evaluate", server_round if isinstance(server_round, int) else None, metrics)
+        return loss, len(self.dataset.y_test), metrics
+
+
+def make_client(data_dir: str, **kwargs: Any) -> FaultDiagnosisClient:
+    """Build the default fault-diagnosis client on ``data_dir`` (keyword arguments as the class)."""
+    return FaultDiagnosisClient(data_dir, **kwargs)
