@@ -74,7 +74,7 @@ class NumPyClient:
         raise NotImplementedError("get_parameters() is not implemented by this client")
 
     def fit(self, parameters: Arrays, config: Config) -> tuple[Arrays, int, Metrics]:
-        """Train on local data starting from ``parameters``; return the new values of the same names."""
+        """Train locally from ``parameters``; return the new values of the same names."""
         raise NotImplementedError("fit() is not implemented by this client")
 
     def evaluate(self, parameters: Arrays, config: Config) -> tuple[float, int, Metrics]:

@@ -1,0 +1,78 @@
+"""Atomic file writes: a temporary file in the same folder, fsync, rename, fsync the folder.
+
+A reader sees either the old file or the whole new one, never half of it, even if the writer is
+killed mid-write. Used for everything that must survive a crash (models, checkpoints, state).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+__all__ = ["atomic_open", "read_npz", "write_bytes", "write_json", "write_npz"]
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
+    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_bytes(path: str | Path, data: bytes | bytearray) -> None:
+    with atomic_open(path, "wb") as f:
+        f.write(data)
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    with atomic_open(path, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.write("\n")
+
+
+def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> bytes:
+    """Write arrays as an uncompressed ``.npz`` atomically; return the bytes written."""
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    data = buf.getvalue()
+    write_bytes(path, data)
+    return data
+
+
+def read_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """Read an ``.npz`` without pickle."""
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}

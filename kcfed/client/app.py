@@ -1,0 +1,75 @@
+"""``run_client``: open one zenoh session and serve a client until the federation finishes."""
+
+from __future__ import annotations
+
+import logging
+import socket
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import zenoh
+
+from kcfed.client.runtime import ClientLoop
+from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
+from kcfed.protocol.link import build_config, open_session
+from kcfed.protocol.messages import check_id
+from kcfed.protocol.transport import ZenohClientTransport
+
+log = logging.getLogger(__name__)
+
+__all__ = ["default_client_id", "run_client"]
+
+
+def default_client_id(hint: str = "") -> str:
+    """``<host>-<hint>`` cut to a valid id (ids must be stable across restarts)."""
+    raw = f"{socket.gethostname()}-{hint}" if hint else socket.gethostname()
+    clean = "".join(c if c.isalnum() or c in "_.-" else "-" for c in raw).strip("-.") or "client"
+    return check_id(clean[:64])
+
+
+def run_client(
+    client: Any,
+    *,
+    client_id: str,
+    connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
+    listen: Sequence[str] = (),
+    mode: str = "client",
+    federation: str = DEFAULT_FEDERATION,
+    config_file: str | None = None,
+    join_timeout: float | None = 60.0,
+    exit_on_finish: bool = True,
+    lease_ms: int | None = None,
+    zenoh_overrides: Mapping[str, Any] | None = None,
+    session: zenoh.Session | None = None,
+) -> int:
+    """Serve ``client`` (a NumPyClient-shaped object) in the federation; returns tasks answered.
+
+    Opens the zenoh session unless one is given; waits up to ``join_timeout`` seconds for the
+    server (first to connect, then to be welcomed) and raises
+    :class:`~kcfed.errors.TransportError` with a one-line reason if it does not come.
+    """
+    check_id(client_id)
+    keys = Keys(federation)
+    own = session is None
+    if session is None:
+        conf = build_config(
+            mode=mode,
+            connect=connect,
+            listen=listen,
+            config_file=config_file,
+            connect_timeout_s=join_timeout,
+            lease_ms=lease_ms,
+            overrides=zenoh_overrides,
+        )
+        where = f"to {', '.join(connect)}" if connect else ""
+        session = open_session(conf, what=where)
+    transport = ZenohClientTransport(session, keys, client_id)
+    try:
+        loop = ClientLoop(
+            client, transport, client_id, join_timeout=join_timeout, exit_on_finish=exit_on_finish
+        )
+        return loop.run()
+    finally:
+        transport.close()
+        if own:
+            session.close()

@@ -1,0 +1,144 @@
+"""``kcfed-client``: serve one factory's data folder in a federation (zenoh's own flag names)."""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import logging
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from kcfed.cli_common import fail, parse_pairs, setup_logging, terminate_as_interrupt, user_errors
+
+log = logging.getLogger("kcfed.client")
+
+app = typer.Typer(
+    add_completion=False,
+    help=(
+        "Join a kcfed federation with one factory's data folder.\n\n"
+        "Example: kcfed-client --connect tcp/127.0.0.1:7447 --data ./factory1\n\n"
+        "Only model parameters, deltas and metrics leave this process; the recordings stay in"
+        " --data. Your own client: --app mypkg.mymodule:make_client (a NumPyClient factory)."
+    ),
+)
+
+
+def load_app(spec: str, data: Path | None, app_args: dict[str, Any]) -> Any:
+    """Import ``package.module:factory`` and call it (with ``data_dir`` if it takes one)."""
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        fail(f"--app {spec!r}: use package.module:function")
+    try:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        fail(f"--app {spec!r}: cannot import it ({exc})")
+    kwargs = dict(app_args)
+    if data is not None:
+        try:
+            params = inspect.signature(factory).parameters
+        except (TypeError, ValueError):
+            params = {}
+        takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+        if "data_dir" in params or takes_any:
+            kwargs["data_dir"] = str(data)
+        elif "data" in params:
+            kwargs["data"] = str(data)
+    try:
+        client = factory(**kwargs)
+    except TypeError as exc:
+        fail(f"--app {spec!r}: cannot build the client ({exc})")
+    for hook in ("get_parameters", "fit", "evaluate"):
+        if not callable(getattr(client, hook, None)):
+            fail(f"--app {spec!r} returned a {type(client).__name__} without {hook}()")
+    return client
+
+
+@app.callback(invoke_without_command=True)
+def main_command(
+    ctx: typer.Context,
+    data: Path = typer.Option(None, "--data", "-d", help="This factory's data folder."),
+    connect: list[str] = typer.Option(
+        None, "--connect", "-e", help="Server endpoint [default: tcp/127.0.0.1:7447]."
+    ),
+    listen: list[str] = typer.Option(None, "--listen", "-l", help="Zenoh endpoint to listen on."),
+    mode: str = typer.Option("client", "--mode", "-m", help="Zenoh mode: client, peer, router."),
+    config: Path = typer.Option(None, "--config", "-c", help="A zenoh JSON5 config file."),
+    client_id: str = typer.Option(
+        None, "--id", help="This client's id (stable across restarts) [default: host-folder]."
+    ),
+    federation: str = typer.Option("default", "--federation", help="Federation name."),
+    app_spec: str = typer.Option(None, "--app", help="Your own client: package.module:factory."),
+    app_arg: list[str] = typer.Option(None, "--app-arg", help="key=value for --app (repeatable)."),
+    join_timeout: float = typer.Option(
+        60.0, "--join-timeout", help="Seconds to wait for the server (0: forever)."
+    ),
+    stay: bool = typer.Option(False, "--stay", help="Keep serving after the federation ends."),
+    test_fraction: float = typer.Option(0.25, "--test-fraction", help="Runs held out per state."),
+    train_runs: int = typer.Option(None, "--train-runs", help="Use at most N train runs/state."),
+    augment: int = typer.Option(10, "--augment", min=1, help="Augmented images per run."),
+    local_epochs: int = typer.Option(1, "--local-epochs", min=1, help="Local epochs per round."),
+    lr: float = typer.Option(1e-3, "--lr", help="Local learning rate (Adam)."),
+    batch_size: int = typer.Option(32, "--batch-size", min=1, help="Local batch size."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the split, augmentation and training."),
+    log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
+) -> None:
+    """Serve this factory's model in the federation until the server finishes."""
+    if ctx.invoked_subcommand is not None:
+        return
+    setup_logging(log_level)
+    terminate_as_interrupt()
+    from kcfed.client.app import default_client_id, run_client
+    from kcfed.protocol.messages import check_id
+
+    if app_spec is None and data is None:
+        fail("give --data FOLDER (the factory's recordings), or --app for your own client")
+    if client_id is None:
+        client_id = default_client_id(data.resolve().name if data else "client")
+    try:
+        check_id(client_id)
+    except ValueError as exc:
+        fail(f"--id: {exc}")
+    with user_errors():
+        if app_spec is not None:
+            client = load_app(app_spec, data, parse_pairs(app_arg, "--app-arg"))
+        else:
+            from kcfed.client.fault import FaultDiagnosisClient
+
+            client = FaultDiagnosisClient(
+                data,
+                test_fraction=test_fraction,
+                train_runs=train_runs,
+                augment=augment,
+                seed=seed,
+                lr=lr,
+                batch_size=batch_size,
+                local_epochs=local_epochs,
+            )
+        log.info(
+            "client %s ready; connecting to %s",
+            client_id,
+            ", ".join(connect or ["tcp/127.0.0.1:7447"]),
+        )
+        n = run_client(
+            client,
+            client_id=client_id,
+            connect=connect or (["tcp/127.0.0.1:7447"] if not listen else []),
+            listen=listen or [],
+            mode=mode,
+            federation=federation,
+            config_file=str(config) if config else None,
+            join_timeout=None if join_timeout <= 0 else join_timeout,
+            exit_on_finish=not stay,
+        )
+    typer.echo(f"client {client_id}: federation finished after {n} tasks")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

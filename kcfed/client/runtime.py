@@ -1,0 +1,196 @@
+"""The client's task loop: announce, wait for instructions, answer, and survive server restarts.
+
+:func:`handle_task` turns one :class:`~kcfed.protocol.messages.Task` into a
+:class:`~kcfed.protocol.messages.Reply` by calling the user's client (the NumPyClient shape of
+:mod:`kcfed.client.api`). For ``fit`` it sends the *delta* (new minus received) of exactly the
+arrays it received, so only the shared layers travel and the server can average gradients as the
+KCFed paper does; the client's own data never leaves it.
+
+:class:`ClientLoop` runs over a :class:`~kcfed.protocol.transport.ClientTransport`: it says hello
+until the server welcomes it (again after every server restart: the server's liveliness token
+tells it), handles tasks one at a time on its own thread, drops stale and duplicate tasks, and
+exits when the server reports the federation finished (unless told to stay).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter, deque
+from typing import Any
+
+import numpy as np
+
+from kcfed import __version__
+from kcfed.client.api import check_evaluate_return, check_fit_return, check_parameters
+from kcfed.errors import TransportError
+from kcfed.protocol.codec import encode
+from kcfed.protocol.messages import Hello, ModelResult, Reply, Status, Task, Welcome
+from kcfed.protocol.transport import ClientTransport
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ClientLoop", "handle_task"]
+
+
+def _writable(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    # Decoded arrays are read-only views of the received bytes; the user's code gets copies.
+    return {k: np.array(v) for k, v in arrays.items()}
+
+
+def handle_task(client: Any, task: Task, client_id: str) -> Reply:
+    """Run ``task`` on ``client`` and build the reply (an error reply if the client raised)."""
+    t0 = time.monotonic()
+    config = dict(task.config)
+    results: dict[str, ModelResult] = {}
+    try:
+        if task.op == "get_parameters":
+            params = check_parameters(client.get_parameters(config))
+            results["global"] = ModelResult(num_examples=0, arrays=params, arrays_kind="parameters")
+        for model, sent in task.models.items():
+            if task.op == "fit":
+                new, n, metrics = check_fit_return(client.fit(_writable(sent), config))
+                missing = sorted(set(sent) - set(new))
+                if missing:
+                    raise TypeError(
+                        f"fit() did not return the arrays it was given: missing {missing[:5]}"
+                    )
+                delta = {}
+                for name, old in sent.items():
+                    value = new[name]
+                    if value.shape != old.shape:
+                        raise TypeError(
+                            f"fit() returned {name} with shape {value.shape}, received {old.shape}"
+                        )
+                    delta[name] = (value.astype(old.dtype, copy=False) - old).astype(old.dtype)
+                results[model] = ModelResult(
+                    num_examples=n, metrics=metrics, arrays=delta, arrays_kind="delta"
+                )
+            elif task.op == "evaluate":
+                loss, n, metrics = check_evaluate_return(client.evaluate(_writable(sent), config))
+                results[model] = ModelResult(num_examples=n, loss=loss, metrics=metrics)
+    except Exception as exc:
+        log.exception("task %s (%s) failed", task.task_id, task.op)
+        return Reply(
+            task_id=task.task_id,
+            server_round=task.server_round,
+            client_id=client_id,
+            op=task.op,
+            status="error",
+            error=f"{type(exc).__name__}: {exc}"[:4096],
+            duration_s=time.monotonic() - t0,
+        )
+    return Reply(
+        task_id=task.task_id,
+        server_round=task.server_round,
+        client_id=client_id,
+        op=task.op,
+        results=results,
+        duration_s=time.monotonic() - t0,
+    )
+
+
+class ClientLoop:
+    """Serve tasks from the server until the federation finishes.
+
+    Args:
+        join_timeout: seconds to wait for the first welcome (``None``: forever).
+        exit_on_finish: return when the server publishes ``finished``.
+        hello_interval: how often hello is repeated until the server welcomes this client.
+    """
+
+    def __init__(
+        self,
+        client: Any,
+        transport: ClientTransport,
+        client_id: str,
+        *,
+        join_timeout: float | None = 60.0,
+        exit_on_finish: bool = True,
+        hello_interval: float = 1.0,
+        properties: dict[str, Any] | None = None,
+    ) -> None:
+        self.client = client
+        self.transport = transport
+        self.client_id = client_id
+        self.join_timeout = join_timeout
+        self.exit_on_finish = exit_on_finish
+        self.hello_interval = hello_interval
+        self.properties = dict(properties or {})
+        self.welcomed = False
+        self.tasks_done = 0
+        self.rejections: Counter[str] = Counter()
+        self._recent: deque[str] = deque(maxlen=256)
+        self._server: str | None = None
+
+    def _hello(self) -> None:
+        msg = Hello(
+            client_id=self.client_id, properties=self.properties, software=f"kcfed {__version__}"
+        )
+        self.transport.send_hello(encode(msg))
+
+    def run(self) -> int:
+        """Serve until finished; returns the number of tasks answered."""
+        start = time.monotonic()
+        last_hello = 0.0
+        while True:
+            now = time.monotonic()
+            if not self.welcomed:
+                if (
+                    self.join_timeout is not None
+                    and self._server is None
+                    and now - start > self.join_timeout
+                ):
+                    raise TransportError(
+                        f"no kcfed server welcomed client {self.client_id!r} within"
+                        f" {self.join_timeout:g} s (is the server running, on this federation?)"
+                    )
+                if now - last_hello >= self.hello_interval:
+                    self._hello()
+                    last_hello = now
+            ev = self.transport.next_event(self.hello_interval)
+            if ev is None:
+                continue
+            if ev.kind == "server_up":
+                log.info("server is up; saying hello")
+                self.welcomed = False
+                last_hello = 0.0
+            elif ev.kind == "server_down":
+                log.warning("server went away; waiting for it to come back")
+                self.welcomed = False
+            elif ev.kind == "rejected":
+                self.rejections[ev.reason] += 1
+                log.warning("rejected a message on %s (%s): %s", ev.key, ev.reason, ev.detail)
+            elif ev.kind == "message":
+                if self._on_message(ev.message, ev.received):
+                    return self.tasks_done
+
+    def _on_message(self, msg: Any, received: float) -> bool:
+        if isinstance(msg, Welcome):
+            if msg.client_id == self.client_id:
+                if not self.welcomed:
+                    log.info("welcomed by %s at round %d", msg.server_id, msg.server_round)
+                self.welcomed = True
+                self._server = msg.server_id
+        elif isinstance(msg, Task):
+            self.welcomed = True
+            if msg.task_id in self._recent:
+                self.rejections["duplicate"] += 1
+                log.warning("dropping duplicate task %s", msg.task_id)
+                return False
+            self._recent.append(msg.task_id)
+            if time.monotonic() - received > msg.timeout_s:
+                self.rejections["stale"] += 1
+                log.warning("dropping task %s: its deadline passed while queued", msg.task_id)
+                return False
+            log.info("round %d: %s", msg.server_round, msg.op)
+            reply = handle_task(self.client, msg, self.client_id)
+            self.transport.send_reply(encode(reply))
+            self.tasks_done += 1
+        elif isinstance(msg, Status):
+            if msg.state == "finished" and self.exit_on_finish and self.welcomed:
+                log.info("the server finished the federation after round %d", msg.server_round)
+                return True
+        else:
+            self.rejections["unexpected_kind"] += 1
+        return False

@@ -1,0 +1,215 @@
+"""The one module that owns msgpack: messages to bytes and back, arrays as raw bytes.
+
+Frame layout (all integers little-endian)::
+
+    offset  size  content
+    0       4     magic b"KCF\\x01"  (frame format 1)
+    4       4     H = length of the msgpack head
+    8       H     msgpack head: the message as a map; each numpy array is replaced by
+                  ExtType(1, msgpack [dtype, shape, offset, nbytes])
+    8+H..   pad   zeros up to a 64-byte boundary (B = start of the tensor section)
+    B+off   n     the raw bytes of each array, C order, each array 64-byte aligned
+
+The message is a msgpack document; the arrays' bytes sit after it instead of inside it so that
+encoding copies each array once and decoding copies nothing: a decoded array is a read-only
+``np.frombuffer`` view of the received bytes (copy before writing into it). Nothing here ever
+unpickles: dtypes come from an allow-list (:data:`~kcfed.protocol.messages.ALLOWED_DTYPES`),
+object and structured dtypes are refused.
+
+:func:`decode` raises a :class:`~kcfed.errors.ProtocolError` subclass whose ``reason`` is a stable
+code (``too_large``, ``not_msgpack``, ``bad_array``, ``dtype``, ``length_mismatch``,
+``unknown_kind``, ``version``, ``invalid_fields``) that peers count rejections by.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Any
+
+import msgpack
+import numpy as np
+import pydantic
+
+from kcfed.errors import DecodeError, ValidationError, VersionError
+from kcfed.protocol.messages import (
+    ALLOWED_DTYPES,
+    MAX_DIMS,
+    MESSAGE_TYPES,
+    PROTOCOL_VERSION,
+)
+
+MAGIC = b"KCF\x01"
+ARRAY_EXT = 1
+ALIGN = 64
+DEFAULT_MAX_MESSAGE_BYTES = 512 * 1024 * 1024
+"""Default size limit of one message (512 MiB); peers take ``max_message_bytes`` to change it."""
+MAX_HEAD_BYTES = 16 * 1024 * 1024
+_HEADER = struct.Struct("<4sI")
+
+__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "MAGIC", "decode", "encode", "peek_kind"]
+
+
+def _align(n: int) -> int:
+    return (n + ALIGN - 1) // ALIGN * ALIGN
+
+
+def encode(msg: pydantic.BaseModel) -> bytearray:
+    """Encode a message to one frame; each array is copied once into the result."""
+    arrays: list[tuple[np.ndarray, int]] = []
+    cursor = 0
+
+    def default(obj: Any) -> Any:
+        nonlocal cursor
+        if isinstance(obj, np.ndarray):
+            a = np.ascontiguousarray(obj)
+            if a.dtype.str not in ALLOWED_DTYPES:
+                raise TypeError(f"dtype {a.dtype.str} cannot be sent")
+            off = cursor
+            cursor = _align(cursor + a.nbytes)
+            arrays.append((a, off))
+            meta = msgpack.packb([a.dtype.str, list(a.shape), off, a.nbytes], use_bin_type=True)
+            return msgpack.ExtType(ARRAY_EXT, meta)
+        if isinstance(obj, np.generic):
+            return obj.item()
+        raise TypeError(f"cannot encode {type(obj).__name__}")
+
+    head = msgpack.packb(_plain(msg), use_bin_type=True, default=default)
+    base = _align(_HEADER.size + len(head))
+    buf = bytearray(base + cursor)
+    _HEADER.pack_into(buf, 0, MAGIC, len(head))
+    buf[_HEADER.size : _HEADER.size + len(head)] = head
+    for a, off in arrays:
+        if a.nbytes:
+            buf[base + off : base + off + a.nbytes] = memoryview(a.reshape(-1)).cast("B")
+    return buf
+
+
+def _plain(msg: pydantic.BaseModel) -> dict[str, Any]:
+    # model_dump keeps numpy arrays as the same objects (no copy); nested models become dicts.
+    return msg.model_dump(mode="python")
+
+
+def peek_kind(data: bytes | bytearray | memoryview) -> str | None:
+    """The ``kind`` of a frame without validating it (``None`` if it is not a frame)."""
+    try:
+        return str(decode_head(data).get("kind"))
+    except Exception:
+        return None
+
+
+def decode_head(
+    data: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+) -> dict[str, Any]:
+    """Decode a frame to its plain dict (arrays as read-only views), without pydantic."""
+    n = len(data)
+    if n > max_bytes:
+        raise DecodeError(
+            f"message of {n} bytes is over the limit of {max_bytes} bytes", reason="too_large"
+        )
+    if n < _HEADER.size:
+        raise DecodeError(f"message of {n} bytes is too short to be a frame", reason="not_msgpack")
+    magic, head_len = _HEADER.unpack_from(data, 0)
+    if magic != MAGIC:
+        raise DecodeError("not a kcfed msgpack frame (bad magic bytes)", reason="not_msgpack")
+    if head_len > MAX_HEAD_BYTES or _HEADER.size + head_len > n:
+        raise DecodeError(
+            f"head length {head_len} does not fit in a {n}-byte message", reason="not_msgpack"
+        )
+    view = memoryview(data)
+    base = _align(_HEADER.size + head_len)
+
+    def ext_hook(code: int, payload: bytes) -> Any:
+        if code != ARRAY_EXT:
+            raise DecodeError(f"unknown msgpack extension type {code}", reason="bad_array")
+        return _decode_array(payload, data, base, n)
+
+    try:
+        obj = msgpack.unpackb(
+            view[_HEADER.size : _HEADER.size + head_len],
+            raw=False,
+            use_list=True,
+            strict_map_key=True,
+            ext_hook=ext_hook,
+        )
+    except DecodeError:
+        raise
+    except Exception as exc:  # msgpack raises several unrelated exception types
+        raise DecodeError(f"head is not valid msgpack: {exc}", reason="not_msgpack") from exc
+    if not isinstance(obj, dict):
+        raise DecodeError(
+            f"head is a msgpack {type(obj).__name__}, not a map", reason="not_msgpack"
+        )
+    return obj
+
+
+def _decode_array(meta_bytes: bytes, data: Any, base: int, n: int) -> np.ndarray:
+    try:
+        meta = msgpack.unpackb(meta_bytes, raw=False, use_list=True)
+        dtype_str, shape, off, nbytes = meta
+    except Exception as exc:
+        raise DecodeError(f"array header is malformed: {exc}", reason="bad_array") from exc
+    if not isinstance(dtype_str, str) or dtype_str not in ALLOWED_DTYPES:
+        raise DecodeError(f"array dtype {dtype_str!r} is not allowed", reason="dtype")
+    if (
+        not isinstance(shape, list)
+        or len(shape) > MAX_DIMS
+        or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
+    ):
+        raise DecodeError(f"array shape {shape!r} is invalid", reason="bad_array")
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (off, nbytes)):
+        raise DecodeError("array offset and length must be non-negative ints", reason="bad_array")
+    dtype = np.dtype(dtype_str)
+    count = 1
+    for d in shape:
+        count *= d
+    if count * dtype.itemsize != nbytes:
+        raise DecodeError(
+            f"array of shape {tuple(shape)} and dtype {dtype_str} needs"
+            f" {count * dtype.itemsize} bytes, header says {nbytes}",
+            reason="length_mismatch",
+        )
+    start = base + off
+    if start + nbytes > n:
+        raise DecodeError(
+            f"array bytes [{start}, {start + nbytes}) run past the end of the {n}-byte message",
+            reason="length_mismatch",
+        )
+    arr = (
+        np.frombuffer(data, dtype=dtype, count=count, offset=start) if count else np.empty(0, dtype)
+    )
+    arr = arr.reshape(shape)
+    if arr.flags.writeable:
+        arr.flags.writeable = False
+    return arr
+
+
+def decode(
+    data: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+) -> Any:
+    """Decode and validate one frame into its message model.
+
+    Raises :class:`~kcfed.errors.DecodeError`, :class:`~kcfed.errors.VersionError` or
+    :class:`~kcfed.errors.ValidationError`, each with a ``reason`` code.
+    """
+    obj = decode_head(data, max_bytes=max_bytes)
+    kind = obj.get("kind")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise ValidationError(f"unknown message kind {kind!r}", reason="unknown_kind")
+    version = obj.get("protocol")
+    if version != PROTOCOL_VERSION:
+        raise VersionError(
+            f"{kind} message speaks protocol version {version!r}; this peer speaks"
+            f" {PROTOCOL_VERSION}",
+            reason="version",
+        )
+    try:
+        return cls.model_validate(obj)
+    except pydantic.ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}"
+            for e in exc.errors()[:5]
+        )
+        raise ValidationError(
+            f"invalid {kind} message: {problems}", reason="invalid_fields"
+        ) from exc

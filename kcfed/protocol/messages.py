@@ -1,0 +1,206 @@
+"""Every message kcfed puts on the wire, as frozen pydantic v2 models.
+
+There are exactly six kinds, one discriminated union (:data:`Message`):
+
+======== ================ =================================================================
+kind     direction        purpose
+======== ================ =================================================================
+hello    client → server  "I am ``client_id`` and ready for tasks" (sent again until welcomed)
+welcome  server → client  the server has registered the client
+task     server → client  an instruction: ``fit``, ``evaluate`` or ``get_parameters`` on one or
+                          several named models, a config dict of scalars, round, task id, timeout
+reply    client → server  the answer to a task: status, and per model the metrics, named
+                          arrays (a delta or parameters) and ``num_examples``
+error    either way       a peer could not accept a message (its reason code and text)
+status   server → all     the server's state: waiting, running (round n), finished
+======== ================ =================================================================
+
+No field carries raw recordings: arrays travel only as model parameters or deltas inside a
+``task`` or ``reply``, and the rest are ids, scalars and short strings. ``tests/test_protocol.py``
+checks that this list is the whole wire.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
+
+PROTOCOL_VERSION = 1
+"""The protocol version this build speaks; a message with another one is refused."""
+
+ALLOWED_DTYPES = frozenset(
+    {"<f2", "<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"}
+)
+"""Array dtypes accepted on the wire (little-endian numeric and bool; never object/structured)."""
+
+MAX_NAME_LEN = 256
+MAX_DIMS = 8
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+
+Scalar = bool | int | float | str
+OpName = Literal["fit", "evaluate", "get_parameters"]
+
+
+def check_id(value: str) -> str:
+    """A client id or federation name: 1–64 of ``[A-Za-z0-9_.-]``, starting alphanumeric.
+
+    Ids become key-expression chunks, so ``/``, ``*``, ``$``, ``?`` and ``#`` are never allowed.
+    """
+    if not isinstance(value, str) or not _ID_RE.match(value):
+        raise ValueError(
+            f"invalid id {value!r}: use 1-64 characters of A-Z a-z 0-9 _ . - starting with a"
+            " letter or digit"
+        )
+    return value
+
+
+def _check_array(value: Any) -> np.ndarray:
+    if not isinstance(value, np.ndarray):
+        raise ValueError(f"expected a numpy array, got {type(value).__name__}")
+    if value.dtype.str not in ALLOWED_DTYPES:
+        raise ValueError(f"dtype {value.dtype.str} is not allowed on the wire")
+    if value.ndim > MAX_DIMS:
+        raise ValueError(f"array has {value.ndim} dimensions, at most {MAX_DIMS} allowed")
+    return value
+
+
+def _check_names(value: dict[str, Any]) -> dict[str, Any]:
+    for name in value:
+        if not name or len(name) > MAX_NAME_LEN:
+            raise ValueError(f"array or model name must be 1-{MAX_NAME_LEN} characters")
+    return value
+
+
+def _check_scalars(value: dict[str, Any]) -> dict[str, Any]:
+    for k, v in value.items():
+        if not k or len(k) > MAX_NAME_LEN:
+            raise ValueError(f"key {k!r}: keys must be 1-{MAX_NAME_LEN} characters")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"value of {k!r} is not finite")
+        if isinstance(v, str) and len(v) > 4096:
+            raise ValueError(f"value of {k!r} is longer than 4096 characters")
+    return value
+
+
+NDArray = Annotated[Any, BeforeValidator(_check_array)]
+ArrayDict = Annotated[dict[str, NDArray], AfterValidator(_check_names)]
+ScalarDict = Annotated[dict[str, Scalar], AfterValidator(_check_scalars)]
+Id = Annotated[str, AfterValidator(check_id)]
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(
+        frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
+    )
+    protocol: Literal[1] = PROTOCOL_VERSION
+
+
+class Hello(_Msg):
+    """A client announces itself; ``properties`` are scalars the client chooses to share."""
+
+    kind: Literal["hello"] = "hello"
+    client_id: Id
+    properties: ScalarDict = Field(default_factory=dict)
+    software: str = Field(default="", max_length=128)
+
+
+class Welcome(_Msg):
+    """The server registered ``client_id``; ``server_round`` is its current round."""
+
+    kind: Literal["welcome"] = "welcome"
+    client_id: Id
+    server_id: str = Field(max_length=128)
+    server_round: int = Field(ge=0)
+
+
+class Task(_Msg):
+    """An instruction to one client: run ``op`` on each of ``models`` with ``config``.
+
+    ``timeout_s`` is the time the server waits for the reply, counted from when it sent it.
+    """
+
+    kind: Literal["task"] = "task"
+    task_id: str = Field(min_length=1, max_length=128)
+    server_round: int = Field(ge=0)
+    op: OpName
+    models: dict[str, ArrayDict] = Field(default_factory=dict)
+    config: ScalarDict = Field(default_factory=dict)
+    timeout_s: float = Field(gt=0, le=7 * 24 * 3600)
+
+
+class ModelResult(BaseModel):
+    """What a client returns for one model of a task."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+    num_examples: int = Field(ge=0)
+    loss: float | None = None
+    metrics: ScalarDict = Field(default_factory=dict)
+    arrays: ArrayDict = Field(default_factory=dict)
+    arrays_kind: Literal["none", "delta", "parameters"] = "none"
+
+
+class Reply(_Msg):
+    """A client's answer to a task. On ``status="error"``, ``error`` says why."""
+
+    kind: Literal["reply"] = "reply"
+    task_id: str = Field(min_length=1, max_length=128)
+    server_round: int = Field(ge=0)
+    client_id: Id
+    op: OpName
+    status: Literal["ok", "error"] = "ok"
+    results: dict[str, ModelResult] = Field(default_factory=dict)
+    error: str = Field(default="", max_length=4096)
+    duration_s: float = Field(default=0.0, ge=0)
+
+
+class ErrorMsg(_Msg):
+    """A peer could not accept a message (``code`` is the rejection reason)."""
+
+    kind: Literal["error"] = "error"
+    client_id: Id | None = None
+    task_id: str | None = Field(default=None, max_length=128)
+    code: str = Field(max_length=64)
+    message: str = Field(default="", max_length=4096)
+
+
+class Status(_Msg):
+    """The server's state, broadcast on the federation's status key."""
+
+    kind: Literal["status"] = "status"
+    server_id: str = Field(max_length=128)
+    state: Literal["waiting", "running", "finished"]
+    server_round: int = Field(ge=0)
+    num_rounds: int = Field(ge=0)
+    num_clients: int = Field(ge=0)
+
+
+Message = Annotated[Hello | Welcome | Task | Reply | ErrorMsg | Status, Field(discriminator="kind")]
+MESSAGE_TYPES: dict[str, type[_Msg]] = {
+    "hello": Hello,
+    "welcome": Welcome,
+    "task": Task,
+    "reply": Reply,
+    "error": ErrorMsg,
+    "status": Status,
+}
+
+__all__ = [
+    "ALLOWED_DTYPES",
+    "MESSAGE_TYPES",
+    "PROTOCOL_VERSION",
+    "ErrorMsg",
+    "Hello",
+    "Message",
+    "ModelResult",
+    "OpName",
+    "Reply",
+    "Scalar",
+    "Status",
+    "Task",
+    "Welcome",
+    "check_id",
+]

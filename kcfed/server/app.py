@@ -1,0 +1,82 @@
+"""``run_server``: open one zenoh session, run the round engine, close everything."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
+from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
+from kcfed.protocol.link import build_config, open_session
+from kcfed.protocol.transport import ZenohServerTransport
+from kcfed.server.engine import RoundEngine
+from kcfed.server.state import ServerState
+from kcfed.server.strategy import Strategy, load_strategy
+from kcfed.server.strategy.base import Arrays
+
+log = logging.getLogger(__name__)
+
+__all__ = ["run_server"]
+
+
+def run_server(
+    strategy: str | Strategy = "fedavg",
+    *,
+    strategy_args: Mapping[str, Any] | None = None,
+    num_rounds: int = 10,
+    min_clients: int = 2,
+    round_timeout: float = 600.0,
+    join_timeout: float = 300.0,
+    state_dir: str | Path | None = None,
+    keep_checkpoints: int = 0,
+    listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
+    connect: Sequence[str] = (),
+    mode: str = "router",
+    federation: str = DEFAULT_FEDERATION,
+    config_file: str | None = None,
+    zenoh_overrides: Mapping[str, Any] | None = None,
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    on_record: Callable[[dict[str, Any]], None] | None = None,
+    session: zenoh.Session | None = None,
+) -> dict[str, Arrays]:
+    """Run a federation and return the final global model(s) by name.
+
+    ``strategy`` is a :class:`~kcfed.server.strategy.Strategy`, a built-in name (``fedavg``) or
+    ``package.module:Class`` built with ``strategy_args``. With ``state_dir`` every round is
+    checkpointed and a folder that already holds completed rounds is resumed from.
+    """
+    strat = load_strategy(strategy, strategy_args)
+    spec = strategy if isinstance(strategy, str) else type(strategy).__name__
+    state = ServerState(state_dir, keep_checkpoints=keep_checkpoints) if state_dir else None
+    own = session is None
+    if session is None:
+        conf = build_config(
+            mode=mode,
+            connect=connect,
+            listen=listen,
+            config_file=config_file,
+            overrides=zenoh_overrides,
+        )
+        session = open_session(conf, what=f"listening on {', '.join(listen)}" if listen else "")
+    transport = ZenohServerTransport(session, Keys(federation), max_message_bytes=max_message_bytes)
+    try:
+        engine = RoundEngine(
+            strat,
+            transport,
+            num_rounds=num_rounds,
+            min_clients=min_clients,
+            round_timeout=round_timeout,
+            join_timeout=join_timeout,
+            state=state,
+            strategy_spec=spec,
+            on_record=on_record,
+        )
+        return engine.run()
+    finally:
+        transport.close()
+        if own:
+            session.close()

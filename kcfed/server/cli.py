@@ -1,0 +1,169 @@
+"""``kcfed-server``: run a federation (zenoh's own flag names for the network)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from kcfed.cli_common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
+
+log = logging.getLogger("kcfed.server")
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=False,
+    help=(
+        "Run a kcfed federation server.\n\n"
+        "Example: kcfed-server --strategy fedavg --listen tcp/127.0.0.1:7447 --rounds 30"
+        " --min-clients 2 --state ./server-state\n\n"
+        "then start clients with: kcfed-client --connect tcp/127.0.0.1:7447 --data ./factory1"
+    ),
+)
+
+_FMT_KEYS = ("train_accuracy", "test_accuracy", "received_test_accuracy", "accuracy", "loss")
+
+
+def _fmt(metrics: dict[str, Any]) -> str:
+    parts = []
+    for k in _FMT_KEYS:
+        v = metrics.get(k)
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            parts.append(f"{k}={v:.4f}")
+    return " ".join(parts)
+
+
+class _Display:
+    def __init__(self, num_rounds: int, enabled: bool) -> None:
+        self.console = Console(stderr=False)
+        self.progress = Progress(
+            TextColumn("[bold]rounds"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.description}"),
+            console=self.console,
+            disable=not enabled,
+            transient=False,
+        )
+        self.task = self.progress.add_task("waiting for clients", total=num_rounds)
+
+    def __call__(self, record: dict[str, Any]) -> None:
+        if record.get("event") == "start":
+            done = int(record.get("start_round", 1)) - 1
+            self.progress.update(self.task, completed=done)
+            return
+        if record.get("event") != "round":
+            return
+        r = record["round"]
+        fails = sum(record.get("failures", {}).values())
+        line = (
+            f"round {r}: clients={record['num_clients']} fit[{_fmt(record['fit'])}]"
+            f" evaluate[{_fmt(record['evaluate'])}] failures={fails}"
+            f" ({record['duration_s']:.2f} s)"
+        )
+        self.progress.console.print(line, highlight=False)
+        self.progress.update(self.task, completed=r, description=f"round {r}")
+
+
+@app.callback(invoke_without_command=True)
+def main_command(
+    ctx: typer.Context,
+    strategy: str = typer.Option(
+        "fedavg",
+        "--strategy",
+        "-s",
+        help="A built-in (fedavg) or your own as package.module:ClassName.",
+    ),
+    strategy_arg: list[str] = typer.Option(
+        None, "--strategy-arg", "-a", help="key=value argument of the strategy (repeatable)."
+    ),
+    fit_config: list[str] = typer.Option(
+        None, "--fit-config", help="key=value sent to clients with every fit (repeatable)."
+    ),
+    share: str = typer.Option(
+        None,
+        "--share",
+        help="Layers to federate (FedAvg): all, conv, full0, full1, full2, or name prefixes.",
+    ),
+    rounds: int = typer.Option(10, "--rounds", "-r", min=1, help="Number of rounds."),
+    min_clients: int = typer.Option(
+        2, "--min-clients", min=1, help="Clients needed before each round starts."
+    ),
+    round_timeout: float = typer.Option(
+        600.0, "--round-timeout", min=0.001, help="Seconds to wait for the replies of a round."
+    ),
+    join_timeout: float = typer.Option(
+        300.0, "--join-timeout", min=0.001, help="Seconds to wait for --min-clients to connect."
+    ),
+    state: Path = typer.Option(
+        None, "--state", help="State folder: checkpoints, final model, metrics.jsonl; resumed."
+    ),
+    keep_checkpoints: int = typer.Option(
+        0, "--keep-checkpoints", min=0, help="Keep only the last N checkpoints (0: all)."
+    ),
+    listen: list[str] = typer.Option(
+        None, "--listen", "-l", help="Zenoh endpoint to listen on [default: tcp/127.0.0.1:7447]."
+    ),
+    connect: list[str] = typer.Option(
+        None, "--connect", "-e", help="Zenoh endpoint to connect to (e.g. a router)."
+    ),
+    mode: str = typer.Option("router", "--mode", "-m", help="Zenoh mode: router, peer, client."),
+    config: Path = typer.Option(None, "--config", "-c", help="A zenoh JSON5 config file."),
+    federation: str = typer.Option("default", "--federation", help="Federation name."),
+    max_message_mb: float = typer.Option(
+        512.0, "--max-message-mb", min=0.001, help="Largest message accepted, in MiB."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
+) -> None:
+    """Run a federation: wait for clients, run rounds, checkpoint into --state."""
+    if ctx.invoked_subcommand is not None:
+        return
+    setup_logging(log_level)
+    terminate_as_interrupt()
+    args: dict[str, Any] = dict(parse_pairs(strategy_arg, "--strategy-arg"))
+    if share is not None:
+        args["share"] = share
+    cfg = parse_pairs(fit_config, "--fit-config")
+    if cfg:
+        args["fit_config"] = cfg
+    from kcfed.server.app import run_server
+
+    display = _Display(rounds, progress)
+    with user_errors(), display.progress:
+        models = run_server(
+            strategy,
+            strategy_args=args,
+            num_rounds=rounds,
+            min_clients=min_clients,
+            round_timeout=round_timeout,
+            join_timeout=join_timeout,
+            state_dir=state,
+            keep_checkpoints=keep_checkpoints,
+            listen=listen or (["tcp/127.0.0.1:7447"] if not connect else []),
+            connect=connect or [],
+            mode=mode,
+            federation=federation,
+            config_file=str(config) if config else None,
+            max_message_bytes=int(max_message_mb * 1024 * 1024),
+            on_record=display,
+        )
+    where = f" in {state}" if state else ""
+    sizes = ", ".join(
+        f"{m}: {sum(a.size for a in arrs.values())} parameters" for m, arrs in models.items()
+    )
+    typer.echo(f"federation finished; final model{where} ({sizes})")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,508 @@
+"""The round engine: a loop that takes a strategy and a transport.
+
+It owns membership (liveliness tokens plus a ``hello``), the bounded waits (``min_clients`` with a
+join timeout, a deadline per exchange), the checks of every reply against the instruction it
+answers (round, task id, client id, model and array names, dtypes, shapes, finite values,
+``num_examples > 0``), the counting of failures and rejected messages by reason, checkpoints and
+the metrics log. The strategy only decides what to send and how to aggregate
+(:mod:`kcfed.server.strategy.base`).
+
+A reply that fails a check is a :class:`~kcfed.server.strategy.base.Failure` of that client for the
+round, with the check's reason; a message that cannot be tied to a pending task (unknown or
+finished task, another round, a client id that does not match the key it came on, a duplicate) is
+*rejected*: counted by reason, logged, and otherwise ignored.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import uuid
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from kcfed.errors import KcfedError
+from kcfed.protocol.codec import encode
+from kcfed.protocol.messages import ErrorMsg, Hello, Reply, Status, Task, Welcome
+from kcfed.protocol.transport import Event, ServerTransport
+from kcfed.server.state import ServerState
+from kcfed.server.strategy.base import Arrays, ClientRes, Failure, Strategy, TaskIns
+
+log = logging.getLogger(__name__)
+
+__all__ = ["NotEnoughClientsError", "RoundEngine"]
+
+
+class NotEnoughClientsError(KcfedError):
+    """Fewer clients than ``min_clients`` were connected within the join timeout."""
+
+
+@dataclass
+class _Pending:
+    task_id: str
+    client_id: str
+    op: str
+    server_round: int
+    sent: dict[str, dict[str, tuple[tuple[int, ...], str]]]  # model -> name -> (shape, dtype)
+    sent_at: float
+
+
+class RoundEngine:
+    """Runs ``num_rounds`` rounds of ``strategy`` over ``transport``.
+
+    Args:
+        num_rounds: the round limit (the strategy may stop earlier).
+        min_clients: clients that must be connected before a round starts.
+        round_timeout: seconds the engine waits for the replies of one exchange.
+        join_timeout: seconds it waits for ``min_clients`` before giving up with
+            :class:`NotEnoughClientsError`.
+        state: where checkpoints and the metrics log go; a folder with a completed round is
+            resumed from.
+        on_record: called with every metrics record (progress display).
+    """
+
+    def __init__(
+        self,
+        strategy: Strategy,
+        transport: ServerTransport,
+        *,
+        num_rounds: int,
+        min_clients: int = 1,
+        round_timeout: float = 600.0,
+        join_timeout: float = 300.0,
+        state: ServerState | None = None,
+        server_id: str | None = None,
+        strategy_spec: str = "",
+        on_record: Callable[[dict[str, Any]], None] | None = None,
+        poll_interval: float = 0.25,
+    ) -> None:
+        if num_rounds < 1:
+            raise ValueError(f"num_rounds must be >= 1, got {num_rounds}")
+        if min_clients < 1:
+            raise ValueError(f"min_clients must be >= 1, got {min_clients}")
+        if not round_timeout > 0 or not join_timeout > 0:
+            raise ValueError("round_timeout and join_timeout must be > 0")
+        self.strategy = strategy
+        self.transport = transport
+        self.num_rounds = int(num_rounds)
+        self.min_clients = int(min_clients)
+        self.round_timeout = float(round_timeout)
+        self.join_timeout = float(join_timeout)
+        self.state = state
+        self.server_id = server_id or f"server-{uuid.uuid4().hex[:8]}"
+        self.strategy_spec = strategy_spec or getattr(strategy, "name", type(strategy).__name__)
+        self.on_record = on_record
+        self.poll_interval = poll_interval
+        self.alive: set[str] = set()
+        self.greeted: set[str] = set()
+        self.rejections: Counter[str] = Counter()
+        self.failures: Counter[str] = Counter()
+        self.current_round = 0
+        self._pending: dict[tuple[str, str], _Pending] = {}
+        self._done: set[tuple[str, str]] = set()
+        self._closed_tasks: set[str] = set()
+        self._round_rejections: Counter[str] = Counter()
+        self._state_name = "waiting"
+
+    # -- membership --------------------------------------------------------------------------
+    @property
+    def ready(self) -> list[str]:
+        """Clients that are alive (liveliness token) and have said hello, sorted."""
+        return sorted(self.alive & self.greeted)
+
+    def _reject(self, reason: str, detail: str, client_id: str | None, key: str = "") -> None:
+        self.rejections[reason] += 1
+        self._round_rejections[reason] += 1
+        log.warning("rejected a message from %s (%s): %s", client_id or key or "?", reason, detail)
+
+    def _welcome(self, cid: str, *, new: bool) -> None:
+        msg = Welcome(client_id=cid, server_id=self.server_id, server_round=self.current_round)
+        self.transport.send(cid, encode(msg))
+        if new:
+            log.info("client %s connected (%d ready)", cid, len(self.ready))
+
+    def _handle(self, ev: Event, results: list[ClientRes], failures: list[Failure]) -> None:
+        cid = ev.client_id
+        if ev.kind == "joined" and cid:
+            was_ready = cid in self.alive and cid in self.greeted
+            self.alive.add(cid)
+            if cid in self.greeted and not was_ready:
+                self._welcome(cid, new=True)
+        elif ev.kind == "left" and cid:
+            self.alive.discard(cid)
+            self.greeted.discard(cid)
+            forget = getattr(self.transport, "forget", None)
+            if callable(forget):
+                forget(cid)
+            for key, p in list(self._pending.items()):
+                if p.client_id == cid:
+                    self._fail(key, "disconnected", "its liveliness token went away", failures)
+            log.info("client %s left (%d ready)", cid, len(self.ready))
+        elif ev.kind == "rejected":
+            self._reject(ev.reason, ev.detail, cid, ev.key)
+        elif ev.kind == "message":
+            self._handle_message(ev, results, failures)
+
+    def _handle_message(self, ev: Event, results: list[ClientRes], failures: list[Failure]) -> None:
+        msg, cid = ev.message, ev.client_id
+        if cid is None:
+            self._reject("bad_key", f"message on key {ev.key!r}", None, ev.key)
+            return
+        if isinstance(msg, Hello):
+            if msg.client_id != cid:
+                self._reject("client_mismatch", f"hello claims {msg.client_id!r}", cid)
+                return
+            new = cid not in self.greeted
+            self.greeted.add(cid)
+            if cid in self.alive:
+                self._welcome(cid, new=new)
+        elif isinstance(msg, Reply):
+            self._handle_reply(msg, cid, results, failures)
+        elif isinstance(msg, ErrorMsg):
+            key = (msg.task_id or "", cid)
+            if msg.client_id not in (None, cid):
+                self._reject("client_mismatch", f"error claims {msg.client_id!r}", cid)
+            elif key in self._pending:
+                self._fail(key, "client_error", f"{msg.code}: {msg.message}", failures)
+            else:
+                self._reject(f"client_reported_{msg.code}"[:64], msg.message, cid)
+        else:
+            self._reject("unexpected_kind", f"{type(msg).__name__} sent by a client", cid)
+
+    # -- replies -----------------------------------------------------------------------------
+    def _fail(
+        self, key: tuple[str, str], reason: str, detail: str, failures: list[Failure]
+    ) -> None:
+        p = self._pending.pop(key)
+        self._done.add(key)
+        self.failures[reason] += 1
+        failures.append(Failure(p.client_id, p.op, reason, detail))  # type: ignore[arg-type]
+        log.warning("client %s failed %s: %s (%s)", p.client_id, p.op, reason, detail)
+
+    def _handle_reply(
+        self, msg: Reply, cid: str, results: list[ClientRes], failures: list[Failure]
+    ) -> None:
+        if msg.client_id != cid:
+            self._reject("client_mismatch", f"reply on {cid}'s key claims {msg.client_id!r}", cid)
+            return
+        key = (msg.task_id, cid)
+        p = self._pending.get(key)
+        if p is None:
+            if key in self._done:
+                reason = "duplicate"
+            elif msg.task_id in self._closed_tasks:
+                reason = "stale"
+            else:
+                reason = "unknown_task"
+            self._reject(reason, f"reply to task {msg.task_id!r}", cid)
+            return
+        if msg.server_round != p.server_round:
+            self._reject("wrong_round", f"round {msg.server_round}, task is {p.server_round}", cid)
+            return
+        if msg.status == "error":
+            self._fail(key, "client_error", msg.error or "client reported an error", failures)
+            return
+        problem = _check_results(msg, p)
+        if problem is not None:
+            reason, detail = problem
+            self._fail(key, reason, detail, failures)
+            return
+        self._pending.pop(key)
+        self._done.add(key)
+        for model, r in msg.results.items():
+            res = ClientRes(
+                client_id=cid,
+                op=p.op,  # type: ignore[arg-type]
+                model=model,
+                num_examples=r.num_examples,
+                metrics=dict(r.metrics),
+                loss=r.loss,
+                arrays=dict(r.arrays),
+                arrays_kind=r.arrays_kind,
+            )
+            if p.op == "fit" and self.strategy.streaming:
+                self.strategy.accumulate_fit(p.server_round, res)
+                res = ClientRes(
+                    res.client_id,
+                    res.op,
+                    model,
+                    res.num_examples,
+                    res.metrics,
+                    res.loss,
+                    {},
+                    res.arrays_kind,
+                )
+            results.append(res)
+
+    # -- exchanges ---------------------------------------------------------------------------
+    def pump(self, timeout: float) -> None:
+        """Handle network events for up to ``timeout`` seconds (between rounds, while waiting)."""
+        end = time.monotonic() + timeout
+        while True:
+            left = end - time.monotonic()
+            ev = self.transport.next_event(max(0.0, min(left, self.poll_interval)))
+            if ev is not None:
+                self._handle(ev, [], [])
+            if left <= 0:
+                return
+
+    def exchange(
+        self, server_round: int, tasks: Sequence[TaskIns]
+    ) -> tuple[list[ClientRes], list[Failure]]:
+        """Send ``tasks``, wait for their replies until the deadline, return what came back."""
+        results: list[ClientRes] = []
+        failures: list[Failure] = []
+        task_ids: list[str] = []
+        for t in tasks:
+            task_id = f"r{server_round}-{t.op}-{uuid.uuid4().hex[:12]}"
+            task_ids.append(task_id)
+            msg = Task(
+                task_id=task_id,
+                server_round=server_round,
+                op=t.op,
+                models={m: dict(a) for m, a in t.models.items()},
+                config=dict(t.config),
+                timeout_s=self.round_timeout,
+            )
+            frame = encode(msg)  # once per group, however many clients receive it
+            sent = {
+                m: {n: (tuple(a.shape), a.dtype.str) for n, a in arrays.items()}
+                for m, arrays in msg.models.items()
+            }
+            ready = set(self.ready)
+            for cid in t.client_ids:
+                if cid not in ready:
+                    self.failures["not_connected"] += 1
+                    failures.append(Failure(cid, t.op, "not_connected", "not connected"))
+                    continue
+                self._pending[(task_id, cid)] = _Pending(
+                    task_id, cid, t.op, server_round, sent, time.monotonic()
+                )
+                self.transport.send(cid, frame)
+            del frame
+        deadline = time.monotonic() + self.round_timeout
+        while self._pending:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            ev = self.transport.next_event(min(left, self.poll_interval))
+            if ev is not None:
+                self._handle(ev, results, failures)
+        for key in list(self._pending):
+            self._fail(key, "timeout", f"no reply within {self.round_timeout:g} s", failures)
+        self._closed_tasks.update(task_ids)
+        return results, failures
+
+    def wait_for_clients(self, n: int, timeout: float) -> list[str]:
+        """Wait until ``n`` clients are ready; raise :class:`NotEnoughClientsError` on timeout."""
+        deadline = time.monotonic() + timeout
+        last_status = 0.0
+        while len(self.ready) < n:
+            now = time.monotonic()
+            if now >= deadline:
+                raise NotEnoughClientsError(
+                    f"only {len(self.ready)} of the {n} clients needed (min_clients) were"
+                    f" connected within {timeout:g} s"
+                    + (f": {', '.join(self.ready)}" if self.ready else "")
+                )
+            if now - last_status > 2.0:
+                self._publish_status("waiting")
+                last_status = now
+            ev = self.transport.next_event(min(deadline - now, self.poll_interval))
+            if ev is not None:
+                self._handle(ev, [], [])
+        return self.ready
+
+    def _publish_status(self, state: str) -> None:
+        self._state_name = state
+        msg = Status(
+            server_id=self.server_id,
+            state=state,  # type: ignore[arg-type]
+            server_round=self.current_round,
+            num_rounds=self.num_rounds,
+            num_clients=len(self.ready),
+        )
+        try:
+            self.transport.publish_status(encode(msg))
+        except Exception as exc:
+            log.debug("status not published: %r", exc)
+
+    def _initial_parameters(self) -> None:
+        models = self.strategy.initialize_parameters()
+        if models is not None:
+            return
+        for cid in self.ready:
+            results, _ = self.exchange(0, [TaskIns("get_parameters", (cid,))])
+            for r in results:
+                if r.arrays:
+                    log.info("initial parameters taken from client %s", cid)
+                    self.strategy.set_initial_parameters(r.arrays)
+                    return
+        raise KcfedError("no client returned initial parameters (get_parameters)")
+
+    # -- the loop ----------------------------------------------------------------------------
+    def _emit(self, record: dict[str, Any]) -> None:
+        if self.state is not None:
+            self.state.append_metrics(record)
+        if self.on_record is not None:
+            self.on_record(record)
+
+    def run(self) -> dict[str, Arrays]:
+        """Run the federation; returns the final global model(s)."""
+        start = 1
+        if self.state is not None:
+            resume = self.state.load()
+            if resume is not None:
+                self.strategy.load_state_dict(resume.strategy_state, resume.models)
+                start = resume.completed_round + 1
+                self.state.truncate_metrics(resume.completed_round)
+                log.info("resuming after round %d from %s", resume.completed_round, self.state.root)
+        self.current_round = start - 1
+        self._emit(
+            {
+                "event": "start",
+                "time": time.time(),
+                "server_id": self.server_id,
+                "strategy": self.strategy_spec,
+                "start_round": start,
+                "num_rounds": self.num_rounds,
+            }
+        )
+        try:
+            if start > self.num_rounds:
+                log.info("all %d rounds are already complete", self.num_rounds)
+                return self.strategy.global_models()
+            self.wait_for_clients(self.min_clients, self.join_timeout)
+            if not self.strategy.global_models():
+                self._initial_parameters()
+            for server_round in range(start, self.num_rounds + 1):
+                self.current_round = server_round
+                self.wait_for_clients(self.min_clients, self.join_timeout)
+                record = self._round(server_round)
+                self._emit(record)
+                if self.strategy.should_stop(server_round):
+                    log.info("strategy stopped after round %d", server_round)
+                    break
+            self._publish_status("finished")
+        finally:
+            self._emit(
+                {
+                    "event": "end",
+                    "time": time.time(),
+                    "round": self.current_round,
+                    "rejections": dict(self.rejections),
+                    "failures": dict(self.failures),
+                }
+            )
+        return self.strategy.global_models()
+
+    def _round(self, server_round: int) -> dict[str, Any]:
+        t0 = time.monotonic()
+        self._round_rejections = Counter()
+        failures_before = Counter(self.failures)
+        self._publish_status("running")
+        clients = self.ready
+        fit_tasks = self.strategy.configure_fit(server_round, clients)
+        fit_res, fit_fail = self.exchange(server_round, fit_tasks)
+        fit_metrics = self.strategy.aggregate_fit(server_round, fit_res, fit_fail)
+        eval_tasks = self.strategy.configure_evaluate(server_round, self.ready)
+        eval_metrics: dict[str, Any] = {}
+        eval_res: list[ClientRes] = []
+        if eval_tasks:
+            eval_res, eval_fail = self.exchange(server_round, eval_tasks)
+            eval_metrics = self.strategy.aggregate_evaluate(server_round, eval_res, eval_fail)
+        server_metrics = self.strategy.evaluate(server_round) or {}
+        duration = time.monotonic() - t0
+        if self.state is not None:
+            self.state.save_round(
+                server_round,
+                self.strategy.global_models(),
+                self.strategy.state_dict(),
+                {
+                    "strategy": self.strategy_spec,
+                    "num_rounds": self.num_rounds,
+                    "server_id": self.server_id,
+                },
+            )
+        round_failures = self.failures - failures_before
+        return {
+            "event": "round",
+            "round": server_round,
+            "time": time.time(),
+            "duration_s": round(duration, 4),
+            "num_clients": len(clients),
+            "fit": _clean(fit_metrics),
+            "evaluate": _clean(eval_metrics),
+            "server_evaluate": _clean(server_metrics),
+            "fit_clients": {
+                r.client_id + ("" if r.model == "global" else f"/{r.model}"): {
+                    **_clean(r.metrics),
+                    "num_examples": r.num_examples,
+                }
+                for r in fit_res
+            },
+            "evaluate_clients": {
+                r.client_id + ("" if r.model == "global" else f"/{r.model}"): {
+                    **_clean(r.metrics),
+                    "loss": r.loss,
+                    "num_examples": r.num_examples,
+                }
+                for r in eval_res
+            },
+            "failures": dict(round_failures),
+            "rejections": dict(self._round_rejections),
+            "rejections_total": dict(self.rejections),
+        }
+
+
+def _clean(metrics: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in metrics.items():
+        if isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            v = None
+        out[k] = v
+    return out
+
+
+def _check_results(msg: Reply, p: _Pending) -> tuple[str, str] | None:
+    """The first problem of a reply against its task, as (reason, detail), or None."""
+    if msg.op != p.op:
+        return "wrong_op", f"reply is for {msg.op}, task was {p.op}"
+    if p.op in ("fit", "evaluate") and set(msg.results) != set(p.sent):
+        return "models", f"results for {sorted(msg.results)}, task sent {sorted(p.sent)}"
+    if p.op == "get_parameters" and not msg.results:
+        return "models", "no parameters returned"
+    for model, r in msg.results.items():
+        if p.op != "get_parameters" and r.num_examples <= 0:
+            return "num_examples", f"{model}: num_examples must be > 0, got {r.num_examples}"
+        if p.op == "evaluate":
+            if r.loss is None or not math.isfinite(r.loss):
+                return "nonfinite", f"{model}: loss is {r.loss}"
+            continue
+        if p.op == "fit":
+            sent = p.sent[model]
+            if r.arrays_kind != "delta":
+                return "arrays_kind", f"{model}: fit must return a delta, got {r.arrays_kind}"
+            if set(r.arrays) != set(sent):
+                missing = sorted(set(sent) - set(r.arrays))
+                extra = sorted(set(r.arrays) - set(sent))
+                return "names", f"{model}: missing {missing[:5]}, unexpected {extra[:5]}"
+            for name, a in r.arrays.items():
+                shape, dtype = sent[name]
+                if tuple(a.shape) != shape:
+                    return "shape", f"{model}/{name}: shape {tuple(a.shape)}, expected {shape}"
+                if a.dtype.str != dtype:
+                    return "dtype", f"{model}/{name}: dtype {a.dtype.str}, expected {dtype}"
+        elif not r.arrays:
+            return "models", f"{model}: no parameters returned"
+        for name, a in r.arrays.items():
+            if a.dtype.kind in "fc" and not np.isfinite(a).all():
+                return "nonfinite", f"{model}/{name} has NaN or Inf values"
+    return None

@@ -1,0 +1,199 @@
+"""FedAvg: federated averaging of client deltas.
+
+McMahan et al., "Communication-Efficient Learning of Deep Networks from Decentralized Data"
+(AISTATS 2017), Algorithm 1, in its server-optimiser form (Reddi et al., "Adaptive Federated
+Optimization", ICLR 2021, Eq. 1 with SGD)::
+
+    delta_k = w_k^{t+1} - w^t                       (computed by each client k)
+    w^{t+1} = w^t + eta_s * sum_k n_k delta_k / sum_k n_k
+
+With ``server_lr = 1`` this is exactly the weighted mean of the clients' new parameters. The KCFed
+paper's clients send "gradients" (section 4.2): these deltas. ``share`` federates only some layers,
+the paper's Fig. 3 ablation: the rest stay on each client (personalised) and the server's copy of
+them is never touched. Aggregation streams (:class:`WeightedMeanAccumulator`), so the server holds
+one float64 sum of the shared layers, not one copy per client.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta, select
+from kcfed.server.strategy.base import (
+    Arrays,
+    ClientRes,
+    Failure,
+    Metrics,
+    Scalar,
+    Strategy,
+    TaskIns,
+    weighted_metrics,
+)
+
+SHARE_ALIASES: dict[str, tuple[str, ...]] = {
+    "all": (),
+    # The paper's CNN (kcfed.nn.FaultCNN): conv1..3, fc1..3. "FullK" shares the convolutional
+    # layers and the first K fully connected ones (KCFed paper, section 6.2.1 and Fig. 3).
+    "conv": ("conv",),
+    "full0": ("conv",),
+    "full1": ("conv", "fc1."),
+    "full2": ("conv", "fc1.", "fc2."),
+}
+
+__all__ = ["SHARE_ALIASES", "FedAvg", "parse_share", "shared_names"]
+
+
+def parse_share(share: str | Sequence[str]) -> tuple[str, ...]:
+    """``all`` → () (everything), an alias (``conv``, ``full0..2``), or comma-separated prefixes."""
+    if isinstance(share, str):
+        key = share.strip().lower()
+        if key in SHARE_ALIASES:
+            return SHARE_ALIASES[key]
+        parts = tuple(p.strip() for p in share.split(",") if p.strip())
+    else:
+        parts = tuple(share)
+    if not parts:
+        raise ValueError(f"share must be 'all', an alias or name prefixes, got {share!r}")
+    return parts
+
+
+def shared_names(names: Sequence[str], prefixes: tuple[str, ...]) -> list[str]:
+    """The names that start with one of ``prefixes`` (all names when ``prefixes`` is empty)."""
+    if not prefixes:
+        return list(names)
+    return [n for n in names if any(n.startswith(p) for p in prefixes)]
+
+
+class FedAvg(Strategy):
+    """Weighted federated averaging of deltas with a server learning rate.
+
+    Args:
+        initial_parameters: the starting model; ``None`` takes the first client's.
+        server_lr: the server's step on the averaged delta (1.0 = plain FedAvg).
+        share: which layers to federate: ``all``, ``conv``/``full0``, ``full1``, ``full2`` or
+            comma-separated name prefixes.
+        fraction_fit: the fraction of connected clients sampled each round (at least
+            ``min_fit_clients``), drawn from a generator seeded with ``(seed, round)``.
+        evaluate_every: federated evaluation of the global model every k rounds (0: never).
+        local_epochs, lr, batch_size: passed to clients in the fit config when given.
+        fit_config: more config values sent with every fit.
+    """
+
+    name = "fedavg"
+    streaming = True
+
+    def __init__(
+        self,
+        *,
+        initial_parameters: Mapping[str, np.ndarray] | None = None,
+        server_lr: float = 1.0,
+        share: str | Sequence[str] = "all",
+        fraction_fit: float = 1.0,
+        min_fit_clients: int = 1,
+        fraction_evaluate: float = 1.0,
+        evaluate_every: int = 1,
+        local_epochs: int | None = None,
+        lr: float | None = None,
+        batch_size: int | None = None,
+        fit_config: Mapping[str, Scalar] | None = None,
+        seed: int = 0,
+        model_name: str = "global",
+    ) -> None:
+        if not server_lr > 0:
+            raise ValueError(f"server_lr must be > 0, got {server_lr}")
+        if not 0 < fraction_fit <= 1:
+            raise ValueError(f"fraction_fit must be in (0, 1], got {fraction_fit}")
+        if not 0 < fraction_evaluate <= 1:
+            raise ValueError(f"fraction_evaluate must be in (0, 1], got {fraction_evaluate}")
+        if min_fit_clients < 1:
+            raise ValueError(f"min_fit_clients must be >= 1, got {min_fit_clients}")
+        if evaluate_every < 0:
+            raise ValueError(f"evaluate_every must be >= 0, got {evaluate_every}")
+        self.server_lr = float(server_lr)
+        self.share = parse_share(share)
+        self.fraction_fit = float(fraction_fit)
+        self.fraction_evaluate = float(fraction_evaluate)
+        self.min_fit_clients = int(min_fit_clients)
+        self.evaluate_every = int(evaluate_every)
+        self.seed = int(seed)
+        self.model_name = model_name
+        cfg: dict[str, Scalar] = dict(fit_config or {})
+        for key, val in (("local_epochs", local_epochs), ("lr", lr), ("batch_size", batch_size)):
+            if val is not None:
+                cfg[key] = val
+        self.fit_config = cfg
+        self.parameters: Arrays | None = (
+            {k: np.array(v) for k, v in initial_parameters.items()}
+            if initial_parameters is not None
+            else None
+        )
+        self._acc = WeightedMeanAccumulator()
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _shared(self) -> Arrays:
+        assert self.parameters is not None, "parameters not initialised"
+        return select(self.parameters, shared_names(list(self.parameters), self.share))
+
+    def _sample(self, server_round: int, clients: Sequence[str], fraction: float) -> list[str]:
+        clients = sorted(clients)
+        k = max(min(self.min_fit_clients, len(clients)), int(np.ceil(fraction * len(clients))))
+        if k >= len(clients):
+            return clients
+        rng = np.random.default_rng([self.seed, server_round])
+        return sorted(rng.choice(clients, size=k, replace=False).tolist())
+
+    # -- Strategy API ----------------------------------------------------------------------
+    def initialize_parameters(self) -> dict[str, Arrays] | None:
+        return None if self.parameters is None else {self.model_name: self.parameters}
+
+    def set_initial_parameters(self, parameters: Arrays) -> None:
+        self.parameters = {k: np.array(v) for k, v in parameters.items()}
+        if not shared_names(list(self.parameters), self.share):
+            raise ValueError(f"share={self.share!r} matches none of the model's arrays")
+
+    def configure_fit(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
+        chosen = self._sample(server_round, clients, self.fraction_fit)
+        if not chosen:
+            return []
+        self._acc = WeightedMeanAccumulator()
+        cfg = {**self.fit_config, "server_round": server_round}
+        return [TaskIns("fit", tuple(chosen), {self.model_name: self._shared()}, cfg)]
+
+    def accumulate_fit(self, server_round: int, res: ClientRes) -> None:
+        self._acc.add(res.arrays, res.num_examples)
+
+    def aggregate_fit(
+        self, server_round: int, results: Sequence[ClientRes], failures: Sequence[Failure]
+    ) -> Metrics:
+        metrics = weighted_metrics(results)
+        metrics["num_results"] = len(results)
+        metrics["num_failures"] = len(failures)
+        if self._acc.count == 0:
+            return metrics  # nothing arrived: the global model stays as it was
+        assert self.parameters is not None
+        self.parameters = apply_delta(self.parameters, self._acc.mean(), self.server_lr)
+        self._acc = WeightedMeanAccumulator()
+        return metrics
+
+    def configure_evaluate(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
+        due = self.evaluate_every > 0 and server_round % self.evaluate_every == 0
+        if not due or self.parameters is None:
+            return []
+        chosen = self._sample(server_round, clients, self.fraction_evaluate)
+        if not chosen:
+            return []
+        cfg = {"server_round": server_round}
+        return [TaskIns("evaluate", tuple(chosen), {self.model_name: self._shared()}, cfg)]
+
+    def global_models(self) -> dict[str, Arrays]:
+        return {} if self.parameters is None else {self.model_name: self.parameters}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"model_name": self.model_name}
+
+    def load_state_dict(self, state: Mapping[str, Any], models: Mapping[str, Arrays]) -> None:
+        if self.model_name in models:
+            self.parameters = {k: np.array(v) for k, v in models[self.model_name].items()}
