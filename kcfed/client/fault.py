@@ -11,6 +11,10 @@ images and the CNN of Table 1, and then answers the server:
 - ``evaluate``: test the given arrays on a copy of the local model (used by KCFed's SCM to test
   every base model); local state is not touched.
 
+Images are always normalised with this client's own training-split statistics, also when it
+evaluates a model trained elsewhere (a base model of another task): a model is judged on how it
+does on this factory's data as this factory prepares it. The stats are kept with the best model.
+
 Every fit and evaluate appends a JSON line to ``<state_dir>/history.jsonl``. A restarted client
 reads its kept model back, so it keeps its A_max (if the data and split are the same).
 """
@@ -31,7 +35,15 @@ import numpy as np
 import torch
 
 from kcfed.client.api import Arrays, Config, Metrics, NumPyClient
-from kcfed.data import CLIENT_DIR_NAME, Dataset, FactoryData, load_factory, make_dataset, split_runs
+from kcfed.data import (
+    CLIENT_DIR_NAME,
+    STATES,
+    Dataset,
+    FactoryData,
+    load_factory,
+    make_dataset,
+    split_runs,
+)
 from kcfed.errors import DataError
 from kcfed.nn import (
     FaultCNN,
@@ -113,6 +125,9 @@ class FaultDiagnosisClient(NumPyClient):
                 f"{self.data_dir}: need at least one training and one test run "
                 f"(got {len(train)} and {len(test)}); add runs or use train/ and test/ folders"
             )
+        absent = [st for st in STATES if not any(r.state == st for r in train)]
+        if absent:
+            logger.warning("%s: no training runs of state(s) %s", self.data_dir, absent)
         self.dataset: Dataset = make_dataset(train, test, augment=augment, seed=seed)
         self.fingerprint = self._fingerprint(augment)
         with torch.random.fork_rng(devices=[]):
