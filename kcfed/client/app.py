@@ -7,11 +7,9 @@ import socket
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import zenoh
-
 from kcfed.client.runtime import ClientLoop
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
-from kcfed.protocol.link import build_config, open_session
+from kcfed.protocol.link import Session, build_config, open_session
 from kcfed.protocol.messages import check_id
 from kcfed.protocol.transport import ZenohClientTransport
 
@@ -40,7 +38,7 @@ def run_client(
     exit_on_finish: bool = True,
     lease_ms: int | None = None,
     zenoh_overrides: Mapping[str, Any] | None = None,
-    session: zenoh.Session | None = None,
+    session: Session | None = None,
 ) -> int:
     """Serve ``client`` (a NumPyClient-shaped object) in the federation; returns tasks answered.
 

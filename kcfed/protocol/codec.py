@@ -10,6 +10,9 @@ Frame layout (all integers little-endian)::
     8+H..   pad   zeros up to a 64-byte boundary (B = start of the tensor section)
     B+off   n     the raw bytes of each array, C order, each array 64-byte aligned
 
+The frame ends with the last array's last byte (or the head, if there are no arrays): a frame
+that is shorter or longer than its head says is refused (``length_mismatch``).
+
 The message is a msgpack document; the arrays' bytes sit after it instead of inside it so that
 encoding copies each array once and decoding copies nothing: a decoded array is a read-only
 ``np.frombuffer`` view of the received bytes (copy before writing into it). Nothing here ever
@@ -57,15 +60,17 @@ def encode(msg: pydantic.BaseModel) -> bytearray:
     """Encode a message to one frame; each array is copied once into the result."""
     arrays: list[tuple[np.ndarray, int]] = []
     cursor = 0
+    end = 0
 
     def default(obj: Any) -> Any:
-        nonlocal cursor
+        nonlocal cursor, end
         if isinstance(obj, np.ndarray):
-            a = np.ascontiguousarray(obj)
+            a = obj if obj.flags.c_contiguous else np.ascontiguousarray(obj).reshape(obj.shape)
             if a.dtype.str not in ALLOWED_DTYPES:
                 raise TypeError(f"dtype {a.dtype.str} cannot be sent")
             off = cursor
-            cursor = _align(cursor + a.nbytes)
+            end = cursor + a.nbytes
+            cursor = _align(end)
             arrays.append((a, off))
             meta = msgpack.packb([a.dtype.str, list(a.shape), off, a.nbytes], use_bin_type=True)
             return msgpack.ExtType(ARRAY_EXT, meta)
@@ -75,7 +80,7 @@ def encode(msg: pydantic.BaseModel) -> bytearray:
 
     head = msgpack.packb(_plain(msg), use_bin_type=True, default=default)
     base = _align(_HEADER.size + len(head))
-    buf = bytearray(base + cursor)
+    buf = bytearray(base + end if arrays else _HEADER.size + len(head))
     _HEADER.pack_into(buf, 0, MAGIC, len(head))
     buf[_HEADER.size : _HEADER.size + len(head)] = head
     for a, off in arrays:
@@ -117,11 +122,14 @@ def decode_head(
         )
     view = memoryview(data)
     base = _align(_HEADER.size + head_len)
+    ends = [_HEADER.size + head_len]
 
     def ext_hook(code: int, payload: bytes) -> Any:
         if code != ARRAY_EXT:
             raise DecodeError(f"unknown msgpack extension type {code}", reason="bad_array")
-        return _decode_array(payload, data, base, n)
+        arr = _decode_array(payload, data, base, n)
+        ends.append(base + int(arr.base_end))  # type: ignore[attr-defined]
+        return arr.value  # type: ignore[attr-defined]
 
     try:
         obj = msgpack.unpackb(
@@ -139,10 +147,23 @@ def decode_head(
         raise DecodeError(
             f"head is a msgpack {type(obj).__name__}, not a map", reason="not_msgpack"
         )
+    if max(ends) != n:
+        raise DecodeError(
+            f"frame is {n} bytes but its head and arrays account for {max(ends)}",
+            reason="length_mismatch",
+        )
     return obj
 
 
-def _decode_array(meta_bytes: bytes, data: Any, base: int, n: int) -> np.ndarray:
+class _Decoded:
+    __slots__ = ("base_end", "value")
+
+    def __init__(self, value: np.ndarray, base_end: int) -> None:
+        self.value = value
+        self.base_end = base_end
+
+
+def _decode_array(meta_bytes: bytes, data: Any, base: int, n: int) -> _Decoded:
     try:
         meta = msgpack.unpackb(meta_bytes, raw=False, use_list=True)
         dtype_str, shape, off, nbytes = meta
@@ -177,10 +198,10 @@ def _decode_array(meta_bytes: bytes, data: Any, base: int, n: int) -> np.ndarray
     arr = (
         np.frombuffer(data, dtype=dtype, count=count, offset=start) if count else np.empty(0, dtype)
     )
-    arr = arr.reshape(shape)
+    arr = arr.reshape(tuple(shape))
     if arr.flags.writeable:
         arr.flags.writeable = False
-    return arr
+    return _Decoded(arr, off + nbytes)
 
 
 def decode(

@@ -20,7 +20,10 @@ from kcfed.errors import TransportError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["build_config", "open_session"]
+Session = zenoh.Session
+"""The zenoh session type, for annotations outside this package (which never import zenoh)."""
+
+__all__ = ["Session", "build_config", "open_session"]
 
 
 def build_config(

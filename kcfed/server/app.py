@@ -7,11 +7,9 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
-from kcfed.protocol.link import build_config, open_session
+from kcfed.protocol.link import Session, build_config, open_session
 from kcfed.protocol.transport import ZenohServerTransport
 from kcfed.server.engine import RoundEngine
 from kcfed.server.state import ServerState
@@ -41,7 +39,7 @@ def run_server(
     zenoh_overrides: Mapping[str, Any] | None = None,
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     on_record: Callable[[dict[str, Any]], None] | None = None,
-    session: zenoh.Session | None = None,
+    session: Session | None = None,
 ) -> dict[str, Arrays]:
     """Run a federation and return the final global model(s) by name.
 

@@ -1,0 +1,74 @@
+"""The command-line tools: help a newcomer can act on, one-line errors for common mistakes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from kcfed.client.cli import app as client_app
+from kcfed.server.cli import app as server_app
+from kcfed.sim.launcher import free_port
+
+TESTS = Path(__file__).resolve().parent
+runner = CliRunner()
+
+
+def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(TESTS)}
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, stdin=subprocess.DEVNULL)
+
+
+def test_help_shows_a_runnable_example() -> None:
+    r = runner.invoke(server_app, ["--help"])
+    assert r.exit_code == 0
+    assert "kcfed-server --strategy fedavg --listen tcp/127.0.0.1:7447" in r.output
+    for flag in ("--connect", "--listen", "--mode", "--config", "--min-clients", "--state"):
+        assert flag in r.output
+    r = runner.invoke(client_app, ["--help"])
+    assert r.exit_code == 0
+    assert "kcfed-client --connect tcp/127.0.0.1:7447 --data ./factory1" in r.output
+    assert "--app" in r.output
+
+
+def test_client_needs_data_or_app() -> None:
+    r = runner.invoke(client_app, [])
+    assert r.exit_code == 2
+    assert "error: give --data FOLDER" in r.output
+
+
+def test_bad_pairs_and_ids_are_one_line_errors() -> None:
+    r = runner.invoke(server_app, ["--strategy-arg", "novalue"])
+    assert r.exit_code == 2 and "error: --strategy-arg takes key=value" in r.output
+    r = runner.invoke(client_app, ["--app", "apps:make_client", "--id", "bad/id"])
+    assert r.exit_code == 2 and "error: --id:" in r.output
+
+
+def test_unknown_strategy_is_a_clean_error() -> None:
+    r = _run("-m", "kcfed.server.cli", "--strategy", "nope", "--listen",
+             f"tcp/127.0.0.1:{free_port()}")
+    assert r.returncode == 1
+    assert r.stderr.strip().splitlines()[-1].startswith("error: unknown strategy 'nope'")
+    assert "Traceback" not in r.stderr
+
+
+def test_unreachable_server_is_a_one_line_error() -> None:
+    port = free_port()
+    r = _run("-m", "kcfed.client.cli", "--connect", f"tcp/127.0.0.1:{port}", "--app",
+             "apps:make_client", "--id", "c1", "--join-timeout", "1")
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: cannot open the zenoh session to tcp/127.0.0.1:"), r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_bad_data_folder_is_a_one_line_error(tmp_path: Path) -> None:
+    r = _run("-m", "kcfed.client.cli", "--data", str(tmp_path / "missing"), "--id", "c1")
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and "missing" in last, r.stderr
+    assert "Traceback" not in r.stderr

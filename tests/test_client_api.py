@@ -1,0 +1,89 @@
+"""The NumPyClient-shaped API: wrong returns raise TypeError with a correct example."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kcfed.client import NumPyClient, check_evaluate_return, check_fit_return, handle_task
+from kcfed.client.api import check_parameters
+from kcfed.protocol import Task
+
+W = {"w": np.ones(3, np.float32)}
+
+
+@pytest.mark.parametrize(
+    "ret",
+    [
+        None,
+        (W, 10),
+        ([np.ones(3)], 10, {}),
+        ({"w": [1, 2]}, 10, {}),
+        (W, 0, {}),
+        (W, 2.5, {}),
+        (W, True, {}),
+        (W, 10, {"m": [1]}),
+        (W, 10, []),
+    ],
+)
+def test_bad_fit_returns_show_an_example(ret) -> None:
+    with pytest.raises(TypeError, match=r"for example:\n    return \{"):
+        check_fit_return(ret)
+
+
+@pytest.mark.parametrize("ret", [(None, 1, {}), ("x", 1, {}), (0.5, -1, {}), (0.5, 1)])
+def test_bad_evaluate_returns_show_an_example(ret) -> None:
+    with pytest.raises(TypeError, match="for example"):
+        check_evaluate_return(ret)
+
+
+def test_good_returns_are_normalised() -> None:
+    p, n, m = check_fit_return((W, np.int64(4), {"acc": np.float32(0.5)}))
+    assert n == 4 and isinstance(m["acc"], float)
+    loss, n, m = check_evaluate_return((np.float64(0.25), 3, {}))
+    assert loss == 0.25 and n == 3
+    with pytest.raises(TypeError, match="get_parameters"):
+        check_parameters([np.ones(3)])
+
+
+class Client(NumPyClient):
+    def __init__(self) -> None:
+        self.seen = None
+
+    def get_parameters(self, config):
+        return {"w": np.zeros(3, np.float32), "private": np.zeros(2, np.float32)}
+
+    def fit(self, parameters, config):
+        self.seen = parameters
+        parameters["w"] += 1.0  # writes into what it was given: must be a writable copy
+        return {**parameters, "private": np.ones(2, np.float32)}, 7, {"loss": 0.1}
+
+    def evaluate(self, parameters, config):
+        return 0.5, 3, {"accuracy": 1.0}
+
+
+def _task(op: str, models=None) -> Task:
+    return Task(task_id="t", server_round=1, op=op, models=models or {}, timeout_s=5)
+
+
+def test_fit_sends_the_delta_of_exactly_the_arrays_received() -> None:
+    c = Client()
+    r = handle_task(c, _task("fit", {"global": {"w": np.full(3, 2.0, np.float32)}}), "me")
+    assert r.status == "ok" and r.client_id == "me"
+    res = r.results["global"]
+    assert res.arrays_kind == "delta" and set(res.arrays) == {"w"}  # "private" stays home
+    np.testing.assert_array_equal(res.arrays["w"], 1.0)
+    assert res.num_examples == 7
+
+
+def test_client_errors_become_error_replies_with_the_reason() -> None:
+    class Bad(Client):
+        def fit(self, parameters, config):
+            return [1, 2, 3]
+
+    r = handle_task(Bad(), _task("fit", {"global": W}), "me")
+    assert r.status == "error" and "TypeError" in r.error and "for example" in r.error
+    r = handle_task(Client(), _task("get_parameters"), "me")
+    assert r.results["global"].arrays_kind == "parameters"
+    r = handle_task(Client(), _task("evaluate", {"global": W}), "me")
+    assert r.results["global"].loss == 0.5 and r.results["global"].metrics == {"accuracy": 1.0}

@@ -1,0 +1,220 @@
+"""The round engine over the in-memory transport: failures are data, waits are bounded."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kcfed.client import NumPyClient, handle_task
+from kcfed.errors import StateError
+from kcfed.protocol import Reply, Task, encode
+from kcfed.server import FedAvg, MemoryTransport, NotEnoughClientsError, RoundEngine, ServerState
+
+
+class Adder(NumPyClient):
+    """Moves every parameter by ``step``; reports ``n`` examples."""
+
+    def __init__(self, step: float, n: int = 10) -> None:
+        self.step, self.n = step, n
+
+    def get_parameters(self, config):
+        return {"w": np.zeros(4, np.float32), "b": np.zeros(2, np.float32)}
+
+    def fit(self, parameters, config):
+        return {k: v + self.step for k, v in parameters.items()}, self.n, {"acc": self.step}
+
+    def evaluate(self, parameters, config):
+        return float(parameters["w"].mean()), self.n, {"accuracy": 0.5}
+
+
+class Broken(Adder):
+    def fit(self, parameters, config):
+        raise RuntimeError("disk full")
+
+
+def wrong_shape(task: Task) -> Reply:
+    """A peer that bypasses the client runtime and sends arrays of the wrong shape."""
+    r = handle_task(Adder(1.0), task, "shape")
+    res = r.results["global"]
+    bad = {k: np.zeros(v.size + 1, v.dtype) for k, v in res.arrays.items()}
+    return r.model_copy(update={"results": {"global": res.model_copy(update={"arrays": bad})}})
+
+
+def _handler(client, cid):
+    return lambda task: handle_task(client, task, cid)
+
+
+def _engine(transport, **kw) -> RoundEngine:
+    kw.setdefault("num_rounds", 2)
+    kw.setdefault("min_clients", 1)
+    kw.setdefault("round_timeout", 0.3)
+    kw.setdefault("join_timeout", 0.5)
+    return RoundEngine(kw.pop("strategy", FedAvg(evaluate_every=0)), transport, **kw)
+
+
+def test_fedavg_rounds_over_memory_transport(tmp_path: Path) -> None:
+    t = MemoryTransport()
+    t.add_client("a", _handler(Adder(1.0, n=10), "a"))
+    t.add_client("b", _handler(Adder(4.0, n=30), "b"))
+    records: list[dict] = []
+    eng = _engine(t, num_rounds=3, min_clients=2, state=ServerState(tmp_path),
+                  strategy=FedAvg(evaluate_every=1), on_record=records.append)
+    models = eng.run()
+    # each round moves w by the weighted mean step (1*10 + 4*30) / 40 = 3.25
+    np.testing.assert_allclose(models["global"]["w"], 3 * 3.25)
+    rounds = [r for r in records if r["event"] == "round"]
+    assert [r["round"] for r in rounds] == [1, 2, 3]
+    assert rounds[0]["fit"]["acc"] == pytest.approx(3.25)
+    assert set(rounds[0]["fit_clients"]) == {"a", "b"}
+    assert rounds[-1]["evaluate"]["loss"] == pytest.approx(9.75, rel=1e-6)
+    # the state folder: a checkpoint per round, the final model, the metrics log
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [
+        "round_0001.npz", "round_0002.npz", "round_0003.npz"]
+    state = json.loads((tmp_path / "state.json").read_text())
+    assert state["completed_round"] == 3
+    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [x["event"] for x in lines] == ["start", "round", "round", "round", "end"]
+    assert "finished" in t.statuses
+
+
+def test_failing_timing_out_and_wrong_shape_clients_are_failures_not_crashes() -> None:
+    t = MemoryTransport()
+    t.add_client("good", _handler(Adder(2.0), "good"))
+    t.add_client("broken", _handler(Broken(1.0), "broken"))
+    t.add_client("silent", lambda task: None if task.op == "fit" else None)
+    t.add_client("shape", wrong_shape)
+    eng = _engine(t, num_rounds=2, min_clients=4,
+                  strategy=FedAvg(initial_parameters={"w": np.zeros(4, np.float32),
+                                                      "b": np.zeros(2, np.float32)},
+                                  evaluate_every=0))
+    records: list[dict] = []
+    eng.on_record = records.append
+    t0 = time.monotonic()
+    models = eng.run()
+    elapsed = time.monotonic() - t0
+    # only the good client moved the model: 2 rounds x 2.0
+    np.testing.assert_allclose(models["global"]["w"], 4.0)
+    r1 = next(r for r in records if r.get("round") == 1 and r["event"] == "round")
+    assert r1["failures"] == {"client_error": 1, "timeout": 1, "shape": 1}
+    assert r1["fit"]["num_results"] == 1 and r1["fit"]["num_failures"] == 3
+    assert eng.failures == {"client_error": 2, "timeout": 2, "shape": 2}
+    assert elapsed < 5  # each round closed at its 0.3 s deadline
+
+
+def test_client_that_leaves_mid_round_is_a_disconnect_failure() -> None:
+    t = MemoryTransport()
+    t.add_client("a", _handler(Adder(1.0), "a"))
+
+    def leave(task: Task):
+        t.remove_client("b")
+        return None
+
+    t.add_client("b", leave)
+    eng = _engine(t, num_rounds=1, min_clients=2, round_timeout=30,
+                  strategy=FedAvg(initial_parameters={"w": np.zeros(4, np.float32)},
+                                  evaluate_every=0))
+    t0 = time.monotonic()
+    eng.run()
+    assert time.monotonic() - t0 < 5  # did not wait for the 30 s deadline
+    assert eng.failures["disconnected"] == 1
+
+
+def test_bad_messages_are_rejected_and_counted_by_reason() -> None:
+    t = MemoryTransport()
+    state = {}
+
+    def handler(task: Task):
+        good = handle_task(Adder(1.0), task, "a")
+        state.setdefault("task", task)
+        t.inject("a", b"garbage")                                        # not msgpack
+        t.inject("a", encode(good.model_copy(update={"client_id": "b"})))  # claims another id
+        t.inject("a", encode(good.model_copy(update={"task_id": "nope"})))  # unknown task
+        t.inject("a", encode(good.model_copy(update={"server_round": 99})))  # wrong round
+        t.inject("a", encode(good))                                       # the real one
+        t.inject("a", encode(good))                                       # duplicate
+        return None
+
+    t.add_client("a", handler)
+    eng = _engine(t, num_rounds=1, min_clients=1,
+                  strategy=FedAvg(initial_parameters={"w": np.zeros(4, np.float32)},
+                                  evaluate_every=0))
+    models = eng.run()
+    eng.pump(0.05)  # what arrived after the round closed
+    np.testing.assert_allclose(models["global"]["w"], 1.0)
+    assert eng.rejections == {"not_msgpack": 1, "client_mismatch": 1, "unknown_task": 1,
+                              "wrong_round": 1, "duplicate": 1}
+    # a reply to a finished task from a client that was never given it is stale
+    t.add_client("z", lambda task: None)
+    t.inject("z", encode(handle_task(Adder(1.0), state["task"], "z")))
+    eng.pump(0.05)
+    assert eng.rejections["stale"] == 1
+
+
+def test_nonfinite_and_non_positive_examples_are_rejected() -> None:
+    t = MemoryTransport()
+
+    def nan_client(task: Task) -> Reply:
+        r = handle_task(Adder(1.0), task, "nan")
+        res = r.results["global"]
+        bad = {k: np.full_like(v, np.nan) for k, v in res.arrays.items()}
+        return r.model_copy(update={"results": {"global": res.model_copy(update={"arrays": bad})}})
+
+    def zero_client(task: Task) -> Reply:
+        r = handle_task(Adder(1.0), task, "zero")
+        res = r.results["global"]
+        return r.model_copy(update={"results": {"global": res.model_copy(
+            update={"num_examples": 0})}})
+
+    t.add_client("nan", nan_client)
+    t.add_client("zero", zero_client)
+    eng = _engine(t, num_rounds=1, min_clients=2,
+                  strategy=FedAvg(initial_parameters={"w": np.zeros(4, np.float32)},
+                                  evaluate_every=0))
+    models = eng.run()
+    assert eng.failures == {"nonfinite": 1, "num_examples": 1}
+    np.testing.assert_array_equal(models["global"]["w"], 0.0)
+
+
+def test_not_enough_clients_is_a_clear_bounded_error() -> None:
+    t = MemoryTransport()
+    t.add_client("a", _handler(Adder(1.0), "a"))
+    eng = _engine(t, num_rounds=1, min_clients=3, join_timeout=0.3)
+    t0 = time.monotonic()
+    with pytest.raises(NotEnoughClientsError, match="only 1 of the 3 clients"):
+        eng.run()
+    assert time.monotonic() - t0 < 3
+
+
+def test_initial_parameters_come_from_a_client_when_the_strategy_has_none() -> None:
+    t = MemoryTransport()
+    t.add_client("a", _handler(Adder(1.0), "a"))
+    models = _engine(t, num_rounds=1).run()
+    assert set(models["global"]) == {"w", "b"}
+    np.testing.assert_allclose(models["global"]["b"], 1.0)
+
+
+def test_resume_from_state_folder(tmp_path: Path) -> None:
+    def run(rounds: int) -> dict:
+        t = MemoryTransport()
+        t.add_client("a", _handler(Adder(1.0), "a"))
+        return _engine(t, num_rounds=rounds, state=ServerState(tmp_path)).run()
+
+    run(2)
+    models = run(5)  # resumes after round 2 and runs 3 more
+    np.testing.assert_allclose(models["global"]["w"], 5.0)
+    rounds = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rounds if r["event"] == "round"] == [1, 2, 3, 4, 5]
+
+
+def test_corrupt_checkpoint_is_refused(tmp_path: Path) -> None:
+    t = MemoryTransport()
+    t.add_client("a", _handler(Adder(1.0), "a"))
+    _engine(t, num_rounds=1, state=ServerState(tmp_path)).run()
+    ckpt = tmp_path / "checkpoints" / "round_0001.npz"
+    ckpt.write_bytes(ckpt.read_bytes()[:-10])
+    with pytest.raises(StateError, match="sha256"):
+        ServerState(tmp_path).load()

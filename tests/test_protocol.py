@@ -1,0 +1,284 @@
+"""The wire: every message kind and dtype round-trips; every malformed input is rejected clearly."""
+
+from __future__ import annotations
+
+import struct
+import subprocess
+import sys
+import typing
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from pydantic import BaseModel
+
+from kcfed.errors import DecodeError, ProtocolError, ValidationError, VersionError
+from kcfed.protocol import (
+    ALLOWED_DTYPES,
+    MESSAGE_TYPES,
+    ErrorMsg,
+    Hello,
+    Keys,
+    ModelResult,
+    Reply,
+    Status,
+    Task,
+    Welcome,
+    decode,
+    encode,
+)
+from kcfed.protocol.codec import MAGIC
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _arrays(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    out = {}
+    for i, dt in enumerate(sorted(ALLOWED_DTYPES)):
+        dtype = np.dtype(dt)
+        if dtype.kind == "b":
+            a = rng.integers(0, 2, size=(3, 2)).astype(dtype)
+        elif dtype.kind in "iu":
+            a = rng.integers(0, 100, size=(2, 3, 4)).astype(dtype)
+        else:
+            a = rng.standard_normal((5, 7)).astype(dtype)
+        out[f"a{i}.{dt}"] = a
+    out["scalar"] = np.array(3.5, dtype=np.float32)
+    out["empty"] = np.zeros((0, 4), dtype=np.float32)
+    out["fortran"] = np.asfortranarray(rng.standard_normal((4, 6)).astype(np.float32))
+    return out
+
+
+def _all_messages() -> list[BaseModel]:
+    arrays = _arrays(np.random.default_rng(0))
+    return [
+        Hello(client_id="factory-1", properties={"n": 3, "x": 0.5, "ok": True, "s": "a"}),
+        Welcome(client_id="factory-1", server_id="srv", server_round=4),
+        Task(
+            task_id="t-1",
+            server_round=2,
+            op="fit",
+            models={"global": arrays, "P2": {"w": arrays["scalar"]}},
+            config={"lr": 0.01, "local_epochs": 2, "name": "x", "flag": False},
+            timeout_s=30.0,
+        ),
+        Task(task_id="t-2", server_round=0, op="get_parameters", timeout_s=5),
+        Reply(
+            task_id="t-1",
+            server_round=2,
+            client_id="factory-1",
+            op="fit",
+            results={
+                "global": ModelResult(
+                    num_examples=40, metrics={"acc": 0.9}, arrays=arrays, arrays_kind="delta"
+                )
+            },
+        ),
+        Reply(
+            task_id="t-3",
+            server_round=2,
+            client_id="f",
+            op="evaluate",
+            status="error",
+            error="boom",
+        ),
+        ErrorMsg(client_id="f", task_id="t", code="decode", message="bad"),
+        Status(server_id="s", state="running", server_round=3, num_rounds=10, num_clients=2),
+    ]
+
+
+def _equal(a: typing.Any, b: typing.Any) -> bool:
+    if isinstance(a, np.ndarray):
+        return (
+            isinstance(b, np.ndarray)
+            and a.dtype == b.dtype
+            and a.shape == b.shape
+            and a.tobytes() == np.ascontiguousarray(b).tobytes()
+        )
+    if isinstance(a, BaseModel):
+        return type(a) is type(b) and all(
+            _equal(getattr(a, f), getattr(b, f)) for f in type(a).model_fields
+        )
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    return a == b and type(a) is type(b)
+
+
+@pytest.mark.parametrize("msg", _all_messages(), ids=lambda m: m.kind)
+def test_round_trip_every_kind(msg: BaseModel) -> None:
+    out = decode(bytes(encode(msg)))
+    assert _equal(msg, out)
+
+
+def test_every_dtype_round_trips_bit_for_bit() -> None:
+    arrays = _arrays(np.random.default_rng(1))
+    arrays["nan"] = np.array([np.nan, np.inf, -np.inf, 1.0], dtype=np.float32)
+    msg = Task(task_id="t", server_round=1, op="fit", models={"m": arrays}, timeout_s=1)
+    got = decode(bytes(encode(msg))).models["m"]
+    assert set(got) == set(arrays)
+    for k, a in arrays.items():
+        assert got[k].dtype == a.dtype and got[k].shape == a.shape
+        assert got[k].tobytes() == np.ascontiguousarray(a).tobytes()
+
+
+def test_decoded_arrays_are_zero_copy_read_only_views() -> None:
+    a = np.arange(1000, dtype=np.float32)
+    frame = bytes(encode(Task(task_id="t", server_round=1, op="fit", models={"m": {"a": a}},
+                              timeout_s=1)))
+    got = decode(frame).models["m"]["a"]
+    assert not got.flags.writeable
+    assert got.base is not None  # a view of the received buffer, not a copy
+    assert np.shares_memory(got, np.frombuffer(frame, dtype=np.uint8))
+
+
+def _frame(head: typing.Any, tail: bytes = b"") -> bytes:
+    packed = msgpack.packb(head, use_bin_type=True)
+    buf = MAGIC + struct.pack("<I", len(packed)) + packed
+    if not tail:
+        return buf
+    return buf + b"\0" * ((-len(buf)) % 64) + tail
+
+
+def _array_ext(dtype: str, shape: list[int], off: int, nbytes: int) -> msgpack.ExtType:
+    return msgpack.ExtType(1, msgpack.packb([dtype, shape, off, nbytes]))
+
+
+def _task_head(**over: typing.Any) -> dict[str, typing.Any]:
+    head = Task(task_id="t", server_round=1, op="fit", timeout_s=1).model_dump()
+    head.update(over)
+    return head
+
+
+@pytest.mark.parametrize(
+    ("data", "error", "reason"),
+    [
+        (b"", DecodeError, "not_msgpack"),
+        (b"\x00\x01random bytes that are not a frame", DecodeError, "not_msgpack"),
+        (MAGIC + struct.pack("<I", 999) + b"\x81", DecodeError, "not_msgpack"),
+        (MAGIC + struct.pack("<I", 2) + b"\xc1\xc1", DecodeError, "not_msgpack"),
+        (_frame([1, 2, 3]), DecodeError, "not_msgpack"),
+        (_frame({"kind": "bogus", "protocol": 1}), ValidationError, "unknown_kind"),
+        (_frame({"protocol": 1}), ValidationError, "unknown_kind"),
+        (_frame({**_task_head(), "protocol": 2}), VersionError, "version"),
+        (_frame({k: v for k, v in _task_head().items() if k != "protocol"}), VersionError,
+         "version"),
+        (_frame({**_task_head(), "extra_field": 1}), ValidationError, "invalid_fields"),
+        (_frame({k: v for k, v in _task_head().items() if k != "task_id"}), ValidationError,
+         "invalid_fields"),
+        (_frame(_task_head(op="train")), ValidationError, "invalid_fields"),
+        (_frame(_task_head(models={"m": {"a": _array_ext("|O", [1], 0, 8)}}), b"\0" * 64),
+         DecodeError, "dtype"),
+        (_frame(_task_head(models={"m": {"a": _array_ext(">f4", [2], 0, 8)}}), b"\0" * 64),
+         DecodeError, "dtype"),
+        (_frame(_task_head(models={"m": {"a": _array_ext("<f4", [3], 0, 8)}}), b"\0" * 64),
+         DecodeError, "length_mismatch"),
+        (_frame(_task_head(models={"m": {"a": _array_ext("<f4", [64], 0, 256)}}), b"\0" * 64),
+         DecodeError, "length_mismatch"),
+        (_frame(_task_head(models={"m": {"a": _array_ext("<f4", [-1], 0, 4)}}), b"\0" * 64),
+         DecodeError, "bad_array"),
+        (_frame(_task_head(models={"m": {"a": msgpack.ExtType(7, b"x")}})), DecodeError,
+         "bad_array"),
+        (_frame(_task_head(models={"m": {"a": [1.0, 2.0]}})), ValidationError, "invalid_fields"),
+        (_frame(_task_head(config={"x": [1, 2]})), ValidationError, "invalid_fields"),
+        (_frame(Hello(client_id="ok").model_dump() | {"client_id": "a/b"}), ValidationError,
+         "invalid_fields"),
+        (_frame(Hello(client_id="ok").model_dump() | {"client_id": "*"}), ValidationError,
+         "invalid_fields"),
+    ],
+)
+def test_rejections(data: bytes, error: type[ProtocolError], reason: str) -> None:
+    with pytest.raises(error) as info:
+        decode(data)
+    assert info.value.reason == reason
+    assert str(info.value)  # a clear message, never empty
+
+
+def test_truncated_frames_are_rejected_never_crash() -> None:
+    frame = bytes(encode(_all_messages()[2]))
+    for cut in range(0, len(frame), max(1, len(frame) // 200)):
+        with pytest.raises(ProtocolError):
+            decode(frame[:cut])
+
+
+def test_trailing_bytes_are_rejected() -> None:
+    frame = bytes(encode(_all_messages()[2]))
+    with pytest.raises(DecodeError) as info:
+        decode(frame + b"\0")
+    assert info.value.reason == "length_mismatch"
+
+
+def test_size_limit() -> None:
+    frame = bytes(encode(Task(task_id="t", server_round=1, op="fit",
+                              models={"m": {"a": np.zeros(1000, np.float32)}}, timeout_s=1)))
+    assert decode(frame, max_bytes=len(frame))
+    with pytest.raises(DecodeError) as info:
+        decode(frame, max_bytes=len(frame) - 1)
+    assert info.value.reason == "too_large"
+
+
+def test_encode_refuses_object_arrays_and_models_refuse_them_too() -> None:
+    with pytest.raises(ValueError):
+        Task(task_id="t", server_round=1, op="fit",
+             models={"m": {"a": np.array([object()])}}, timeout_s=1)
+    with pytest.raises(ValueError):
+        Task(task_id="t", server_round=1, op="fit", models={"m": {"a": [1, 2]}}, timeout_s=1)
+
+
+def test_messages_are_frozen_and_forbid_extra_fields() -> None:
+    h = Hello(client_id="a")
+    with pytest.raises(Exception):  # noqa: B017 - pydantic's frozen-instance error
+        h.client_id = "b"  # type: ignore[misc]
+    with pytest.raises(Exception):  # noqa: B017
+        Hello(client_id="a", samples=[1, 2])  # type: ignore[call-arg]
+
+
+def _array_fields(model: type[BaseModel], path: str = "") -> set[str]:
+    """Dotted paths of every field that can hold numpy arrays, recursively."""
+    found: set[str] = set()
+    for name, field in model.model_fields.items():
+        text = repr(field.annotation) + repr(field.metadata)
+        if "_check_array" in text or "NDArray" in text:
+            found.add(f"{path}{name}")
+        for arg in typing.get_args(field.annotation) or (field.annotation,):
+            for sub in typing.get_args(arg) or (arg,):
+                if isinstance(sub, type) and issubclass(sub, BaseModel):
+                    found |= _array_fields(sub, f"{path}{name}.")
+    return found
+
+
+def test_the_wire_has_no_place_for_recordings() -> None:
+    # Exactly these kinds exist...
+    assert set(MESSAGE_TYPES) == {"hello", "welcome", "task", "reply", "error", "status"}
+    # ...arrays can only travel as a task's models or a reply's model results...
+    holders = set()
+    for cls in MESSAGE_TYPES.values():
+        holders |= {f"{cls.__name__}.{p}" for p in _array_fields(cls)}
+    assert holders == {"Task.models", "Reply.results.arrays"}
+    # ...and no field is named for raw data.
+    banned = {"data", "recording", "recordings", "samples", "runs", "signal", "x", "images"}
+    for cls in [*MESSAGE_TYPES.values(), ModelResult]:
+        assert not banned & set(cls.model_fields), cls.__name__
+
+
+def test_keys_layout_and_client_ids() -> None:
+    k = Keys("fed1")
+    assert k.task("c1") == "kcfed/fed1/task/c1"
+    assert k.reply("c1") == "kcfed/fed1/reply/c1"
+    assert k.alive("c1") == "kcfed/fed1/alive/c1"
+    assert k.client_of("kcfed/fed1/reply/c1") == "c1"
+    assert k.client_of("kcfed/other/reply/c1") is None
+    assert k.client_of("kcfed/fed1/reply/c1/x") is None
+    with pytest.raises(ValueError):
+        Keys("a/b")
+
+
+def test_protocol_imports_no_torch_and_only_protocol_imports_zenoh() -> None:
+    code = "import sys, kcfed.protocol, kcfed.server, kcfed.client; " \
+           "assert 'torch' not in sys.modules, 'torch imported'"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    for path in (ROOT / "kcfed").rglob("*.py"):
+        if "protocol" in path.relative_to(ROOT / "kcfed").parts:
+            continue
+        text = path.read_text()
+        assert "import zenoh" not in text and "from zenoh" not in text, path
