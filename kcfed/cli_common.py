@@ -18,6 +18,7 @@ __all__ = [
     "fail",
     "parse_pairs",
     "parse_value",
+    "run_app",
     "setup_logging",
     "terminate_as_interrupt",
     "user_errors",
@@ -66,6 +67,24 @@ def parse_pairs(pairs: Sequence[str] | None, what: str) -> dict[str, Any]:
             fail(f"{what} takes key=value, got {item!r}")
         out[key.strip()] = parse_value(value)
     return out
+
+
+def run_app(app: typer.Typer, prog: str) -> None:
+    """Run a typer app; usage errors (bad flags, bad values) become one line on stderr."""
+    try:
+        rv = app(standalone_mode=False, prog_name=prog)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+    except typer.TyperException as exc:  # typer's (vendored click) usage errors
+        fmt = getattr(exc, "format_message", None)
+        message = fmt() if callable(fmt) else str(exc)
+        message = " ".join(message.split())
+        typer.echo(f"error: {message} (see '{prog} --help')", err=True)
+        sys.exit(int(getattr(exc, "exit_code", 2)))
+    sys.exit(rv if isinstance(rv, int) else 0)
 
 
 def terminate_as_interrupt() -> None:

@@ -72,3 +72,14 @@ def test_bad_data_folder_is_a_one_line_error(tmp_path: Path) -> None:
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("error: ") and "missing" in last, r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_bad_flags_are_one_line_errors() -> None:
+    for args, text in [
+        (["--rounds", "x"], "error: Invalid value for '--rounds'"),
+        (["--bogus"], "error: No such option: --bogus"),
+    ]:
+        r = _run("-m", "kcfed.server.cli", *args)
+        assert r.returncode == 2
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(text), r.stderr

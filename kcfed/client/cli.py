@@ -10,7 +10,14 @@ from typing import Any
 
 import typer
 
-from kcfed.cli_common import fail, parse_pairs, setup_logging, terminate_as_interrupt, user_errors
+from kcfed.cli_common import (
+    fail,
+    parse_pairs,
+    run_app,
+    setup_logging,
+    terminate_as_interrupt,
+    user_errors,
+)
 
 log = logging.getLogger("kcfed.client")
 
@@ -137,7 +144,7 @@ def main_command(
 
 def main() -> None:
     """Console-script entry point."""
-    app()
+    run_app(app, "kcfed-client")
 
 
 if __name__ == "__main__":

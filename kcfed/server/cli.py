@@ -10,7 +10,13 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from kcfed.cli_common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
+from kcfed.cli_common import (
+    parse_pairs,
+    run_app,
+    setup_logging,
+    terminate_as_interrupt,
+    user_errors,
+)
 
 log = logging.getLogger("kcfed.server")
 
@@ -162,7 +168,7 @@ def main_command(
 
 def main() -> None:
     """Console-script entry point."""
-    app()
+    run_app(app, "kcfed-server")
 
 
 if __name__ == "__main__":
