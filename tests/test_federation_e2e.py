@@ -92,3 +92,37 @@ def test_custom_strategy_and_custom_client(fed: Federation, tmp_path: Path) -> N
     model = read_npz(state / "global_model.npz")
     np.testing.assert_allclose(model["global/w"], w, rtol=1e-5)
     assert fed.wait_clients(timeout=30) == {"a": 0, "b": 0}
+
+
+def test_clients_survive_a_server_crash_and_the_run_resumes(fed: Federation,
+                                                            tmp_path: Path) -> None:
+    state = tmp_path / "state"
+    args = dict(strategy="fedavg", rounds=6, min_clients=2, state=state, round_timeout=30,
+                join_timeout=60)
+    fed.start_server(**args)
+    for name, target in (("a", 2), ("b", 4)):
+        fed.start_client(name, app="apps:make_client",
+                         extra=["--app-arg", "delay=0.3", "--app-arg", f"target={target}"])
+
+    def completed() -> int:
+        path = state / "metrics.jsonl"
+        if not path.exists():
+            return 0
+        return sum(1 for r in read_metrics(state) if r["event"] == "round")
+
+    _wait_for(lambda: completed() >= 2, 60, "two completed rounds")
+    fed.server.signal(signal.SIGKILL)
+    fed.server.wait(10)
+    done_before = completed()
+    fed.start_server(name="server2", **args)
+    fed.wait_server(timeout=120)
+    rounds = [r["round"] for r in read_metrics(state) if r["event"] == "round"]
+    assert rounds == [1, 2, 3, 4, 5, 6], rounds
+    starts = [r for r in read_metrics(state) if r["event"] == "start"]
+    assert [s["start_round"] for s in starts] == [1, done_before + 1]
+    assert fed.wait_clients(timeout=30) == {"a": 0, "b": 0}
+    # the result is the same as an uninterrupted run: w moves halfway to the mean target 3
+    w = 0.0
+    for _ in range(6):
+        w += 0.5 * (3.0 - w)
+    np.testing.assert_allclose(read_npz(state / "global_model.npz")["global/w"], w, rtol=1e-5)

@@ -134,6 +134,7 @@ class Federation:
         }
         self.procs: dict[str, Proc] = {}
         self.server: Proc | None = None
+        self._server_names: set[str] = set()
 
     @property
     def endpoint(self) -> str:
@@ -186,6 +187,7 @@ class Federation:
             *extra,
         ]  # fmt: skip
         self.server = self.spawn(name, args)
+        self._server_names.add(name)
         return self.server
 
     def start_client(
@@ -212,7 +214,8 @@ class Federation:
         return self.spawn(name, [*args, *extra])
 
     def clients(self) -> list[Proc]:
-        return [p for n, p in self.procs.items() if p is not self.server]
+        """Every client process started (not the servers)."""
+        return [p for n, p in self.procs.items() if n not in self._server_names]
 
     def wait_server(self, timeout: float) -> int:
         """Wait for the server to finish; a non-zero exit raises :class:`LaunchError`."""
@@ -238,7 +241,8 @@ class Federation:
 
     def stop(self) -> None:
         """End every process it started, by PID (clients first, then the server)."""
-        for p in [*self.clients(), *([self.server] if self.server else [])]:
+        servers = [p for n, p in self.procs.items() if n in self._server_names]
+        for p in [*self.clients(), *servers]:
             try:
                 p.stop()
             except Exception as exc:  # keep stopping the others
