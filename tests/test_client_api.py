@@ -38,7 +38,7 @@ def test_bad_evaluate_returns_show_an_example(ret) -> None:
 
 
 def test_good_returns_are_normalised() -> None:
-    p, n, m = check_fit_return((W, np.int64(4), {"acc": np.float32(0.5)}))
+    _, n, m = check_fit_return((W, np.int64(4), {"acc": np.float32(0.5)}))
     assert n == 4 and isinstance(m["acc"], float)
     loss, n, m = check_evaluate_return((np.float64(0.25), 3, {}))
     assert loss == 0.25 and n == 3

@@ -85,7 +85,7 @@ def test_failing_timing_out_and_wrong_shape_clients_are_failures_not_crashes() -
     t = MemoryTransport()
     t.add_client("good", _handler(Adder(2.0), "good"))
     t.add_client("broken", _handler(Broken(1.0), "broken"))
-    t.add_client("silent", lambda task: None if task.op == "fit" else None)
+    t.add_client("silent", lambda task: None)
     t.add_client("shape", wrong_shape)
     eng = _engine(t, num_rounds=2, min_clients=4,
                   strategy=FedAvg(initial_parameters={"w": np.zeros(4, np.float32),

@@ -83,7 +83,8 @@ def run_federation(
         raise LaunchError("no factory folders given")
     extra = list(server_args)
     for key, value in (strategy_args or {}).items():
-        extra += ["--strategy-arg", f"{key}={json.dumps(value) if not isinstance(value, str) else value}"]
+        text = value if isinstance(value, str) else json.dumps(value)
+        extra += ["--strategy-arg", f"{key}={text}"]
     t0 = time.monotonic()
     seen = 0
     with Federation(out) as fed:

@@ -74,7 +74,9 @@ class Proc:
         try:
             return self.popen.wait(timeout=timeout)
         except subprocess.TimeoutExpired as exc:
-            raise LaunchError(f"{self.name} (pid {self.pid}) still running after {timeout:g} s") from exc
+            raise LaunchError(
+                f"{self.name} (pid {self.pid}) still running after {timeout:g} s"
+            ) from exc
 
     def stop(self, grace: float = 5.0) -> int | None:
         """SIGTERM, then SIGKILL after ``grace`` seconds; returns the exit code."""
@@ -145,7 +147,7 @@ class Federation:
         if name in self.procs and self.procs[name].alive():
             raise LaunchError(f"a process named {name!r} is already running")
         path = self.logs / f"{name}.log"
-        fh = open(path, "ab")  # noqa: SIM115 - closed by Proc.stop
+        fh = open(path, "ab")  # closed by Proc.stop
         popen = subprocess.Popen(
             [self.python, *args],
             stdout=fh,
