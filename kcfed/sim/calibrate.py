@@ -1,0 +1,199 @@
+"""Calibrate the simulator's difficulty against the paper's CNN and pipeline.
+
+Two measurements, both on simulated runs (30 per task and state by default):
+
+1. **Few-shot baseline** (paper section 6.1, Table 2): per task and split, each state's runs are
+   shuffled once; the last ``test_runs`` are the test runs and the first 5 / 15 / 25 the training
+   runs ("Period = 5/15/25"), so every size is tested on the same held-out runs. The CNN
+   (:class:`kcfed.nn.FaultCNN`) is trained with :func:`kcfed.nn.train_epochs` on
+   :func:`kcfed.data.make_dataset` images and scored with :func:`kcfed.nn.evaluate`.
+2. **Cross-task matrix** (what SCM, paper section 5.1, relies on): a model trained on one task's
+   25 runs per state is tested on the held-out runs of every other task.
+
+Normalisation on another task's data: a base model is evaluated with the **target's own
+statistics** (per-channel mean/std of the target factory's training split), because that is what
+a kcfed client does with a received base model: it knows only its own data. The matrix reports
+that; the source's statistics would make families even more distinct (joint positions differ by
+station) but no client has them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kcfed.sim.generate import RunStore, cache_root, simulate_runs
+from kcfed.sim.params import SimParams
+from kcfed.sim.tasks import STATES, get_task
+
+__all__ = ["CalibrationConfig", "format_report", "run_calibration"]
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """What to measure; the defaults take a few minutes on 2 cores."""
+
+    tasks: tuple[str, ...] = ("P1", "G1", "R1")
+    sizes: tuple[int, ...] = (5, 15, 25)
+    splits: int = 2
+    runs: int = 30
+    test_runs: int = 5
+    epochs: int = 30
+    augment: int = 10
+    lr: float = 1e-3
+    batch_size: int = 32
+    cross: bool = True
+    #: tasks of the cross matrix (trained on each, tested on each).
+    cross_tasks: tuple[str, ...] = ("P1", "P2", "G1", "G2", "R1")
+    cross_size: int = 25
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if max(self.sizes) + self.test_runs > self.runs:
+            raise ValueError(f"sizes up to {max(self.sizes)} plus {self.test_runs} test runs "
+                             f"need runs >= {max(self.sizes) + self.test_runs}, got {self.runs}")
+
+
+def _runs_of(store: RunStore, task: str, state: str, ids: Sequence[int]) -> list[Any]:
+    from kcfed.data import Run
+
+    return [Run(data=store[(task, state)][i], label=STATES.index(state), state=state,
+                path=Path(f"run_{i:03d}.npz")) for i in ids]
+
+
+def _split(config: CalibrationConfig, task: str, split: int,
+           n_train: int) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    """Per state: (train ids, test ids); the test ids do not depend on ``n_train``."""
+    train, test = {}, {}
+    for s in STATES:
+        rng = np.random.default_rng([config.seed, zlib.crc32(task.encode()), STATES.index(s),
+                                     split, 11])
+        order = [int(i) for i in rng.permutation(config.runs)]
+        test[s] = sorted(order[-config.test_runs:])
+        train[s] = sorted(order[:n_train])
+    return train, test
+
+
+def _dataset(config: CalibrationConfig, store: RunStore, task: str, split: int,
+             n_train: int, stats: Any = None) -> Any:
+    from kcfed.data import make_dataset
+
+    train_ids, test_ids = _split(config, task, split, n_train)
+    train = [r for s in STATES for r in _runs_of(store, task, s, train_ids[s])]
+    test = [r for s in STATES for r in _runs_of(store, task, s, test_ids[s])]
+    return make_dataset(train, test, augment=config.augment, seed=config.seed + split,
+                        stats=stats)
+
+
+def _train(config: CalibrationConfig, data: Any, seed: int) -> Any:
+    import torch
+
+    from kcfed.nn import FaultCNN, train_epochs
+
+    torch.manual_seed(seed)
+    model = FaultCNN()
+    train_epochs(model, data.x_train, data.y_train, epochs=config.epochs, lr=config.lr,
+                 batch_size=config.batch_size, seed=seed)
+    return model
+
+
+def run_calibration(
+    config: CalibrationConfig,
+    params: SimParams,
+    *,
+    cache: str | os.PathLike[str] | None = None,
+    workers: int = 1,
+    out: str | os.PathLike[str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Simulate (cached under ``cache``), train and test; return (and write to ``out``) a report.
+
+    The report holds ``baseline[task][size]`` = list of test accuracies (one per split),
+    ``baseline_mean[size]`` and, if asked, ``cross[source][target]`` accuracies.
+    """
+    import torch
+
+    from kcfed.nn import evaluate
+
+    torch.set_num_threads(1)
+    tasks = list(dict.fromkeys([*config.tasks, *(config.cross_tasks if config.cross else ())]))
+    for t in tasks:
+        get_task(t)
+    root = cache_root(cache, params, config.seed) if cache is not None else None
+    store = simulate_runs(tasks, config.runs, params, config.seed, workers=workers, cache=root)
+
+    total = len(config.tasks) * len(config.sizes) * config.splits + (
+        len(config.cross_tasks) if config.cross else 0)
+    done = 0
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, total)
+
+    baseline: dict[str, dict[str, list[float]]] = {}
+    for task in config.tasks:
+        baseline[task] = {}
+        for size in config.sizes:
+            accs = []
+            for split in range(config.splits):
+                data = _dataset(config, store, task, split, size)
+                model = _train(config, data, seed=config.seed * 1000 + split)
+                accs.append(round(evaluate(model, data.x_test, data.y_test)[1], 4))
+                tick()
+            baseline[task][str(size)] = accs
+    report: dict[str, Any] = {
+        "config": asdict(config),
+        "sim_params": params.to_dict(),
+        "baseline": baseline,
+        "baseline_mean": {
+            str(size): round(float(np.mean([baseline[t][str(size)] for t in config.tasks])), 4)
+            for size in config.sizes
+        },
+    }
+    if config.cross:
+        targets = {t: _dataset(config, store, t, 0, config.cross_size) for t in config.cross_tasks}
+        cross: dict[str, dict[str, float]] = {}
+        for src in config.cross_tasks:
+            model = _train(config, targets[src], seed=config.seed * 1000 + 99)
+            # Each target is scored with its own train-split statistics (see module docstring).
+            cross[src] = {dst: round(evaluate(model, d.x_test, d.y_test)[1], 4)
+                          for dst, d in targets.items()}
+            tick()
+        report["cross"] = cross
+        report["cross_normalisation"] = "target's own training-split statistics"
+    if out is not None:
+        path = Path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1) + "\n")
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The report as plain-text tables."""
+    lines = []
+    sizes = list(report["baseline_mean"])
+    lines.append("test accuracy (mean over splits) by train runs per state")
+    lines.append("task   " + "".join(f"{'n=' + s:>10}" for s in sizes))
+    for task, row in report["baseline"].items():
+        lines.append(f"{task:<7}" + "".join(f"{np.mean(row[s]):>10.3f}" for s in sizes))
+    lines.append("mean   " + "".join(f"{report['baseline_mean'][s]:>10.3f}" for s in sizes))
+    if "cross" in report:
+        cross = report["cross"]
+        names = list(cross)
+        lines.append("")
+        lines.append("cross-task accuracy: rows = trained on, columns = tested on "
+                     "(target's own normalisation)")
+        lines.append("       " + "".join(f"{n:>7}" for n in names))
+        for src in names:
+            lines.append(f"{src:<7}" + "".join(f"{cross[src][d]:>7.3f}" for d in names))
+    return "\n".join(lines)

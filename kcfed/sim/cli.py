@@ -1,0 +1,187 @@
+"""``kcfed-sim``: generate simulated factory data folders, draw runs, calibrate difficulty.
+
+::
+
+    kcfed-sim generate --tasks P1,P2,G1,G2 --runs 30 --out ./factories --workers 2
+    kcfed-sim show --task P1 --out p1.png
+    kcfed-sim calibrate --tasks P1,G1 --out calibration.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from kcfed.sim.params import SimParams
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="pybullet simulator of robotic assembly faults for kcfed.")
+
+_KNOBS = ", ".join(f.name for f in dataclasses.fields(SimParams))
+ParamOpt = Annotated[list[str] | None, typer.Option(
+    "--param", "-p", metavar="KNOB=VALUE",
+    help=f"Override a difficulty knob (repeatable). Knobs: {_KNOBS}.")]
+SeedOpt = Annotated[int, typer.Option(help="Master seed; every run's seed derives from it.")]
+WorkersOpt = Annotated[int, typer.Option(min=1, help="Simulation worker processes.")]
+
+
+def parse_params(items: list[str] | None) -> SimParams:
+    """``["torque_noise=2", …]`` → :class:`SimParams` with those knobs changed."""
+    names = {f.name for f in dataclasses.fields(SimParams)}
+    changes: dict[str, float] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in names:
+            raise typer.BadParameter(f"expected KNOB=VALUE with KNOB one of {_KNOBS}; got {item!r}",
+                                     param_hint="--param")
+        try:
+            changes[key] = float(value)
+        except ValueError:
+            raise typer.BadParameter(f"{key}: not a number: {value!r}",
+                                     param_hint="--param") from None
+    try:
+        return SimParams(**changes)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--param") from exc
+
+
+def _tasks(text: str) -> list[str]:
+    from kcfed.sim.tasks import parse_tasks
+
+    try:
+        return parse_tasks(text)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--tasks") from exc
+
+
+def _progress_bar(description: str):  # type: ignore[no-untyped-def]
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    return Progress("[progress.description]{task.description}", BarColumn(),
+                    MofNCompleteColumn(), TimeElapsedColumn(), transient=False)
+
+
+@app.command()
+def generate(
+    out: Annotated[Path, typer.Option(help="Folder to write the factory folders into.")],
+    tasks: Annotated[str, typer.Option(help="Tasks: P1,G2,… or 'all' or a family letter.")]
+    = "all",
+    runs: Annotated[int, typer.Option(min=2, help="Runs per task and state.")] = 30,
+    copies: Annotated[int, typer.Option(min=1, max=26, help="Factory folders per task.")] = 1,
+    train_runs: Annotated[int, typer.Option(min=1, help="Train runs per state per factory.")]
+    = 5,
+    test_runs: Annotated[int, typer.Option(min=1, help="Test runs per state per factory.")] = 5,
+    test_pool: Annotated[int | None, typer.Option(
+        help="Runs per state held out as the task's test pool [default: runs // 3].")] = None,
+    seed: SeedOpt = 0,
+    fmt: Annotated[str, typer.Option("--format", help="npz or csv.")] = "npz",
+    workers: WorkersOpt = 1,
+    param: ParamOpt = None,
+    no_cache: Annotated[bool, typer.Option(help="Do not read or write the run cache.")] = False,
+    plot: Annotated[bool, typer.Option(help="Also draw each task's runs to <out>/<task>.png.")]
+    = False,
+) -> None:
+    """Simulate runs and write one factory data folder per (task, copy)."""
+    from kcfed.sim.generate import generate as run_generate
+    from kcfed.sim.plot import plot_states
+
+    params = parse_params(param)
+    names = _tasks(tasks)
+    if fmt not in ("npz", "csv"):
+        raise typer.BadParameter("must be npz or csv", param_hint="--format")
+    with _progress_bar("simulating") as bar:
+        job = bar.add_task("simulating", total=None)
+        try:
+            folders = run_generate(
+                out, names, runs=runs, copies=copies, train_runs=train_runs,
+                test_runs=test_runs, test_pool=test_pool, seed=seed, params=params,
+                fmt=fmt,  # type: ignore[arg-type]
+                workers=workers, use_cache=not no_cache,
+                progress=lambda done, total: bar.update(job, completed=done, total=total))
+        except (ValueError, FileExistsError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from exc
+    for folder in folders:
+        typer.echo(str(folder))
+    if plot:
+        from kcfed.sim.generate import cache_root, simulate_runs
+
+        cache = None if no_cache else cache_root(out, params, seed)
+        for name in names:
+            store = simulate_runs([name], 1, params, seed, cache=cache)
+            png = plot_states({s: v[0] for (_, s), v in store.items()}, Path(out) / f"{name}.png",
+                              title=f"{name} run 0 (seed {seed})")
+            typer.echo(str(png))
+
+
+@app.command()
+def show(
+    task: Annotated[str, typer.Option(help="The task to draw, e.g. P1.")],
+    out: Annotated[Path, typer.Option(help="PNG file to write.")],
+    run: Annotated[int, typer.Option(min=0, help="Which run of each state.")] = 0,
+    seed: SeedOpt = 0,
+    param: ParamOpt = None,
+) -> None:
+    """Draw one run of each state of a task (12 channels and the 36×36 images) to a PNG."""
+    from kcfed.sim.physics import Simulator, run_seed
+    from kcfed.sim.plot import plot_states
+    from kcfed.sim.tasks import STATES
+
+    params = parse_params(param)
+    spec = _tasks(task)
+    if len(spec) != 1:
+        raise typer.BadParameter("name one task", param_hint="--task")
+    from kcfed.sim.tasks import get_task
+
+    t = get_task(spec[0])
+    with Simulator() as sim:
+        runs = {s: sim.run(t, s, params, run_seed(seed, t.name, s, run)) for s in STATES}
+    typer.echo(str(plot_states(runs, out, title=f"{t.name} run {run} (seed {seed})")))
+
+
+@app.command()
+def calibrate(
+    out: Annotated[Path, typer.Option(help="JSON file for the results.")] = Path(
+        "calibration.json"),
+    tasks: Annotated[str, typer.Option(help="Tasks for the 5/15/25-run baseline.")] = "P1,G1,R1",
+    sizes: Annotated[str, typer.Option(help="Train runs per state to compare.")] = "5,15,25",
+    splits: Annotated[int, typer.Option(min=1, help="Random splits per size.")] = 2,
+    epochs: Annotated[int, typer.Option(min=1, help="Training epochs per model.")] = 30,
+    cross: Annotated[bool, typer.Option(help="Also the cross-task matrix.")] = True,
+    full: Annotated[bool, typer.Option(
+        help="The full calibration: all 12 tasks, 3 splits, a 12-task cross matrix.")] = False,
+    cache: Annotated[Path, typer.Option(help="Where simulated runs are cached.")] = Path(
+        "factories"),
+    seed: SeedOpt = 0,
+    workers: WorkersOpt = 1,
+    param: ParamOpt = None,
+) -> None:
+    """Train the paper's CNN on 5 vs 15 vs 25 runs per state, and across tasks; print a table."""
+    from kcfed.sim.calibrate import CalibrationConfig, format_report, run_calibration
+
+    params = parse_params(param)
+    try:
+        size_list = [int(s) for s in sizes.split(",") if s.strip()]
+    except ValueError as exc:
+        raise typer.BadParameter("comma-separated integers", param_hint="--sizes") from exc
+    config = CalibrationConfig(
+        tasks=tuple(_tasks("all" if full else tasks)), sizes=tuple(size_list),
+        splits=3 if full else splits, epochs=epochs, cross=cross,
+        cross_tasks=tuple(_tasks("all")) if full else ("P1", "P2", "G1", "G2", "R1"),
+        seed=seed)
+    with _progress_bar("calibrating") as bar:
+        job = bar.add_task("calibrating", total=None)
+        report = run_calibration(
+            config, params, cache=cache, workers=workers, out=out,
+            progress=lambda done, total: bar.update(job, completed=done, total=total))
+    typer.echo(format_report(report))
+    typer.echo(f"wrote {out}")
+
+
+def main() -> None:
+    """Entry point of the ``kcfed-sim`` script."""
+    app()

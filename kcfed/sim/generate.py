@@ -1,0 +1,299 @@
+"""Generate factory data folders from simulated runs: parallel, cached, deterministic.
+
+Each run's recording depends only on ``(SimParams, seed, task, state, run)`` (the world is rebuilt
+for every run), so runs can be simulated in any order by any number of worker processes and the
+result is the same bit for bit. Simulated runs are cached under
+``<out>/.cache/<digest>/<task>/<state>/run_XXX.npz``, where the digest hashes the knobs, the
+seed, the task table, the solver settings and the simulator version: a second call is instant.
+
+Factory folders (``docs/DATA_FORMAT.md``) use the explicit split. Per task, the runs of each state
+are split once, by seed, into a train pool and a test pool (paper section 6.3); factory copy ``k``
+of the task draws its ``train_runs`` runs per state from the train pool and its ``test_runs`` from
+the test pool, disjoint between copies where the pool is large enough (then wrapping round).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import shutil
+import string
+import zlib
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+import kcfed
+from kcfed.sim.params import SimParams, params_digest
+from kcfed.sim.physics import SAMPLE_RATE_HZ, Simulator, run_seed
+from kcfed.sim.tasks import STATES, TASKS, get_task
+
+__all__ = [
+    "CACHE_DIR_NAME",
+    "FactoryPlan",
+    "RunStore",
+    "cache_root",
+    "factory_name",
+    "generate",
+    "plan_factories",
+    "simulate_runs",
+    "write_factory",
+]
+
+CACHE_DIR_NAME = ".cache"
+SOURCE = f"kcfed-sim {kcfed.__version__}"
+
+Progress = Callable[[int, int], None]
+#: ``{(task, state): [run 0 data, run 1 data, ...]}``, each ``(T, 12)`` float32.
+RunStore = dict[tuple[str, str], list[np.ndarray]]
+
+
+def cache_root(out: str | os.PathLike[str], params: SimParams, seed: int) -> Path:
+    """The cache folder of one (knobs, seed) under ``out``."""
+    digest = params_digest(params, seed)
+    task_blob = json.dumps([dataclasses.asdict(t) for t in TASKS.values()], sort_keys=True)
+    digest = f"{digest}-{zlib.crc32(task_blob.encode()):08x}"
+    return Path(out) / CACHE_DIR_NAME / digest
+
+
+def _cache_path(root: Path, task: str, state: str, run: int) -> Path:
+    return root / task / state / f"run_{run:03d}.npz"
+
+
+# --- workers ----------------------------------------------------------------------------------
+
+_worker_sim: Simulator | None = None
+
+
+def _worker_init() -> None:
+    global _worker_sim
+    _worker_sim = Simulator()
+
+
+def _simulate_job(job: tuple[str, str, int, SimParams, int]) -> tuple[str, str, int, np.ndarray]:
+    task, state, run, params, seed = job
+    global _worker_sim
+    if _worker_sim is None:
+        _worker_sim = Simulator()
+    data = _worker_sim.run(get_task(task), state, params, run_seed(seed, task, state, run))
+    return task, state, run, data
+
+
+def _save(path: Path, data: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, data=data)
+    os.replace(tmp, path)
+
+
+def _load(path: Path) -> np.ndarray | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return np.array(z["data"])
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def simulate_runs(
+    tasks: Sequence[str],
+    runs: int,
+    params: SimParams,
+    seed: int,
+    *,
+    workers: int = 1,
+    cache: str | os.PathLike[str] | None = None,
+    states: Sequence[str] = STATES,
+    progress: Progress | None = None,
+) -> RunStore:
+    """Simulate runs ``0 .. runs-1`` of every task and state (reading and filling ``cache``).
+
+    ``cache`` is a folder (see :func:`cache_root`) or ``None`` for no caching. ``workers`` > 1
+    uses a spawn-context process pool; the results are the same for any number of workers.
+    ``progress(done, total)`` is called after every run.
+    """
+    if runs < 1:
+        raise ValueError(f"runs must be >= 1, got {runs}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    for t in tasks:
+        get_task(t)
+    root = Path(cache) if cache is not None else None
+    empty = np.empty((0, 12), np.float32)
+    store: RunStore = {(t, s): [empty] * runs for t in tasks for s in states}
+    todo: list[tuple[str, str, int, SimParams, int]] = []
+    for t in tasks:
+        for s in states:
+            for r in range(runs):
+                hit = _load(_cache_path(root, t, s, r)) if root is not None else None
+                if hit is None:
+                    todo.append((t, s, r, params, seed))
+                else:
+                    store[(t, s)][r] = hit
+    total = len(tasks) * len(states) * runs
+    done = total - len(todo)
+    if progress is not None:
+        progress(done, total)
+
+    def collect(results: Iterable[tuple[str, str, int, np.ndarray]]) -> None:
+        nonlocal done
+        for t, s, r, data in results:
+            store[(t, s)][r] = data
+            if root is not None:
+                _save(_cache_path(root, t, s, r), data)
+            done += 1
+            if progress is not None:
+                progress(done, total)
+
+    # Most expensive first (gear-on-gear, ring-on-ring contact), so workers finish together.
+    todo.sort(key=lambda j: (j[1] != "repeated", j[0][0] == "P"))
+    if workers == 1 or len(todo) <= 1:
+        collect(_simulate_job(j) for j in todo)
+    elif todo:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(todo)), initializer=_worker_init) as pool:
+            collect(pool.imap_unordered(_simulate_job, todo, chunksize=1))
+    return store
+
+
+# --- factory folders --------------------------------------------------------------------------
+
+
+def factory_name(task: str, copy: int) -> str:
+    """``P1-a``, ``P1-b``, …: the folder name of copy ``copy`` (0-based) of ``task``."""
+    if not 0 <= copy < 26:
+        raise ValueError(f"copy must be in 0..25, got {copy}")
+    return f"{task}-{string.ascii_lowercase[copy]}"
+
+
+@dataclass(frozen=True)
+class FactoryPlan:
+    """Which runs (indices per state) go into one factory's train and test folders."""
+
+    task: str
+    copy: int
+    train: dict[str, tuple[int, ...]]
+    test: dict[str, tuple[int, ...]]
+
+    @property
+    def name(self) -> str:
+        return factory_name(self.task, self.copy)
+
+
+def _take(pool: Sequence[int], start: int, n: int) -> tuple[int, ...]:
+    return tuple(sorted(pool[(start + i) % len(pool)] for i in range(n)))
+
+
+def plan_factories(
+    task: str, *, runs: int, copies: int, train_runs: int, test_runs: int, test_pool: int,
+    seed: int,
+) -> list[FactoryPlan]:
+    """Split each state's runs once into a train and a test pool, then give each copy its runs.
+
+    The pools are drawn with a generator seeded by ``(seed, task, state)``; copies take
+    consecutive slices of a shuffled pool (disjoint while the pool lasts, then wrapping round).
+    """
+    if not 1 <= test_pool < runs:
+        raise ValueError(f"test_pool must be in 1..{runs - 1}, got {test_pool}")
+    if not 1 <= train_runs <= runs - test_pool:
+        raise ValueError(f"train_runs must be in 1..{runs - test_pool} (runs - test_pool), "
+                         f"got {train_runs}")
+    if not 1 <= test_runs <= test_pool:
+        raise ValueError(f"test_runs must be in 1..{test_pool} (test_pool), got {test_runs}")
+    if not 1 <= copies <= 26:
+        raise ValueError(f"copies must be in 1..26, got {copies}")
+    plans = [FactoryPlan(task, k, {}, {}) for k in range(copies)]
+    for s in STATES:
+        rng = np.random.default_rng([seed, zlib.crc32(task.encode()), STATES.index(s), 7])
+        order = [int(i) for i in rng.permutation(runs)]
+        test_ids, train_ids = order[:test_pool], order[test_pool:]
+        for k, plan in enumerate(plans):
+            plan.train[s] = _take(train_ids, k * train_runs, train_runs)
+            plan.test[s] = _take(test_ids, k * test_runs, test_runs)
+    return plans
+
+
+def write_factory(
+    folder: str | os.PathLike[str],
+    plan: FactoryPlan,
+    store: RunStore,
+    *,
+    params: SimParams,
+    seed: int,
+    fmt: Literal["npz", "csv"] = "npz",
+) -> Path:
+    """Write one factory folder (manifest + ``train/<state>/`` + ``test/<state>/``).
+
+    An existing folder is replaced only if kcfed-sim wrote it (its manifest says so).
+    """
+    from kcfed.data import write_manifest, write_run_csv, write_run_npz
+
+    root = Path(folder)
+    if root.exists() and any(root.iterdir()):
+        manifest = root / "kcfed-data.json"
+        try:
+            source = json.loads(manifest.read_text()).get("source", "")
+        except (OSError, ValueError):
+            source = ""
+        if not str(source).startswith("kcfed-sim"):
+            raise FileExistsError(f"{root} exists and was not written by kcfed-sim; "
+                                  "not overwriting it")
+        for sub in ("train", "test", "runs"):
+            shutil.rmtree(root / sub, ignore_errors=True)
+    task = get_task(plan.task)
+    # The manifest first: a folder left half-written is still recognisably ours.
+    write_manifest(
+        root, task=plan.task, sample_rate_hz=SAMPLE_RATE_HZ, source=SOURCE,
+        meta={"family": task.family, "copy": plan.copy, "seed": seed,
+              "sim_params": params.to_dict(),
+              "runs": {"train": {s: list(v) for s, v in plan.train.items()},
+                       "test": {s: list(v) for s, v in plan.test.items()}}},
+    )
+    writer = write_run_npz if fmt == "npz" else write_run_csv
+    for split, chosen in (("train", plan.train), ("test", plan.test)):
+        for s in STATES:
+            for r in chosen[s]:
+                data = store[(plan.task, s)][r]
+                t = np.arange(data.shape[0], dtype=np.float64) / SAMPLE_RATE_HZ
+                writer(root / split / s / f"run_{r:03d}.{fmt}", data, t)
+    return root
+
+
+def generate(
+    out: str | os.PathLike[str],
+    tasks: Sequence[str],
+    *,
+    runs: int = 30,
+    copies: int = 1,
+    train_runs: int = 5,
+    test_runs: int = 5,
+    test_pool: int | None = None,
+    seed: int = 0,
+    params: SimParams | None = None,
+    fmt: Literal["npz", "csv"] = "npz",
+    workers: int = 1,
+    use_cache: bool = True,
+    progress: Progress | None = None,
+) -> list[Path]:
+    """Simulate (or read from the cache) and write ``copies`` factory folders per task.
+
+    ``test_pool`` (default ``runs // 3``) runs per state are held out for testing. Returns the
+    factory folders, ``<out>/<task>-<letter>``.
+    """
+    params = params or SimParams()
+    if fmt not in ("npz", "csv"):
+        raise ValueError(f"fmt must be 'npz' or 'csv', got {fmt!r}")
+    pool = runs // 3 if test_pool is None else test_pool
+    plans = [p for t in tasks for p in plan_factories(
+        t, runs=runs, copies=copies, train_runs=train_runs, test_runs=test_runs,
+        test_pool=pool, seed=seed)]
+    cache = cache_root(out, params, seed) if use_cache else None
+    store = simulate_runs(tasks, runs, params, seed, workers=workers, cache=cache,
+                          progress=progress)
+    return [write_factory(Path(out) / p.name, p, store, params=params, seed=seed, fmt=fmt)
+            for p in plans]

@@ -1,0 +1,349 @@
+"""One simulated assembly run in pybullet: a 6-DOF arm, a fixture, a workpiece, a controller.
+
+The arm is ``xarm/xarm6_robot.urdf`` from ``pybullet_data`` (a stand-in for the paper's UR5),
+simulated in DIRECT mode at 240 Hz and recorded every 2nd step (120 Hz): the six joint
+positions and the six applied joint torques, 12 channels.
+
+The controller (one per task, shared by its four states) is a guarded, position-controlled
+insertion, run at every step as damped-least-squares IK to a straight-down flange target followed
+by ``POSITION_CONTROL`` with the URDF effort limits as forces (so a jammed arm saturates):
+
+1. hold above the entry surface (the part's weight is on the wrist),
+2. approach fast, then move down at the insertion speed until the vertical contact force on
+   the part reaches ``guard_force`` or the planned bottom (seat − press) is reached,
+3. press ``press_depth`` further past the point of contact (bounded by the planned bottom),
+4. dwell, 5. retract twice as fast to the start height, hold.
+
+The four states use this same controller:
+
+- ``normal``: the part is held upright and seats; the press gives a seating-force spike;
+- ``tilt``: the part is held tilted by U(tilt_min, tilt_max) degrees about the tool centre
+  point, so its lower edge lands off the hole/shaft/post and jams (small tilts may slide in);
+- ``repeated``: a part is already seated; the new one is pressed onto it, one part-height higher;
+- ``missing``: the gripper is empty; the same motion, no contact.
+
+Every run draws a robot position error (xy and z) that shifts the whole commanded path, so even
+``missing`` runs differ. The world is rebuilt for every run (``resetSimulation``) with fixed
+solver settings and ``deterministicOverlappingPairs=1``, so a run depends only on its seed.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+
+from kcfed.sim.params import RECORD_EVERY, SOLVER, SimParams
+from kcfed.sim.tasks import GEAR_SHOULDER_HEIGHT, STATES, TaskSpec
+
+__all__ = ["SAMPLE_RATE_HZ", "Simulator", "run_seed", "simulate_run"]
+
+SAMPLE_RATE_HZ = 1.0 / (SOLVER["fixedTimeStep"] * RECORD_EVERY)
+_DT = SOLVER["fixedTimeStep"]
+_ROBOT_URDF = "xarm/xarm6_robot.urdf"
+_EE_LINK = 6
+_JOINTS = (1, 2, 3, 4, 5, 6)
+_DOWN = p.getQuaternionFromEuler((math.pi, 0.0, 0.0))
+_IK_ITERATIONS = 30
+_HOLD_START = 0.20  # s
+_DWELL = 0.25  # s
+_HOLD_END = 0.15  # s
+_MIN_DURATION = 1.5  # s; a run that jams at once holds at the end until then
+_RAMP = 0.12  # s to reach full speed
+_APPROACH_SPEEDUP = 2.5  # approach speed / insertion speed
+_CLEAR = 0.010  # m, start height above the highest possible obstacle
+_MAX_STEPS = 240 * 20
+
+
+def run_seed(seed: int, task: str, state: str, run: int) -> np.random.SeedSequence:
+    """The seed of one run, derived from ``(seed, task, state, run)`` only."""
+    return np.random.SeedSequence([seed, zlib.crc32(task.encode()), STATES.index(state), run])
+
+
+@dataclass(frozen=True)
+class _Draw:
+    """The random values of one run (all drawn in every state, in a fixed order)."""
+
+    err_xy: tuple[float, float]
+    err_z: float
+    tilt_deg: float
+    tilt_azimuth: float
+    mass_scale: float
+    friction_scale: float
+    speed_scale: float
+    dwell_scale: float
+
+
+def _draw(rng: np.random.Generator, params: SimParams) -> _Draw:
+    err = rng.normal(0.0, 1.0, size=3)
+    return _Draw(
+        err_xy=(float(err[0] * params.xy_error), float(err[1] * params.xy_error)),
+        err_z=float(err[2] * params.z_error),
+        tilt_deg=float(rng.uniform(params.tilt_min, params.tilt_max)),
+        tilt_azimuth=float(rng.uniform(0.0, 2.0 * math.pi)),
+        mass_scale=float(1.0 + rng.uniform(-params.mass_jitter, params.mass_jitter)),
+        friction_scale=float(1.0 + rng.uniform(-params.friction_jitter, params.friction_jitter)),
+        speed_scale=float(1.0 + rng.uniform(-params.speed_jitter, params.speed_jitter)),
+        dwell_scale=float(1.0 + rng.uniform(-params.speed_jitter, params.speed_jitter)),
+    )
+
+
+# --- geometry ---------------------------------------------------------------------------------
+
+_Shape = tuple[int, list[float], list[float], list[float], float, float]
+# (geom type, half extents, position, orientation quaternion, radius, length)
+
+
+def _box(half: tuple[float, float, float], pos: tuple[float, float, float],
+         yaw: float = 0.0) -> _Shape:
+    return (p.GEOM_BOX, list(half), list(pos), list(p.getQuaternionFromEuler((0, 0, yaw))),
+            0.0, 0.0)
+
+
+def _cylinder(radius: float, length: float, pos: tuple[float, float, float]) -> _Shape:
+    return (p.GEOM_CYLINDER, [0, 0, 0], list(pos), [0, 0, 0, 1], radius, length)
+
+
+def _polygon_ring(sides: int, r_in: float, r_out: float, height: float, z: float,
+                  phase: float = 0.0) -> list[_Shape]:
+    """``sides`` boxes whose inner faces form a regular polygon with inscribed radius r_in."""
+    t = r_out - r_in
+    half_w = r_out * math.tan(math.pi / sides)
+    shapes = []
+    for k in range(sides):
+        a = phase + 2.0 * math.pi * k / sides
+        rc = r_in + t / 2.0
+        shapes.append(_box((t / 2.0, half_w, height / 2.0),
+                           (rc * math.cos(a), rc * math.sin(a), z), yaw=a))
+    return shapes
+
+
+def _compound(client: int, shapes: list[_Shape]) -> int:
+    if len(shapes) > 16:  # pybullet drops the rest silently
+        raise ValueError(f"a compound holds at most 16 shapes, got {len(shapes)}")
+    return p.createCollisionShapeArray(
+        shapeTypes=[s[0] for s in shapes],
+        halfExtents=[s[1] for s in shapes],
+        collisionFramePositions=[s[2] for s in shapes],
+        collisionFrameOrientations=[s[3] for s in shapes],
+        radii=[s[4] for s in shapes],
+        lengths=[s[5] for s in shapes],
+        physicsClientId=client,
+    )
+
+
+def _part_shapes(task: TaskSpec) -> list[_Shape]:
+    """The workpiece around its own centre (mid-height, on its axis)."""
+    h = task.height
+    if task.family == "peg":
+        if task.sides == 0:
+            return [_cylinder(task.outer, h, (0, 0, 0))]
+        return [_box((task.outer, task.outer, h / 2.0), (0, 0, 0))]
+    if task.family == "gear":
+        hub = task.inner + 0.55 * (task.outer - task.inner)
+        shapes = _polygon_ring(task.sides, task.inner, hub, h, 0.0)
+        tooth_len = task.outer - hub
+        for k in range(task.teeth):
+            a = 2.0 * math.pi * (k + 0.5) / task.teeth
+            rc = hub + tooth_len / 2.0 - 0.001
+            shapes.append(_box((tooth_len / 2.0 + 0.001, 0.0035, h / 2.0),
+                               (rc * math.cos(a), rc * math.sin(a), 0.0), yaw=a))
+        return shapes
+    return _polygon_ring(task.sides, task.inner, task.outer, h, 0.0)
+
+
+def _fixture_shapes(task: TaskSpec) -> list[_Shape]:
+    """The fixture around its station, positions relative to (x, y, 0)."""
+    floor_half = 0.006
+    base = _box((0.05, 0.05, floor_half), (0, 0, task.base_z - floor_half))
+    if task.family == "peg":
+        sides = 8 if task.sides == 0 else task.sides
+        r_in = task.outer + task.clearance
+        walls = _polygon_ring(sides, r_in, r_in + 0.025, task.depth,
+                              task.base_z + task.depth / 2.0)
+        return [base, *walls]
+    if task.family == "gear":
+        shoulder = _cylinder(task.inner + 0.006, GEAR_SHOULDER_HEIGHT,
+                             (0, 0, task.base_z + GEAR_SHOULDER_HEIGHT / 2.0))
+        shaft = _cylinder(task.inner - task.clearance, task.depth,
+                          (0, 0, task.seat_z + task.depth / 2.0))
+        return [base, shoulder, shaft]
+    post = _cylinder(task.inner - task.clearance, task.depth,
+                     (0, 0, task.base_z + task.depth / 2.0))
+    return [base, post]
+
+
+# --- the simulator ----------------------------------------------------------------------------
+
+
+class Simulator:
+    """A pybullet DIRECT client that simulates runs one after the other.
+
+    The world is rebuilt for every run, so a run's recording depends only on its arguments.
+    Close it (or use it as a context manager) to disconnect.
+    """
+
+    def __init__(self) -> None:
+        self._client = p.connect(p.DIRECT)
+        #: diagnostics of the last run (not recorded): ``contact_height`` is the height (m) above
+        #: the seat at which the guard saw contact (NaN: no contact).
+        self.last_info: dict[str, float] = {}
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
+
+    def close(self) -> None:
+        if self._client >= 0:
+            p.disconnect(physicsClientId=self._client)
+            self._client = -1
+
+    def __enter__(self) -> Simulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def run(self, task: TaskSpec, state: str, params: SimParams,
+            seed: np.random.SeedSequence) -> np.ndarray:
+        """Simulate one run; returns a float32 array (T, 12): q1..q6 (rad), tau1..tau6 (N·m)."""
+        if state not in STATES:
+            raise ValueError(f"unknown state {state!r}; known: {', '.join(STATES)}")
+        rng = np.random.default_rng(seed)
+        draw = _draw(rng, params)
+        raw = self._simulate(task, state, params, draw)
+        noise = rng.normal(0.0, 1.0, size=raw.shape)
+        noise[:, :6] *= params.position_noise
+        noise[:, 6:] *= params.torque_noise
+        return (raw + noise).astype(np.float32)
+
+    def _simulate(self, task: TaskSpec, state: str, params: SimParams,
+                  draw: _Draw) -> np.ndarray:
+        c = self._client
+        p.resetSimulation(physicsClientId=c)
+        p.setPhysicsEngineParameter(**SOLVER, physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        robot = p.loadURDF(_ROBOT_URDF, useFixedBase=True, physicsClientId=c)
+        for link in range(-1, p.getNumJoints(robot, physicsClientId=c)):
+            p.setCollisionFilterGroupMask(robot, link, 0, 0, physicsClientId=c)
+        limits = [p.getJointInfo(robot, j, physicsClientId=c)[10] for j in _JOINTS]
+
+        sx, sy = task.station
+        fixture = p.createMultiBody(0.0, _compound(c, _fixture_shapes(task)), -1, [sx, sy, 0.0],
+                                    physicsClientId=c)
+        p.changeDynamics(fixture, -1, lateralFriction=task.friction, physicsClientId=c)
+
+        # Commanded path of the tool centre point (TCP); the robot's error shifts all of it.
+        h = task.height
+        tcp_x = sx + task.tcp_radius + draw.err_xy[0]
+        tcp_y = sy + draw.err_xy[1]
+        z_near = task.entry_z + task.approach + h + draw.err_z
+        # Start above the highest thing the part could meet (a seated part sticking out).
+        z_start = max(task.entry_z, task.seat_z + h) + _CLEAR + h + draw.err_z
+        z_bottom = task.seat_z + h - params.press_depth + draw.err_z
+
+        def flange(z_tcp: float) -> list[float]:
+            return [tcp_x, tcp_y, z_tcp + task.grasp]
+
+        # Start pose: converge IK from the default configuration, then reset the joints there.
+        for _ in range(4):
+            q0 = p.calculateInverseKinematics(robot, _EE_LINK, flange(z_start), _DOWN,
+                                              maxNumIterations=100, residualThreshold=1e-9,
+                                              physicsClientId=c)
+            for j, q in zip(_JOINTS, q0, strict=True):
+                p.resetJointState(robot, j, q, physicsClientId=c)
+
+        part = -1
+        if state != "missing":
+            part = self._grasp_part(robot, task, state, draw, (tcp_x, tcp_y, z_start))
+        contact_bodies = [part] if part >= 0 else []
+        if state == "repeated":
+            seated = p.createMultiBody(task.mass, _compound(c, _part_shapes(task)), -1,
+                                       [sx, sy, task.seat_z + h / 2.0], physicsClientId=c)
+            p.changeDynamics(seated, -1, lateralFriction=task.friction, physicsClientId=c)
+
+        speed = task.speed * draw.speed_scale
+        phase, phase_t, z_cmd, z_press = "hold", 0.0, z_start, z_bottom
+        rows: list[list[float]] = []
+        info: dict[str, float] = {"contact_height": math.nan}
+        self.last_info = info
+        for step in range(_MAX_STEPS):
+            if phase == "hold" and phase_t >= _HOLD_START:
+                phase, phase_t = "approach", 0.0
+            elif phase in ("approach", "insert"):
+                if phase == "approach" and z_cmd <= z_near:
+                    phase = "insert"
+                fast = _APPROACH_SPEEDUP if phase == "approach" else 1.0
+                z_cmd -= fast * speed * min(1.0, phase_t / _RAMP) * _DT
+                if self._contact_force_z(contact_bodies) >= params.guard_force:
+                    info["contact_height"] = z_cmd - draw.err_z - (task.seat_z + h)
+                    z_press = max(z_bottom, z_cmd - params.press_depth)
+                    phase = "press"
+                elif z_cmd <= z_bottom:
+                    z_cmd, phase, phase_t = z_bottom, "dwell", 0.0
+            elif phase == "press":
+                z_cmd -= speed * _DT
+                if z_cmd <= z_press:
+                    z_cmd, phase, phase_t = z_press, "dwell", 0.0
+            elif phase == "dwell" and phase_t >= _DWELL * draw.dwell_scale:
+                phase, phase_t = "retract", 0.0
+            elif phase == "retract":
+                z_cmd += 2.0 * speed * min(1.0, phase_t / _RAMP) * _DT
+                if z_cmd >= z_start:
+                    z_cmd, phase, phase_t = z_start, "end", 0.0
+            elif phase == "end" and phase_t >= _HOLD_END and step * _DT >= _MIN_DURATION:
+                break
+            phase_t += _DT
+
+            q_target = p.calculateInverseKinematics(robot, _EE_LINK, flange(z_cmd), _DOWN,
+                                                    maxNumIterations=_IK_ITERATIONS,
+                                                    physicsClientId=c)
+            p.setJointMotorControlArray(robot, _JOINTS, p.POSITION_CONTROL,
+                                        targetPositions=q_target, forces=limits,
+                                        physicsClientId=c)
+            p.stepSimulation(physicsClientId=c)
+            if step % RECORD_EVERY == 0:
+                js = p.getJointStates(robot, _JOINTS, physicsClientId=c)
+                rows.append([s[0] for s in js] + [s[3] for s in js])
+        return np.asarray(rows, dtype=np.float64)
+
+    def _grasp_part(self, robot: int, task: TaskSpec, state: str, draw: _Draw,
+                    tcp: tuple[float, float, float]) -> int:
+        """Create the workpiece in the gripper (tilted about the TCP in ``tilt``)."""
+        c = self._client
+        if state == "tilt":
+            axis_a = draw.tilt_azimuth
+            rot = p.getQuaternionFromAxisAngle((math.cos(axis_a), math.sin(axis_a), 0.0),
+                                               math.radians(draw.tilt_deg * task.tilt_scale))
+        else:
+            rot = (0.0, 0.0, 0.0, 1.0)
+        # Part centre relative to the TCP, rotated about the TCP.
+        centre, orn = p.multiplyTransforms(tcp, rot, (-task.tcp_radius, 0.0, -task.height / 2.0),
+                                           (0, 0, 0, 1))
+        part = p.createMultiBody(task.mass * draw.mass_scale, _compound(c, _part_shapes(task)),
+                                 -1, centre, orn, physicsClientId=c)
+        p.changeDynamics(part, -1, lateralFriction=task.friction * draw.friction_scale,
+                         physicsClientId=c)
+        # Constraint frames are relative to the link's centre of mass (not the URDF link frame).
+        ls = p.getLinkState(robot, _EE_LINK, computeForwardKinematics=True, physicsClientId=c)
+        inv_pos, inv_orn = p.invertTransform(ls[0], ls[1])
+        rel_pos, rel_orn = p.multiplyTransforms(inv_pos, inv_orn, centre, orn)
+        cid = p.createConstraint(robot, _EE_LINK, part, -1, p.JOINT_FIXED, (0, 0, 0), rel_pos,
+                                 (0, 0, 0), rel_orn, physicsClientId=c)
+        p.changeConstraint(cid, maxForce=2000.0, physicsClientId=c)
+        return part
+
+    def _contact_force_z(self, bodies: list[int]) -> float:
+        """Vertical contact force on the held part (what a wrist force sensor would read)."""
+        total = 0.0
+        for body in bodies:
+            for cp in p.getContactPoints(bodyA=body, physicsClientId=self._client):
+                total += cp[9] * abs(cp[7][2])
+        return total
+
+
+def simulate_run(task: TaskSpec, state: str, params: SimParams, seed: int, run: int) -> np.ndarray:
+    """Simulate run ``run`` of ``task`` in ``state`` (a fresh client; see :class:`Simulator`)."""
+    with Simulator() as sim:
+        return sim.run(task, state, params, run_seed(seed, task.name, state, run))
