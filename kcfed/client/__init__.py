@@ -1,4 +1,4 @@
-"""Clients: the NumPyClient-shaped API, the task loop over zenoh, the default fault-diagnosis client.
+"""Clients: the NumPyClient-shaped API, the zenoh task loop, the default fault-diagnosis client.
 
 ``kcfed.client`` itself imports no torch; the default client lives in :mod:`kcfed.client.fault`.
 """

@@ -142,6 +142,29 @@ def main_command(
     typer.echo(f"client {client_id}: federation finished after {n} tasks")
 
 
+@app.command("train-base")
+def train_base_command(
+    data: Path = typer.Option(..., "--data", "-d", help="The reference factory's data folder."),
+    out: Path = typer.Option(..., "--out", "-o", help="Where to write the base model (.npz)."),
+    epochs: int = typer.Option(30, "--epochs", min=1, help="Local training epochs."),
+    test_fraction: float = typer.Option(0.25, "--test-fraction", help="Runs held out per state."),
+    augment: int = typer.Option(10, "--augment", min=1, help="Augmented images per run."),
+    lr: float = typer.Option(1e-3, "--lr", help="Learning rate (Adam)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the split, augmentation and training."),
+    log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
+) -> None:
+    """Train a base model on this factory's data, for the server's registry (KCFed prior)."""
+    setup_logging(log_level)
+    from kcfed.client.fault import train_base
+
+    with user_errors():
+        meta = train_base(data, out, epochs=epochs, test_fraction=test_fraction,
+                          augment=augment, lr=lr, seed=seed)
+    typer.echo(f"base model of task {meta.get('task')} written to {out}"
+               f" (test accuracy {meta['accuracy']:.4f});"
+               f" add it with: kcfed-server base add {meta.get('task')} {out} --state DIR")
+
+
 def main() -> None:
     """Console-script entry point."""
     run_app(app, "kcfed-client")

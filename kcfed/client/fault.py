@@ -206,7 +206,17 @@ class FaultDiagnosisClient(NumPyClient):
     # ------------------------------------------------------------------ Client API
 
     def get_parameters(self, config: Config) -> Arrays:
-        """All arrays of the local model (``conv1.weight`` … ``fc3.bias``), float32 copies."""
+        """All arrays of the local model (``conv1.weight`` … ``fc3.bias``), float32 copies.
+
+        With ``config["model"] == "best"`` the kept best model (A_max) instead, when there is
+        one: what KCFed's knowledge accumulation uploads as a new base model.
+        """
+        which = config.get("model", "current")
+        if which not in ("current", "best"):
+            raise ValueError(f"config 'model' must be 'current' or 'best', got {which!r}")
+        if which == "best" and self._best is not None and self.best_model_path.exists():
+            arrays, _stats, _meta = load_model(self.best_model_path)
+            return {k: np.array(v, dtype=np.float32) for k, v in arrays.items()}
         return get_arrays(self.model)
 
     def fit(self, parameters: Arrays, config: Config) -> tuple[Arrays, int, Metrics]:
@@ -264,16 +274,66 @@ class FaultDiagnosisClient(NumPyClient):
         return {name: arrays[name] for name in parameters}, len(ds.y_train), metrics
 
     def evaluate(self, parameters: Arrays, config: Config) -> tuple[float, int, Metrics]:
-        """Test ``parameters`` merged onto a copy of the local model; local state is unchanged."""
+        """Test ``parameters`` merged onto a copy of the local model; local state is unchanged.
+
+        ``config["split"]``: ``test`` (default), ``train`` or ``all`` (both: what KCFed's SCM
+        uses to judge a base model on all of this factory's labelled data).
+        """
+        split = config.get("split", "test")
+        ds = self.dataset
+        if split == "test":
+            x, y = ds.x_test, ds.y_test
+        elif split == "train":
+            x, y = ds.x_train, ds.y_train
+        elif split == "all":
+            x, y = np.concatenate([ds.x_train, ds.x_test]), np.concatenate([ds.y_train, ds.y_test])
+        else:
+            raise ValueError(f"config 'split' must be test, train or all, got {split!r}")
         model = copy.deepcopy(self.model)
         set_arrays(model, parameters)
-        loss, acc = self._test(model)
-        metrics: Metrics = {"accuracy": acc, "num_test_runs": len(self.dataset.test_keys)}
+        loss, acc = evaluate(model, x, y)
+        metrics: Metrics = {"accuracy": acc, "num_test_runs": len(ds.test_keys), "split": split}
         server_round = config.get("server_round")
         self._record("evaluate", server_round if isinstance(server_round, int) else None, metrics)
-        return loss, len(self.dataset.y_test), metrics
+        return loss, len(y), metrics
 
 
 def make_client(data_dir: str, **kwargs: Any) -> FaultDiagnosisClient:
     """Build the default fault-diagnosis client on ``data_dir`` (keyword arguments as the class)."""
     return FaultDiagnosisClient(data_dir, **kwargs)
+
+
+def train_base(
+    data_dir: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    epochs: int = 30,
+    state_dir: str | os.PathLike[str] | None = None,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """Train a base model on one reference factory's folder (local training only).
+
+    How prior knowledge enters KCFed (the paper's base models for P2 and G2): ``epochs`` local
+    epochs from a fresh CNN, keeping the best test-accuracy model (A_max), written to ``out`` in
+    the kept-model format (arrays, normalisation statistics, metadata with the task and
+    accuracy), ready for ``kcfed-server base add``. Returns that metadata.
+    """
+    import tempfile
+
+    if epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    with tempfile.TemporaryDirectory(prefix="kcfed-train-base-") as tmp:
+        client = FaultDiagnosisClient(
+            data_dir, state_dir=state_dir if state_dir is not None else tmp, **kwargs
+        )
+        params = client.get_parameters({})
+        metrics: Metrics = {}
+        for epoch in range(1, epochs + 1):
+            params, _, metrics = client.fit(params, {"local_epochs": 1, "server_round": epoch})
+            logger.info("epoch %d/%d: test accuracy %.4f (best %.4f)", epoch, epochs,
+                        metrics["test_accuracy"], metrics["best_test_accuracy"])
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        arrays, stats, meta = load_model(client.best_model_path)
+        meta = {**meta, "origin": "prior", "epochs": epochs, "source": str(data_dir)}
+        save_model(out, arrays, stats, meta)
+    return {**meta, "last_test_accuracy": metrics.get("test_accuracy")}

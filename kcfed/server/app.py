@@ -12,6 +12,7 @@ from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
 from kcfed.protocol.link import Session, build_config, open_session
 from kcfed.protocol.transport import ZenohServerTransport
 from kcfed.server.engine import RoundEngine
+from kcfed.server.registry import BaseModelRegistry
 from kcfed.server.state import ServerState
 from kcfed.server.strategy import Strategy, load_strategy
 from kcfed.server.strategy.base import Arrays
@@ -30,6 +31,7 @@ def run_server(
     round_timeout: float = 600.0,
     join_timeout: float = 300.0,
     state_dir: str | Path | None = None,
+    registry_dir: str | Path | None = None,
     keep_checkpoints: int = 0,
     listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
     connect: Sequence[str] = (),
@@ -45,11 +47,15 @@ def run_server(
 
     ``strategy`` is a :class:`~kcfed.server.strategy.Strategy`, a built-in name (``fedavg``) or
     ``package.module:Class`` built with ``strategy_args``. With ``state_dir`` every round is
-    checkpointed and a folder that already holds completed rounds is resumed from.
+    checkpointed and a folder that already holds completed rounds is resumed from. The base-model
+    registry (KCFed's knowledge) is ``registry_dir``, by default ``<state_dir>/base-models``.
     """
     strat = load_strategy(strategy, strategy_args)
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
     state = ServerState(state_dir, keep_checkpoints=keep_checkpoints) if state_dir else None
+    if registry_dir is None and state_dir is not None:
+        registry_dir = Path(state_dir) / "base-models"
+    registry = BaseModelRegistry(registry_dir) if registry_dir is not None else None
     own = session is None
     if session is None:
         conf = build_config(
@@ -72,6 +78,7 @@ def run_server(
             state=state,
             strategy_spec=spec,
             on_record=on_record,
+            registry=registry,
         )
         return engine.run()
     finally:

@@ -109,6 +109,9 @@ def main_command(
     state: Path = typer.Option(
         None, "--state", help="State folder: checkpoints, final model, metrics.jsonl; resumed."
     ),
+    registry: Path = typer.Option(
+        None, "--registry", help="Base-model registry folder [default: <state>/base-models]."
+    ),
     keep_checkpoints: int = typer.Option(
         0, "--keep-checkpoints", min=0, help="Keep only the last N checkpoints (0: all)."
     ),
@@ -150,6 +153,7 @@ def main_command(
             round_timeout=round_timeout,
             join_timeout=join_timeout,
             state_dir=state,
+            registry_dir=registry,
             keep_checkpoints=keep_checkpoints,
             listen=listen or (["tcp/127.0.0.1:7447"] if not connect else []),
             connect=connect or [],
@@ -164,6 +168,85 @@ def main_command(
         f"{m}: {sum(a.size for a in arrs.values())} parameters" for m, arrs in models.items()
     )
     typer.echo(f"federation finished; final model{where} ({sizes})")
+
+
+base_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Manage the base-model registry (KCFed's prior and accumulated knowledge).",
+)
+app.add_typer(base_app, name="base")
+
+
+def _registry(state: Path | None, registry: Path | None) -> Any:
+    from kcfed.cli_common import fail
+    from kcfed.server.registry import BaseModelRegistry
+
+    if registry is None and state is None:
+        fail("give --state DIR (registry in DIR/base-models) or --registry DIR")
+    return BaseModelRegistry(registry if registry is not None else state / "base-models")
+
+
+_STATE = typer.Option(None, "--state", help="The server's state folder.")
+_REGISTRY = typer.Option(None, "--registry", help="The registry folder itself.")
+
+
+@base_app.command("add")
+def base_add(
+    name: str = typer.Argument(..., help="Name of the base model (e.g. the task, P2)."),
+    model: Path = typer.Argument(..., help="Model file: train-base output or a plain .npz."),
+    task: str = typer.Option(None, "--task", help="The prior-knowledge task it was trained on."),
+    note: str = typer.Option(None, "--note", help="Free text kept with the entry."),
+    state: Path = _STATE,
+    registry: Path = _REGISTRY,
+) -> None:
+    """Add a base model (prior knowledge) to the registry."""
+    from kcfed.server.registry import read_model_file
+
+    with user_errors():
+        reg = _registry(state, registry)
+        arrays, meta = read_model_file(model)
+        used = reg.add(name, arrays, {"origin": "prior", "task": task or meta.get("task"),
+                                      "accuracy": meta.get("accuracy"), "note": note,
+                                      "source_file": str(model)})
+    typer.echo(f"added base model {used} ({sum(a.size for a in arrays.values())} parameters)"
+               f" to {reg.root}")
+
+
+@base_app.command("list")
+def base_list(state: Path = _STATE, registry: Path = _REGISTRY,
+              as_json: bool = typer.Option(False, "--json", help="JSON lines.")) -> None:
+    """List the base models and where each came from."""
+    import json
+
+    with user_errors():
+        entries = _registry(state, registry).entries()
+    if as_json:
+        for name, e in entries.items():
+            typer.echo(json.dumps({"name": name, **e}, sort_keys=True))
+        return
+    if not entries:
+        typer.echo("no base models")
+        return
+    from rich.table import Table
+
+    table = Table("name", "origin", "task / client", "accuracy", "created")
+    for name, e in entries.items():
+        acc = e.get("accuracy")
+        table.add_row(name, e.get("origin", "?"),
+                      str(e.get("task") or e.get("client_id") or ""),
+                      f"{acc:.4f}" if isinstance(acc, int | float) else "",
+                      str(e.get("created", "")))
+    Console().print(table)
+
+
+@base_app.command("remove")
+def base_remove(name: str = typer.Argument(..., help="The base model to remove."),
+                state: Path = _STATE, registry: Path = _REGISTRY) -> None:
+    """Remove a base model from the registry."""
+    with user_errors():
+        _registry(state, registry).remove(name)
+    typer.echo(f"removed base model {name}")
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ import uuid
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -35,11 +35,19 @@ from kcfed.server.strategy.base import Arrays, ClientRes, Failure, Strategy, Tas
 
 log = logging.getLogger(__name__)
 
-__all__ = ["NotEnoughClientsError", "RoundEngine"]
+__all__ = ["BaseModelStore", "NotEnoughClientsError", "RoundEngine"]
 
 
 class NotEnoughClientsError(KcfedError):
     """Fewer clients than ``min_clients`` were connected within the join timeout."""
+
+
+class BaseModelStore(Protocol):
+    """Where new base models go (:class:`kcfed.server.registry.BaseModelRegistry`)."""
+
+    def load(self) -> tuple[dict[str, Arrays], dict[str, dict[str, Any]]]: ...
+
+    def add(self, name: str, arrays: Arrays, meta: dict[str, Any]) -> str: ...
 
 
 @dataclass
@@ -80,6 +88,7 @@ class RoundEngine:
         strategy_spec: str = "",
         on_record: Callable[[dict[str, Any]], None] | None = None,
         poll_interval: float = 0.25,
+        registry: BaseModelStore | None = None,
     ) -> None:
         if num_rounds < 1:
             raise ValueError(f"num_rounds must be >= 1, got {num_rounds}")
@@ -98,6 +107,7 @@ class RoundEngine:
         self.strategy_spec = strategy_spec or getattr(strategy, "name", type(strategy).__name__)
         self.on_record = on_record
         self.poll_interval = poll_interval
+        self.registry = registry
         self.alive: set[str] = set()
         self.greeted: set[str] = set()
         self.rejections: Counter[str] = Counter()
@@ -332,10 +342,7 @@ class RoundEngine:
         except Exception as exc:
             log.debug("status not published: %r", exc)
 
-    def _initial_parameters(self) -> None:
-        models = self.strategy.initialize_parameters()
-        if models is not None:
-            return
+    def _fetch_initial_parameters(self) -> None:
         for cid in self.ready:
             results, _ = self.exchange(0, [TaskIns("get_parameters", (cid,))])
             for r in results:
@@ -355,7 +362,13 @@ class RoundEngine:
     def run(self) -> dict[str, Arrays]:
         """Run the federation; returns the final global model(s)."""
         start = 1
+        final_done = False
+        if self.registry is not None:
+            models, meta = self.registry.load()
+            self.strategy.set_base_models(models, meta)
         if self.state is not None:
+            meta_file = self.state.read_meta() or {}
+            final_done = bool(meta_file.get("final_done"))
             resume = self.state.load()
             if resume is not None:
                 self.strategy.load_state_dict(resume.strategy_state, resume.models)
@@ -374,12 +387,16 @@ class RoundEngine:
             }
         )
         try:
-            if start > self.num_rounds:
+            if start > self.num_rounds and final_done:
                 log.info("all %d rounds are already complete", self.num_rounds)
+                self._publish_status("finished")
                 return self.strategy.global_models()
-            self.wait_for_clients(self.min_clients, self.join_timeout)
+            fetch = False
             if not self.strategy.global_models():
-                self._initial_parameters()
+                fetch = self.strategy.initialize_parameters() is None
+            self.wait_for_clients(self.min_clients, self.join_timeout)
+            if fetch:
+                self._fetch_initial_parameters()
             for server_round in range(start, self.num_rounds + 1):
                 self.current_round = server_round
                 self.wait_for_clients(self.min_clients, self.join_timeout)
@@ -388,6 +405,7 @@ class RoundEngine:
                 if self.strategy.should_stop(server_round):
                     log.info("strategy stopped after round %d", server_round)
                     break
+            self._final()
             self._publish_status("finished")
         finally:
             self._emit(
@@ -401,11 +419,45 @@ class RoundEngine:
             )
         return self.strategy.global_models()
 
+    def _persist_knowledge(self) -> list[str]:
+        new = self.strategy.pop_base_models()
+        if not new:
+            return []
+        if self.registry is None:
+            log.warning("no base-model registry: %d new base models not kept", len(new))
+            return []
+        names = []
+        for name, (arrays, meta) in new.items():
+            names.append(self.registry.add(name, arrays, meta))
+            log.info("new base model %s (%s)", names[-1], meta.get("origin", "?"))
+        return names
+
+    def _final(self) -> None:
+        """The strategy's tasks after the last round (e.g. KAM uploads), then mark it done."""
+        failures_before = Counter(self.failures)
+        tasks = self.strategy.configure_final(self.current_round, self.ready)
+        metrics: dict[str, Any] = {}
+        if tasks:
+            results, failures = self.exchange(self.current_round, tasks)
+            metrics = self.strategy.aggregate_final(self.current_round, results, failures)
+        added = self._persist_knowledge()
+        if tasks or added:
+            self._emit({"event": "final", "round": self.current_round, "time": time.time(),
+                        "final": _clean(metrics), "new_base_models": added,
+                        "failures": dict(self.failures - failures_before)})
+        if self.state is not None:
+            self.state.mark_final_done()
+
     def _round(self, server_round: int) -> dict[str, Any]:
         t0 = time.monotonic()
         self._round_rejections = Counter()
         failures_before = Counter(self.failures)
         self._publish_status("running")
+        assign_tasks = self.strategy.configure_assign(server_round, self.ready)
+        assign_metrics: dict[str, Any] = {}
+        if assign_tasks:
+            assign_res, assign_fail = self.exchange(server_round, assign_tasks)
+            assign_metrics = self.strategy.aggregate_assign(server_round, assign_res, assign_fail)
         clients = self.ready
         fit_tasks = self.strategy.configure_fit(server_round, clients)
         fit_res, fit_fail = self.exchange(server_round, fit_tasks)
@@ -417,6 +469,7 @@ class RoundEngine:
             eval_res, eval_fail = self.exchange(server_round, eval_tasks)
             eval_metrics = self.strategy.aggregate_evaluate(server_round, eval_res, eval_fail)
         server_metrics = self.strategy.evaluate(server_round) or {}
+        added = self._persist_knowledge()
         duration = time.monotonic() - t0
         if self.state is not None:
             self.state.save_round(
@@ -436,28 +489,28 @@ class RoundEngine:
             "time": time.time(),
             "duration_s": round(duration, 4),
             "num_clients": len(clients),
+            "assign": _clean(assign_metrics),
             "fit": _clean(fit_metrics),
             "evaluate": _clean(eval_metrics),
             "server_evaluate": _clean(server_metrics),
-            "fit_clients": {
-                r.client_id + ("" if r.model == "global" else f"/{r.model}"): {
-                    **_clean(r.metrics),
-                    "num_examples": r.num_examples,
-                }
-                for r in fit_res
-            },
-            "evaluate_clients": {
-                r.client_id + ("" if r.model == "global" else f"/{r.model}"): {
-                    **_clean(r.metrics),
-                    "loss": r.loss,
-                    "num_examples": r.num_examples,
-                }
-                for r in eval_res
-            },
+            "fit_clients": _per_client(fit_res),
+            "evaluate_clients": _per_client(eval_res),
+            "new_base_models": added,
             "failures": dict(round_failures),
             "rejections": dict(self._round_rejections),
             "rejections_total": dict(self.rejections),
         }
+
+
+def _per_client(results: Sequence[ClientRes]) -> dict[str, dict[str, Any]]:
+    """Each client's metrics by client id (``client/model`` if it had several models)."""
+    counts = Counter(r.client_id for r in results)
+    out: dict[str, dict[str, Any]] = {}
+    for r in results:
+        key = r.client_id if counts[r.client_id] == 1 else f"{r.client_id}/{r.model}"
+        out[key] = {**_clean(r.metrics), "model": r.model, "loss": r.loss,
+                    "num_examples": r.num_examples}
+    return out
 
 
 def _clean(metrics: dict[str, Any]) -> dict[str, Any]:

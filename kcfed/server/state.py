@@ -159,6 +159,14 @@ class ServerState:
         self._prune(server_round)
         return digest
 
+    def mark_final_done(self) -> None:
+        """Record that the strategy's final phase ran (a restart then has nothing to do)."""
+        meta = self.read_meta()
+        if meta is None:
+            meta = {"format": STATE_FORMAT, "version": STATE_VERSION, "completed_round": 0}
+        meta["final_done"] = True
+        write_json(self.state_file, meta)
+
     def _prune(self, server_round: int) -> None:
         if self.keep_checkpoints <= 0:
             return

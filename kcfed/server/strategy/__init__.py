@@ -16,18 +16,24 @@ from typing import Any
 from kcfed.errors import StrategyError
 from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta, weighted_mean
 from kcfed.server.strategy.base import ClientRes, Failure, Strategy, TaskIns, weighted_metrics
+from kcfed.server.strategy.clustered import ClusteredFedAvg
 from kcfed.server.strategy.fedavg import FedAvg
+from kcfed.server.strategy.kcfed import KCFed
 
 BUILTINS: dict[str, str] = {
     "fedavg": "kcfed.server.strategy.fedavg:FedAvg",
+    "clustered": "kcfed.server.strategy.clustered:ClusteredFedAvg",
+    "kcfed": "kcfed.server.strategy.kcfed:KCFed",
 }
-"""Built-in strategy names (more are registered as they land: ``clustered``, ``kcfed``)."""
+"""Built-in strategy names for ``--strategy``."""
 
 __all__ = [
     "BUILTINS",
     "ClientRes",
+    "ClusteredFedAvg",
     "Failure",
     "FedAvg",
+    "KCFed",
     "Strategy",
     "TaskIns",
     "WeightedMeanAccumulator",

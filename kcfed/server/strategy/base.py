@@ -7,8 +7,11 @@ arrays, never a zenoh session, a socket or a file path, and it never sends anyth
 
 The engine calls, in order::
 
+    set_base_models(models, meta)               # only if the server has a base-model registry
     initialize_parameters()                     # or: ask one client, then set_initial_parameters()
     for server_round in 1..num_rounds:
+        configure_assign(server_round, clients) -> [TaskIns]      # may be [] (clustering probes)
+        aggregate_assign(server_round, results, failures) -> metrics
         configure_fit(server_round, clients)    -> [TaskIns]
         accumulate_fit(server_round, res)       # each reply as it arrives, if streaming = True
         aggregate_fit(server_round, results, failures) -> metrics
@@ -16,6 +19,9 @@ The engine calls, in order::
         aggregate_evaluate(server_round, results, failures) -> metrics
         evaluate(server_round)                  -> metrics | None (server-side evaluation)
         should_stop(server_round)               -> bool
+    configure_final(server_round, clients)      -> [TaskIns]      # once, after the last round
+    aggregate_final(server_round, results, failures) -> metrics
+    pop_base_models()                           # after every phase: new base models to persist
     state_dict() / load_state_dict(...)         # checkpoints and resume
 
 Failures arrive as data (:class:`Failure`: a timeout, a disconnect, a rejected reply, an error the
@@ -127,6 +133,21 @@ class Strategy:
     def set_initial_parameters(self, parameters: Arrays) -> None:
         """Receive the parameters of one client when :meth:`initialize_parameters` gave None."""
 
+    def set_base_models(
+        self, models: Mapping[str, Arrays], meta: Mapping[str, Mapping[str, Any]]
+    ) -> None:
+        """Receive the server's base-model registry (KCFed's prior knowledge) before round 1."""
+
+    def configure_assign(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
+        """Probes sent before this round's fit (e.g. clustering: evaluate candidate models)."""
+        return []
+
+    def aggregate_assign(
+        self, server_round: int, results: Sequence[ClientRes], failures: Sequence[Failure]
+    ) -> Metrics:
+        """Use the probes' results (e.g. assign clients to clusters); return metrics to log."""
+        return {}
+
     def configure_fit(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
         """What to send this round to which of the ``clients`` that are connected now."""
         return []
@@ -157,6 +178,20 @@ class Strategy:
     def should_stop(self, server_round: int) -> bool:
         """Stop before the round limit (e.g. every cluster has converged)."""
         return False
+
+    def configure_final(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
+        """Tasks after the last round (e.g. KCFed's knowledge accumulation uploads)."""
+        return []
+
+    def aggregate_final(
+        self, server_round: int, results: Sequence[ClientRes], failures: Sequence[Failure]
+    ) -> Metrics:
+        """Use the final tasks' results."""
+        return {}
+
+    def pop_base_models(self) -> dict[str, tuple[Arrays, dict[str, Any]]]:
+        """New base models (name → arrays, metadata) to persist in the registry, once each."""
+        return {}
 
     def global_models(self) -> dict[str, Arrays]:
         """The current global model(s) by name, saved in checkpoints and at the end."""
