@@ -3,7 +3,7 @@
 ::
 
     base-models/
-      registry.json    {"format": "kcfed-base-models", "version": 1, "models": {name: entry}}
+      registry.json    {"format": "kcfed-base-models", "version": 1, "models": [entry, ...]}
       P2.npz           one file per base model (its arrays, never pickled)
 
 An entry records where the model came from: ``origin`` is ``"prior"`` (added by an operator,
@@ -91,10 +91,13 @@ class BaseModelRegistry:
             raise StateError(f"{self.index_file}: unreadable ({exc})") from exc
         if index.get("format") != FORMAT or index.get("version") != VERSION:
             raise StateError(f"{self.index_file}: not a kcfed base-model registry v{VERSION}")
-        return dict(index.get("models", {}))
+        # a list, so that the order models were added in (the argmax tie rule) is kept
+        return {e["name"]: {k: v for k, v in e.items() if k != "name"}
+                for e in index.get("models", [])}
 
     def _write_index(self, models: Mapping[str, dict[str, Any]]) -> None:
-        write_json(self.index_file, {"format": FORMAT, "version": VERSION, "models": dict(models)})
+        listed = [{"name": name, **entry} for name, entry in models.items()]
+        write_json(self.index_file, {"format": FORMAT, "version": VERSION, "models": listed})
 
     def unique_name(self, name: str) -> str:
         """``name``, or ``name-2``, ``name-3``… if it is taken."""
