@@ -81,7 +81,8 @@ def test_k_identical_newcomers_are_flagged_only_under_a_fifth(k: int, n: int) ->
 
 
 def test_other_rules_detect_a_new_task_arriving_with_several_clients() -> None:
-    best = {f"old{i}": 0.95 + 0.01 * (i % 3) for i in range(5)} | {f"new{i}": 0.30 for i in range(3)}
+    best = {f"old{i}": 0.95 + 0.01 * (i % 3) for i in range(5)}
+    best |= {f"new{i}": 0.30 for i in range(3)}
     cluster = dict.fromkeys(best, "G2")
     new = sorted(f"new{i}" for i in range(3))
     assert [c for c, t in tag_clients(best, cluster)[0].items() if t == 0] == []  # paper: none

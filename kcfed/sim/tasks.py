@@ -93,7 +93,7 @@ _PEG = dict(family="peg", station=(0.40, -0.14), base_z=0.02, teeth=0, inner=0.0
 _GEAR = dict(family="gear", station=(0.42, 0.12), base_z=0.03, tcp_radius=0.0, grasp=0.045,
              approach=0.010, speed=0.016, tilt_scale=2.0)
 _RING = dict(family="ring", station=(0.30, 0.28), base_z=0.01, teeth=0, grasp=0.030,
-             approach=0.008, speed=0.030, tilt_scale=3.0)
+             approach=0.008, speed=0.030, tilt_scale=3.5)
 
 TASKS: dict[str, TaskSpec] = {
     t.name: t
