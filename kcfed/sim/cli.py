@@ -182,6 +182,13 @@ def calibrate(
     typer.echo(f"wrote {out}")
 
 
+from kcfed.sim.cli_run import register as _register_run_commands  # noqa: E402
+
+_register_run_commands(app)
+
+
 def main() -> None:
     """Entry point of the ``kcfed-sim`` script."""
-    app()
+    from kcfed.cli_common import run_app
+
+    run_app(app, "kcfed-sim")

@@ -1,10 +1,10 @@
-"""Run a whole federation on simulated factories, and the one-command demo.
+"""Run a whole federation on factory folders: the launcher the demo, experiments and tests share.
 
 :func:`run_federation` starts ``kcfed-server`` and one ``kcfed-client`` per factory folder through
 :class:`~kcfed.sim.launcher.Federation`, waits (bounded) for the server to finish, and returns the
-metrics log. :func:`run_demo` generates a small set of factories with the simulator (or takes
-them from its cache), runs a federation on them, prints a per-client accuracy table and writes
-plots and the metrics log. Both end every process they started, also on Ctrl-C.
+metrics log; it ends every process it started, also on Ctrl-C. :func:`train_base_models` trains
+base models on reference factories with ``kcfed-client train-base`` (in parallel processes) and
+registers them with ``kcfed-server base add``.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ __all__ = [
     "FederationResult",
     "accuracy_table",
     "plot_rounds",
-    "run_demo",
     "run_federation",
+    "train_base_models",
 ]
 
 
@@ -125,9 +125,16 @@ def run_federation(
 
 
 def accuracy_table(result: FederationResult) -> list[dict[str, Any]]:
-    """Per client: its best kept local accuracy (A_max) and the last global model's accuracy."""
+    """Per client: cluster and Tag (clustering strategies), its best kept local accuracy
+    (A_max), its last fine-tuned accuracy, and the last global model's accuracy on its data."""
     rows: dict[str, dict[str, Any]] = {}
     for r in result.rounds:
+        for key, value in r.get("assign", {}).items():
+            parts = key.split("/")
+            if len(parts) == 3 and parts[0] == "scm" and parts[2] in ("cluster", "tag"):
+                rows.setdefault(parts[1], {"client": parts[1]})[parts[2]] = value
+            elif len(parts) == 2 and parts[0] == "cluster":
+                rows.setdefault(parts[1], {"client": parts[1]})["cluster"] = value
         for cid, m in r.get("fit_clients", {}).items():
             row = rows.setdefault(cid, {"client": cid})
             if "best_test_accuracy" in m:
@@ -173,51 +180,52 @@ def plot_rounds(result: FederationResult, path: str | Path, *, title: str = "") 
     return path
 
 
-def run_demo(
-    out: str | Path = "demo-out",
+def train_base_models(
+    references: Mapping[str, str | Path],
+    registry: str | Path,
     *,
-    tasks: Sequence[str] = ("P1", "P2", "G1", "G2"),
-    runs: int = 15,
-    train_runs: int = 5,
-    test_runs: int = 5,
-    copies: int = 1,
-    rounds: int = 10,
-    strategy: str = "fedavg",
-    workers: int = 2,
-    seed: int = 0,
+    workdir: str | Path,
+    epochs: int = 20,
     augment: int = 10,
-    progress: Any = None,
-    on_round: Callable[[dict[str, Any]], None] | None = None,
-) -> tuple[FederationResult, list[dict[str, Any]], Path]:
-    """Generate (or reuse) simulated factories and run a federation on them.
+    seed: int = 0,
+    timeout: float = 1800.0,
+) -> dict[str, Path]:
+    """Train one base model per reference factory and add it to ``registry`` under its name.
 
-    Returns the result, the per-client accuracy table (also written to ``accuracy.json``) and
-    the plot's path.
+    Runs ``kcfed-client train-base`` for every reference at once (separate processes, one torch
+    thread each), then ``kcfed-server base add``. A name already in the registry is skipped.
+    Returns name → model file.
     """
-    from kcfed.sim.generate import generate
 
-    out = Path(out)
-    folders = generate(
-        out / "factories",
-        list(tasks),
-        runs=runs,
-        copies=copies,
-        train_runs=train_runs,
-        test_runs=test_runs,
-        seed=seed,
-        workers=workers,
-        progress=progress,
-    )
-    result = run_federation(
-        folders,
-        out=out,
-        strategy=strategy,
-        rounds=rounds,
-        client_args=["--augment", str(augment), "--seed", str(seed)],
-        on_round=on_round,
-    )
-    table = accuracy_table(result)
-    (out / "accuracy.json").write_text(json.dumps(table, indent=1))
-    plot = plot_rounds(result, out / "plots" / "accuracy.png",
-                       title=f"{strategy} on {', '.join(tasks)} ({len(folders)} factories)")
-    return result, table, plot
+    from kcfed.server.registry import BaseModelRegistry
+
+    reg = BaseModelRegistry(registry)
+    have = reg.entries()
+    todo = {name: Path(folder) for name, folder in references.items() if name not in have}
+    out: dict[str, Path] = {}
+    if not todo:
+        return out
+    fed = Federation(workdir)
+    try:
+        procs = {}
+        for name, folder in todo.items():
+            model = Path(workdir) / "base-models-trained" / f"{name}.npz"
+            out[name] = model
+            procs[name] = fed.spawn(f"train-base-{name}", [
+                "-m", "kcfed.client.cli", "train-base", "--data", str(folder.resolve()),
+                "--out", str(model.resolve()), "--epochs", str(epochs),
+                "--augment", str(augment), "--seed", str(seed)])
+        deadline = time.monotonic() + timeout
+        for name, proc in procs.items():
+            rc = proc.wait(max(1.0, deadline - time.monotonic()))
+            if rc != 0:
+                raise LaunchError(f"train-base for {name} failed:\n{proc.output()[-2000:]}")
+        for name, model in out.items():
+            add = fed.spawn(f"base-add-{name}", [
+                "-m", "kcfed.server.cli", "base", "add", name, str(model.resolve()),
+                "--registry", str(Path(registry).resolve()), "--task", name])
+            if add.wait(120) != 0:
+                raise LaunchError(f"base add {name} failed:\n{add.output()[-2000:]}")
+    finally:
+        fed.stop()
+    return out
