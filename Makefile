@@ -21,7 +21,7 @@ demo: $(STAMP)
 
 ## Every test, the slow multi-process ones included (what CI runs).
 test: $(STAMP)
-	$(BIN)/ruff check kcfed tests bench
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "slow or not slow"
 
 ## The fast suite only (unit tests and quick CLI checks).
@@ -29,7 +29,7 @@ test-fast: $(STAMP)
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
-	$(BIN)/ruff check kcfed tests bench
+	$(BIN)/ruff check .
 
 clean:
 	rm -rf $(VENV) demo-out .pytest_cache
