@@ -9,11 +9,14 @@ KCFed paper does; the client's own data never leaves it.
 :class:`ClientLoop` runs over a :class:`~kcfed.protocol.transport.ClientTransport`: it says hello
 until the server welcomes it (again after every server restart: the server's liveliness token
 tells it), handles tasks one at a time on its own thread, drops stale and duplicate tasks, and
-exits when the server reports the federation finished (unless told to stay).
+exits when the server reports the federation finished (unless told to stay). Every message it
+refuses is counted by reason in :attr:`ClientLoop.rejections` (logged one by one for the first few
+of each reason, then as a periodic summary, and in full when the loop ends).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections import Counter, deque
@@ -27,6 +30,7 @@ from kcfed.errors import TransportError
 from kcfed.protocol.codec import encode
 from kcfed.protocol.messages import Hello, ModelResult, Reply, Status, Task, Welcome
 from kcfed.protocol.transport import ClientTransport
+from kcfed.ratelog import RateLimitedWarnings
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +126,11 @@ class ClientLoop:
         self.rejections: Counter[str] = Counter()
         self._recent: deque[str] = deque(maxlen=256)
         self._server: str | None = None
+        self._warn = RateLimitedWarnings(log)
+
+    def _reject(self, reason: str, msg: str, *args: Any) -> None:
+        self.rejections[reason] += 1
+        self._warn(reason, msg, *args)
 
     def _hello(self) -> None:
         msg = Hello(
@@ -131,6 +140,18 @@ class ClientLoop:
 
     def run(self) -> int:
         """Serve until finished; returns the number of tasks answered."""
+        try:
+            return self._run()
+        finally:
+            self._warn.flush()
+            log.info(
+                "client %s rejected %d messages by reason: %s",
+                self.client_id,
+                sum(self.rejections.values()),
+                json.dumps(dict(sorted(self.rejections.items()))),
+            )
+
+    def _run(self) -> int:
         start = time.monotonic()
         last_hello = 0.0
         while True:
@@ -159,9 +180,15 @@ class ClientLoop:
                 log.warning("server went away; waiting for it to come back")
                 self.welcomed = False
             elif ev.kind == "rejected":
-                self.rejections[ev.reason] += 1
-                log.warning("rejected a message on %s (%s): %s", ev.key, ev.reason, ev.detail)
+                self._reject(ev.reason, "rejected a message on %s (%s): %s", ev.key, ev.reason,
+                             ev.detail)
             elif ev.kind == "message":
+                status_key = getattr(getattr(self.transport, "keys", None), "status", ev.key)
+                if isinstance(ev.message, Status) and ev.key and ev.key != status_key:
+                    # only the server may publish on the status key (ACL); one on the task key
+                    # is someone else's, and a forged "finished" would end this client
+                    self._reject("wrong_key", "a status message on %s", ev.key)
+                    continue
                 if self._on_message(ev.message, ev.received):
                     return self.tasks_done
 
@@ -172,16 +199,17 @@ class ClientLoop:
                     log.info("welcomed by %s at round %d", msg.server_id, msg.server_round)
                 self.welcomed = True
                 self._server = msg.server_id
+            else:
+                self._reject("client_mismatch", "a welcome for %r", msg.client_id)
         elif isinstance(msg, Task):
             self.welcomed = True
             if msg.task_id in self._recent:
-                self.rejections["duplicate"] += 1
-                log.warning("dropping duplicate task %s", msg.task_id)
+                self._reject("duplicate", "dropping duplicate task %s", msg.task_id)
                 return False
             self._recent.append(msg.task_id)
             if time.monotonic() - received > msg.timeout_s:
-                self.rejections["stale"] += 1
-                log.warning("dropping task %s: its deadline passed while queued", msg.task_id)
+                self._reject("stale", "dropping task %s: its deadline passed while queued",
+                             msg.task_id)
                 return False
             log.info("round %d: %s", msg.server_round, msg.op)
             reply = handle_task(self.client, msg, self.client_id)
@@ -192,5 +220,5 @@ class ClientLoop:
                 log.info("the server finished the federation after round %d", msg.server_round)
                 return True
         else:
-            self.rejections["unexpected_kind"] += 1
+            self._reject("unexpected_kind", "a %s message on the task key", type(msg).__name__)
         return False

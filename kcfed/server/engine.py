@@ -10,7 +10,10 @@ the metrics log. The strategy only decides what to send and how to aggregate
 A reply that fails a check is a :class:`~kcfed.server.strategy.base.Failure` of that client for the
 round, with the check's reason; a message that cannot be tied to a pending task (unknown or
 finished task, another round, a client id that does not match the key it came on, a duplicate) is
-*rejected*: counted by reason, logged, and otherwise ignored.
+*rejected*: counted by reason, logged (the first few of each reason, then a periodic summary, so a
+flood cannot stall the loop), and otherwise ignored. The first reply tied to a pending task
+settles it: a second answer is a ``duplicate``; a reply to a task that already failed (its
+deadline passed, its client's liveliness token went away) or closed is ``stale``.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from kcfed.errors import KcfedError
 from kcfed.protocol.codec import encode
 from kcfed.protocol.messages import ErrorMsg, Hello, Reply, Status, Task, Welcome
 from kcfed.protocol.transport import Event, ServerTransport
+from kcfed.ratelog import RateLimitedWarnings
 from kcfed.server.state import ServerState
 from kcfed.server.strategy.base import Arrays, ClientRes, Failure, Strategy, TaskIns
 
@@ -114,7 +118,9 @@ class RoundEngine:
         self.failures: Counter[str] = Counter()
         self.current_round = 0
         self._pending: dict[tuple[str, str], _Pending] = {}
-        self._done: set[tuple[str, str]] = set()
+        self._done: set[tuple[str, str]] = set()  # answered
+        self._failed: set[tuple[str, str]] = set()  # timed out, disconnected, rejected
+        self._warn = RateLimitedWarnings(log)
         self._closed_tasks: set[str] = set()
         self._round_rejections: Counter[str] = Counter()
         self._state_name = "waiting"
@@ -128,7 +134,8 @@ class RoundEngine:
     def _reject(self, reason: str, detail: str, client_id: str | None, key: str = "") -> None:
         self.rejections[reason] += 1
         self._round_rejections[reason] += 1
-        log.warning("rejected a message from %s (%s): %s", client_id or key or "?", reason, detail)
+        self._warn(reason, "rejected a message from %s (%s): %s", client_id or key or "?", reason,
+                   detail)
 
     def _welcome(self, cid: str, *, new: bool) -> None:
         msg = Welcome(client_id=cid, server_id=self.server_id, server_round=self.current_round)
@@ -189,7 +196,7 @@ class RoundEngine:
         self, key: tuple[str, str], reason: str, detail: str, failures: list[Failure]
     ) -> None:
         p = self._pending.pop(key)
-        self._done.add(key)
+        self._failed.add(key)
         self.failures[reason] += 1
         failures.append(Failure(p.client_id, p.op, reason, detail))  # type: ignore[arg-type]
         log.warning("client %s failed %s: %s (%s)", p.client_id, p.op, reason, detail)
@@ -205,7 +212,7 @@ class RoundEngine:
         if p is None:
             if key in self._done:
                 reason = "duplicate"
-            elif msg.task_id in self._closed_tasks:
+            elif key in self._failed or msg.task_id in self._closed_tasks:
                 reason = "stale"
             else:
                 reason = "unknown_task"
@@ -408,6 +415,7 @@ class RoundEngine:
             self._final()
             self._publish_status("finished")
         finally:
+            self._warn.flush()
             self._emit(
                 {
                     "event": "end",

@@ -4,17 +4,44 @@
 :class:`WeightedMeanAccumulator` is the streaming form (one explicit ``(sum, weight_sum)`` pair, as
 FedJAX's ``fed_avg.py``): memory O(model size) whatever the number of clients, and the same result
 as :func:`weighted_mean` up to float64 rounding. Sums are kept in float64.
+
+Robust aggregation, against valid but harmful updates (a client that scales or flips its delta):
+
+- :func:`coordinate_median` — the coordinate-wise median (Yin et al., "Byzantine-Robust
+  Distributed Learning: Towards Optimal Statistical Rates", ICML 2018; Flower's ``FedMedian``);
+- :func:`trimmed_mean` — per coordinate, drop the ``floor(beta * n)`` largest and smallest values
+  and average the rest (the same paper; Flower's ``FedTrimmedAvg``);
+- :func:`clip_by_norm` — scale a delta down to an L2 bound (norm clipping: each client's
+  influence on a mean is bounded by ``bound / n``);
+- :func:`within_norm_ratio` — which deltas have an L2 norm at most ``ratio`` times the median norm
+  of the round (the others are rejected).
+
+Median, trimmed mean and the median-norm rule need every delta of the round at once, so they are
+**not streaming**: the server holds O(clients x model) for them. Clipping to an absolute bound
+works one delta at a time and streams. Median and trimmed mean are unweighted, as in Flower:
+weighting by ``num_examples`` would let one client claim a huge weight.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import math
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
 Arrays = dict[str, np.ndarray]
 
-__all__ = ["WeightedMeanAccumulator", "apply_delta", "select", "weighted_mean"]
+__all__ = [
+    "WeightedMeanAccumulator",
+    "apply_delta",
+    "clip_by_norm",
+    "coordinate_median",
+    "l2_norm",
+    "select",
+    "trimmed_mean",
+    "weighted_mean",
+    "within_norm_ratio",
+]
 
 
 class WeightedMeanAccumulator:
@@ -84,3 +111,77 @@ def select(params: Mapping[str, np.ndarray], names: Iterable[str]) -> Arrays:
     """The sub-dict of ``params`` with ``names``, in ``params``' order."""
     wanted = set(names)
     return {k: v for k, v in params.items() if k in wanted}
+
+
+def l2_norm(arrays: Mapping[str, np.ndarray]) -> float:
+    """The L2 norm of all of ``arrays`` taken as one vector (in float64)."""
+    total = 0.0
+    for a in arrays.values():
+        flat = np.asarray(a, dtype=np.float64).reshape(-1)
+        total += float(np.dot(flat, flat))
+    return math.sqrt(total)
+
+
+def clip_by_norm(arrays: Mapping[str, np.ndarray], max_norm: float) -> Arrays:
+    """``arrays`` scaled by ``min(1, max_norm / ||arrays||)``: the L2 norm is at most ``max_norm``.
+
+    Returns a new dict; arrays under the bound are passed through uncopied.
+    """
+    if not max_norm > 0:
+        raise ValueError(f"max_norm must be > 0, got {max_norm}")
+    norm = l2_norm(arrays)
+    if norm <= max_norm:
+        return dict(arrays)
+    scale = max_norm / norm
+    return {
+        k: (np.asarray(a, dtype=np.float64) * scale).astype(a.dtype, copy=False)
+        for k, a in arrays.items()
+    }
+
+
+def within_norm_ratio(norms: Sequence[float], max_ratio: float) -> list[bool]:
+    """For each norm, whether it is at most ``max_ratio`` times the median of ``norms``."""
+    if not max_ratio > 0:
+        raise ValueError(f"max_ratio must be > 0, got {max_ratio}")
+    if not norms:
+        return []
+    bound = max_ratio * float(np.median(np.asarray(norms, dtype=np.float64)))
+    return [float(n) <= bound for n in norms]
+
+
+def _stacked(items: Sequence[Mapping[str, np.ndarray]]) -> Iterable[tuple[str, np.ndarray]]:
+    if not items:
+        raise ValueError("no contributions to aggregate")
+    names = set(items[0])
+    for i, arrays in enumerate(items[1:], start=1):
+        if set(arrays) != names:
+            raise ValueError(f"contribution {i}: names differ: {sorted(set(arrays) ^ names)}")
+    for name in items[0]:
+        shapes = {np.shape(arrays[name]) for arrays in items}
+        if len(shapes) != 1:
+            raise ValueError(f"{name}: shapes differ: {sorted(shapes)}")
+        yield name, np.stack([np.asarray(a[name], dtype=np.float64) for a in items])
+
+
+def coordinate_median(items: Sequence[Mapping[str, np.ndarray]]) -> Arrays:
+    """The coordinate-wise median of named arrays (unweighted), in each array's dtype."""
+    return {
+        name: np.median(stack, axis=0).astype(items[0][name].dtype, copy=False)
+        for name, stack in _stacked(items)
+    }
+
+
+def trimmed_mean(items: Sequence[Mapping[str, np.ndarray]], trim_fraction: float) -> Arrays:
+    """Coordinate-wise mean after dropping the ``floor(trim_fraction * n)`` largest and smallest.
+
+    ``trim_fraction`` is in ``[0, 0.5)``; 0 is the plain unweighted mean.
+    """
+    if not 0 <= trim_fraction < 0.5:
+        raise ValueError(f"trim_fraction must be in [0, 0.5), got {trim_fraction}")
+    n = len(items)
+    k = math.floor(trim_fraction * n)
+    out: Arrays = {}
+    for name, stack in _stacked(items):
+        kept = np.sort(stack, axis=0)[k : n - k]
+        out[name] = kept.mean(axis=0).astype(items[0][name].dtype, copy=False)
+    return out

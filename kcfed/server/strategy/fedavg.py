@@ -12,6 +12,13 @@ paper's clients send "gradients" (section 4.2): these deltas. ``share`` federate
 the paper's Fig. 3 ablation: the rest stay on each client (personalised) and the server's copy of
 them is never touched. Aggregation streams (:class:`WeightedMeanAccumulator`), so the server holds
 one float64 sum of the shared layers, not one copy per client.
+
+Against valid but harmful updates (:mod:`kcfed.server.strategy.aggregate`): ``aggregator`` =
+``median`` or ``trimmed_mean`` replaces the weighted mean by a coordinate-wise robust statistic
+(Flower's FedMedian / FedTrimmedAvg), ``max_norm_ratio`` drops deltas whose L2 norm is over that
+multiple of the round's median norm, and ``clip_norm`` scales every delta down to an L2 bound.
+All but ``clip_norm`` need every delta of the round at once: the strategy then sets
+``streaming = False`` and the server holds one copy of the shared layers per client.
 """
 
 from __future__ import annotations
@@ -21,7 +28,17 @@ from typing import Any
 
 import numpy as np
 
-from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta, select
+from kcfed.server.strategy.aggregate import (
+    WeightedMeanAccumulator,
+    apply_delta,
+    clip_by_norm,
+    coordinate_median,
+    l2_norm,
+    select,
+    trimmed_mean,
+    weighted_mean,
+    within_norm_ratio,
+)
 from kcfed.server.strategy.base import (
     Arrays,
     ClientRes,
@@ -43,7 +60,9 @@ SHARE_ALIASES: dict[str, tuple[str, ...]] = {
     "full2": ("conv", "fc1.", "fc2."),
 }
 
-__all__ = ["SHARE_ALIASES", "FedAvg", "parse_share", "shared_names"]
+AGGREGATORS = ("mean", "median", "trimmed_mean")
+
+__all__ = ["AGGREGATORS", "SHARE_ALIASES", "FedAvg", "parse_share", "shared_names"]
 
 
 def parse_share(share: str | Sequence[str]) -> tuple[str, ...]:
@@ -80,6 +99,12 @@ class FedAvg(Strategy):
         evaluate_every: federated evaluation of the global model every k rounds (0: never).
         local_epochs, lr, batch_size: passed to clients in the fit config when given.
         fit_config: more config values sent with every fit.
+        aggregator: ``mean`` (weighted by ``num_examples``, streaming), ``median`` or
+            ``trimmed_mean`` (coordinate-wise, unweighted, not streaming).
+        trim_fraction: for ``trimmed_mean``, the fraction cut at each end per coordinate.
+        clip_norm: scale each delta down to this L2 norm (``None``: no clipping).
+        max_norm_ratio: drop a delta whose L2 norm is over this multiple of the round's median
+            norm (``None``: keep all; not streaming).
     """
 
     name = "fedavg"
@@ -101,6 +126,10 @@ class FedAvg(Strategy):
         fit_config: Mapping[str, Scalar] | None = None,
         seed: int = 0,
         model_name: str = "global",
+        aggregator: str = "mean",
+        trim_fraction: float = 0.2,
+        clip_norm: float | None = None,
+        max_norm_ratio: float | None = None,
     ) -> None:
         if not server_lr > 0:
             raise ValueError(f"server_lr must be > 0, got {server_lr}")
@@ -112,6 +141,23 @@ class FedAvg(Strategy):
             raise ValueError(f"min_fit_clients must be >= 1, got {min_fit_clients}")
         if evaluate_every < 0:
             raise ValueError(f"evaluate_every must be >= 0, got {evaluate_every}")
+        if aggregator not in AGGREGATORS:
+            raise ValueError(
+                f"aggregator must be one of {', '.join(AGGREGATORS)}, got {aggregator!r}"
+            )
+        if not 0 <= trim_fraction < 0.5:
+            raise ValueError(f"trim_fraction must be in [0, 0.5), got {trim_fraction}")
+        if clip_norm is not None and not clip_norm > 0:
+            raise ValueError(f"clip_norm must be > 0, got {clip_norm}")
+        if max_norm_ratio is not None and not max_norm_ratio >= 1:
+            raise ValueError(f"max_norm_ratio must be >= 1, got {max_norm_ratio}")
+        self.aggregator = aggregator
+        self.trim_fraction = float(trim_fraction)
+        self.clip_norm = None if clip_norm is None else float(clip_norm)
+        self.max_norm_ratio = None if max_norm_ratio is None else float(max_norm_ratio)
+        # the weighted mean of (clipped) deltas streams; the robust rules need every delta
+        self.streaming = aggregator == "mean" and max_norm_ratio is None
+        self._clipped = 0
         self.server_lr = float(server_lr)
         self.share = parse_share(share)
         self.fraction_fit = float(fraction_fit)
@@ -159,11 +205,34 @@ class FedAvg(Strategy):
         if not chosen:
             return []
         self._acc = WeightedMeanAccumulator()
+        self._clipped = 0
         cfg = {**self.fit_config, "server_round": server_round}
         return [TaskIns("fit", tuple(chosen), {self.model_name: self._shared()}, cfg)]
 
+    def _clip(self, arrays: Arrays) -> Arrays:
+        if self.clip_norm is None or l2_norm(arrays) <= self.clip_norm:
+            return arrays
+        self._clipped += 1
+        return clip_by_norm(arrays, self.clip_norm)
+
     def accumulate_fit(self, server_round: int, res: ClientRes) -> None:
-        self._acc.add(res.arrays, res.num_examples)
+        self._acc.add(self._clip(res.arrays), res.num_examples)
+
+    def _robust_delta(self, results: Sequence[ClientRes], metrics: Metrics) -> Arrays | None:
+        """The round's delta from all of its results (the non-streaming aggregators)."""
+        deltas = [(r.arrays, r.num_examples) for r in results if r.arrays]
+        if self.max_norm_ratio is not None and deltas:
+            keep = within_norm_ratio([l2_norm(d) for d, _ in deltas], self.max_norm_ratio)
+            metrics["num_norm_rejected"] = keep.count(False)
+            deltas = [d for d, k in zip(deltas, keep, strict=True) if k]
+        deltas = [(self._clip(d), n) for d, n in deltas]
+        if not deltas:
+            return None
+        if self.aggregator == "median":
+            return coordinate_median([d for d, _ in deltas])
+        if self.aggregator == "trimmed_mean":
+            return trimmed_mean([d for d, _ in deltas], self.trim_fraction)
+        return weighted_mean(deltas)
 
     def aggregate_fit(
         self, server_round: int, results: Sequence[ClientRes], failures: Sequence[Failure]
@@ -171,11 +240,18 @@ class FedAvg(Strategy):
         metrics = weighted_metrics(results)
         metrics["num_results"] = len(results)
         metrics["num_failures"] = len(failures)
-        if self._acc.count == 0:
+        if self.streaming:
+            delta = self._acc.mean() if self._acc.count else None
+            self._acc = WeightedMeanAccumulator()
+        else:
+            delta = self._robust_delta(results, metrics)
+        if self.clip_norm is not None:
+            metrics["num_clipped"] = self._clipped
+        self._clipped = 0
+        if delta is None:
             return metrics  # nothing arrived: the global model stays as it was
         assert self.parameters is not None
-        self.parameters = apply_delta(self.parameters, self._acc.mean(), self.server_lr)
-        self._acc = WeightedMeanAccumulator()
+        self.parameters = apply_delta(self.parameters, delta, self.server_lr)
         return metrics
 
     def configure_evaluate(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
