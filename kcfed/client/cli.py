@@ -81,6 +81,10 @@ def main_command(
     join_timeout: float = typer.Option(
         60.0, "--join-timeout", help="Seconds to wait for the server (0: forever)."
     ),
+    lease_ms: int = typer.Option(
+        None, "--lease-ms", min=100,
+        help="Zenoh lease, ms: how soon the server sees this client gone if frozen [10000].",
+    ),
     stay: bool = typer.Option(False, "--stay", help="Keep serving after the federation ends."),
     test_fraction: float = typer.Option(0.25, "--test-fraction", help="Runs held out per state."),
     train_runs: int = typer.Option(None, "--train-runs", help="Use at most N train runs/state."),
@@ -138,6 +142,7 @@ def main_command(
             config_file=str(config) if config else None,
             join_timeout=None if join_timeout <= 0 else join_timeout,
             exit_on_finish=not stay,
+            lease_ms=lease_ms,
         )
     typer.echo(f"client {client_id}: federation finished after {n} tasks")
 

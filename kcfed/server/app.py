@@ -40,6 +40,7 @@ def run_server(
     config_file: str | None = None,
     zenoh_overrides: Mapping[str, Any] | None = None,
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    lease_ms: int | None = None,
     on_record: Callable[[dict[str, Any]], None] | None = None,
     session: Session | None = None,
 ) -> dict[str, Arrays]:
@@ -49,6 +50,8 @@ def run_server(
     ``package.module:Class`` built with ``strategy_args``. With ``state_dir`` every round is
     checkpointed and a folder that already holds completed rounds is resumed from. The base-model
     registry (KCFed's knowledge) is ``registry_dir``, by default ``<state_dir>/base-models``.
+    ``lease_ms`` is the zenoh lease this server announces: how soon *clients* see a frozen server
+    gone (a frozen client is seen gone after the lease the client announces: its ``--lease-ms``).
     """
     strat = load_strategy(strategy, strategy_args)
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
@@ -63,6 +66,7 @@ def run_server(
             connect=connect,
             listen=listen,
             config_file=config_file,
+            lease_ms=lease_ms,
             overrides=zenoh_overrides,
         )
         session = open_session(conf, what=f"listening on {', '.join(listen)}" if listen else "")

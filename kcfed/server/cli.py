@@ -127,6 +127,10 @@ def main_command(
     max_message_mb: float = typer.Option(
         512.0, "--max-message-mb", min=0.001, help="Largest message accepted, in MiB."
     ),
+    lease_ms: int = typer.Option(
+        None, "--lease-ms", min=100,
+        help="Zenoh lease, ms: how soon clients see this server gone if frozen [10000].",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
 ) -> None:
@@ -161,6 +165,7 @@ def main_command(
             federation=federation,
             config_file=str(config) if config else None,
             max_message_bytes=int(max_message_mb * 1024 * 1024),
+            lease_ms=lease_ms,
             on_record=display,
         )
     where = f" in {state}" if state else ""
