@@ -335,6 +335,14 @@ class RoundEngine:
                 self._handle(ev, [], [])
         return self.ready
 
+    def _announce_finished(self, repeats: int = 3, interval: float = 0.2) -> None:
+        """Say "finished" a few times, handling events between: plain pub/sub gives no
+        delivery guarantee to a subscriber that is busy or reconnecting, and the session may
+        close right after."""
+        for _ in range(repeats):
+            self._publish_status("finished")
+            self.pump(interval)
+
     def _publish_status(self, state: str) -> None:
         self._state_name = state
         msg = Status(
@@ -396,7 +404,7 @@ class RoundEngine:
         try:
             if start > self.num_rounds and final_done:
                 log.info("all %d rounds are already complete", self.num_rounds)
-                self._publish_status("finished")
+                self._announce_finished()
                 return self.strategy.global_models()
             fetch = False
             if not self.strategy.global_models():
@@ -413,7 +421,7 @@ class RoundEngine:
                     log.info("strategy stopped after round %d", server_round)
                     break
             self._final()
-            self._publish_status("finished")
+            self._announce_finished()
         finally:
             self._warn.flush()
             self._emit(
