@@ -219,3 +219,28 @@ def test_replayed_replies_and_tasks_are_dropped(fed: Federation, tmp_path: Path)
     for _ in range(3):
         w += 0.5 * (3.0 - w)
     np.testing.assert_allclose(read_npz(state / "global_model.npz")["global/w"], w, rtol=1e-6)
+
+
+def test_time_to_resume_after_a_server_sigkill(fed: Federation, tmp_path: Path) -> None:
+    state = tmp_path / "state"
+    args = dict(rounds=5, min_clients=2, state=state, round_timeout=30, join_timeout=60)
+    fed.start_server(**args)
+    for n, target in (("a", 2), ("b", 4)):
+        fed.start_client(n, app=TOY, extra=toy(target, 0.3))
+    wait_for(lambda: len(rounds_of(state)) >= 2, 60, "two completed rounds")
+    fed.server.signal(signal.SIGKILL)
+    fed.server.wait(10)
+    done = len(rounds_of(state))
+    t_start = time.time()
+    fed.start_server(name="server2", **args)
+    wait_for(lambda: len(rounds_of(state)) > done, 60, "a round after the restart")
+    first = rounds_of(state)[done + 1]
+    back = [log_time(fed.server, rf"client {n} connected", after=t_start) for n in ("a", "b")]
+    fed.wait_server(timeout=60)
+    assert sorted(rounds_of(state)) == [1, 2, 3, 4, 5]
+    assert all(t is not None for t in back)
+    resumed = first["time"] - first["duration_s"] - t_start
+    print(f"\nserver SIGKILL after round {done}: restarted server had both clients back"
+          f" {max(back) - t_start:.2f} s after its start (process start included) and began"
+          f" round {done + 1} after {resumed:.2f} s")
+    assert resumed < 20
