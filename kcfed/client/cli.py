@@ -18,6 +18,7 @@ from kcfed.cli_common import (
     terminate_as_interrupt,
     user_errors,
 )
+from kcfed.cli_security import MTLS, PASSWORD, TLS_CA, TLS_CERT, TLS_KEY, USER, overrides
 
 log = logging.getLogger("kcfed.client")
 
@@ -76,6 +77,12 @@ def main_command(
         None, "--id", help="This client's id (stable across restarts) [default: host-folder]."
     ),
     federation: str = typer.Option("default", "--federation", help="Federation name."),
+    tls_ca: Path = TLS_CA,
+    tls_cert: Path = TLS_CERT,
+    tls_key: Path = TLS_KEY,
+    mtls: bool = MTLS,
+    user: str = USER,
+    password: str = PASSWORD,
     app_spec: str = typer.Option(None, "--app", help="Your own client: package.module:factory."),
     app_arg: list[str] = typer.Option(None, "--app-arg", help="key=value for --app (repeatable)."),
     join_timeout: float = typer.Option(
@@ -112,6 +119,10 @@ def main_command(
     except ValueError as exc:
         fail(f"--id: {exc}")
     with user_errors():
+        zenoh_overrides = overrides(
+            "client", tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, mtls=mtls,
+            user=user, password=password,
+        )  # fmt: skip
         if app_spec is not None:
             client = load_app(app_spec, data, parse_pairs(app_arg, "--app-arg"))
         else:
@@ -140,6 +151,7 @@ def main_command(
             mode=mode,
             federation=federation,
             config_file=str(config) if config else None,
+            zenoh_overrides=zenoh_overrides,
             join_timeout=None if join_timeout <= 0 else join_timeout,
             exit_on_finish=not stay,
             lease_ms=lease_ms,

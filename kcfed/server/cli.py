@@ -17,6 +17,17 @@ from kcfed.cli_common import (
     terminate_as_interrupt,
     user_errors,
 )
+from kcfed.cli_security import (
+    ACL,
+    MTLS,
+    PASSWORD,
+    TLS_CA,
+    TLS_CERT,
+    TLS_KEY,
+    USER,
+    USRPWD_FILE,
+    overrides,
+)
 
 log = logging.getLogger("kcfed.server")
 
@@ -124,6 +135,14 @@ def main_command(
     mode: str = typer.Option("router", "--mode", "-m", help="Zenoh mode: router, peer, client."),
     config: Path = typer.Option(None, "--config", "-c", help="A zenoh JSON5 config file."),
     federation: str = typer.Option("default", "--federation", help="Federation name."),
+    tls_ca: Path = TLS_CA,
+    tls_cert: Path = TLS_CERT,
+    tls_key: Path = TLS_KEY,
+    mtls: bool = MTLS,
+    usrpwd_file: Path = USRPWD_FILE,
+    acl: Path = ACL,
+    user: str = USER,
+    password: str = PASSWORD,
     max_message_mb: float = typer.Option(
         512.0, "--max-message-mb", min=0.001, help="Largest message accepted, in MiB."
     ),
@@ -147,6 +166,11 @@ def main_command(
         args["fit_config"] = cfg
     from kcfed.server.app import run_server
 
+    with user_errors():
+        zenoh_overrides = overrides(
+            "server", tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, mtls=mtls,
+            usrpwd_file=usrpwd_file, acl=acl, user=user, password=password,
+        )  # fmt: skip
     display = _Display(rounds, progress)
     with user_errors(), display.progress:
         models = run_server(
@@ -164,6 +188,7 @@ def main_command(
             mode=mode,
             federation=federation,
             config_file=str(config) if config else None,
+            zenoh_overrides=zenoh_overrides,
             max_message_bytes=int(max_message_mb * 1024 * 1024),
             lease_ms=lease_ms,
             on_record=display,
