@@ -138,15 +138,17 @@ def test_min_clients_not_met_is_a_bounded_one_line_error(fed: Federation, tmp_pa
 def test_frozen_client_is_excluded_and_its_late_reply_dropped(fed: Federation,
                                                               tmp_path: Path) -> None:
     state = tmp_path / "state"
-    fed.start_server(rounds=10, min_clients=3, state=state, round_timeout=30, join_timeout=60)
+    fed.start_server(rounds=12, min_clients=3, state=state, round_timeout=30, join_timeout=60)
     targets = {"h0": 2.0, "h1": 2.0, "h2": 2.0, "frozen": 50.0}
-    for n in ("h0", "h1", "h2"):
-        fed.start_client(n, app=TOY, extra=toy(targets[n], 1.0))
-    # the victim is slow in round 2 only, so its answer is still to come after it wakes up
+    # the victim is slow in round 2 only, so its answer is still to come after it wakes up;
+    # it connects first, so that round 1 (which needs 3 clients) includes it
     victim = fed.start_client(
         "frozen", app="fault_apps:make_slow_in_one_round",
         extra=["--lease-ms", "1000", "--app-arg", "slow_round=2", "--app-arg", "slow_delay=7",
                "--app-arg", "target=50", "--app-arg", "delay=1.0"])
+    wait_for(lambda: "client frozen connected" in fed.server.output(), 60, "the victim to join")
+    for n in ("h0", "h1", "h2"):
+        fed.start_client(n, app=TOY, extra=toy(targets[n], 1.0))
     wait_for(lambda: 1 in rounds_of(state), 60, "round 1")
     assert "frozen" in rounds_of(state)[1]["fit_clients"]  # it took part before freezing
     wait_for(lambda: "round 2: fit" in victim.output(), 30, "round 2 on the victim")
@@ -159,7 +161,7 @@ def test_frozen_client_is_excluded_and_its_late_reply_dropped(fed: Federation,
     fed.wait_server(timeout=120)
 
     rounds = rounds_of(state)
-    assert sorted(rounds) == list(range(1, 11))
+    assert sorted(rounds) == list(range(1, 13))
     assert rounds[2]["failures"] == {"disconnected": 1}
     assert "frozen" not in rounds[2]["fit_clients"]
     gone = log_time(fed.server, r"client frozen left", after=t_stop - 1)
