@@ -158,11 +158,17 @@ def plot_rounds(result: FederationResult, path: str | Path, *, title: str = "") 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     xs = [r["round"] for r in rounds]
     clients = sorted({c for r in rounds for c in r.get("fit_clients", {})})
+    last: dict[str, float] = {}
+    mean: list[float | None] = []
+    for r in rounds:  # a client whose cluster stopped keeps its last value (carried forward)
+        for cid, m in r.get("fit_clients", {}).items():
+            if isinstance(m.get("test_accuracy"), int | float):
+                last[cid] = float(m["test_accuracy"])
+        mean.append(sum(last.values()) / len(last) if last else None)
     for cid in clients:
         ys = [r.get("fit_clients", {}).get(cid, {}).get("test_accuracy") for r in rounds]
         ax.plot(xs, ys, lw=0.8, alpha=0.5, label=f"{cid} (local, fine-tuned)")
-    mean = [r.get("fit", {}).get("test_accuracy") for r in rounds]
-    ax.plot(xs, mean, lw=2.5, color="black", label="mean local test accuracy")
+    ax.plot(xs, mean, lw=2.5, color="black", label="mean over clients (last value carried)")
     glob = [r.get("evaluate", {}).get("accuracy") for r in rounds]
     if any(g is not None for g in glob):
         ax.plot(xs, glob, lw=2.5, ls="--", color="tab:red", label="global model, mean")
