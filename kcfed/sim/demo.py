@@ -7,7 +7,9 @@
    registry (``kcfed-server base add``): the paper's base models for P2 and G2.
 3. Run ``kcfed-server --strategy kcfed`` and one ``kcfed-client`` per factory on loopback: SCM
    clusters the clients, FedAvg runs inside each cluster from its Tag=1 clients, and KAM turns
-   the Tag=0 clients' models into new base models.
+   the Tag=0 clients' models into new base models. The demo's clusters have two or three
+   clients, where the paper's ``Mean - 2 Std`` rule provably cannot flag anyone, so it uses the
+   leave-one-out rule (``threshold_rule=loo``) unless other strategy arguments are given.
 4. Print the per-client table (cluster, Tag, accuracies), write ``accuracy.json``, the metrics
    log and a plot.
 
@@ -69,6 +71,10 @@ def run_demo(
 
     t0 = time.monotonic()
     out = Path(out)
+    if strategy == "kcfed" and strategy_args is None:
+        # The demo's clusters have two or three clients, where the paper's Mean - 2 Std rule
+        # provably cannot flag anyone; leave-one-out statistics can (see kcfed.server.strategy.scm).
+        strategy_args = {"threshold_rule": "loo"}
     fdir = out / "factories"
     refs = [t for t in references if strategy == "kcfed"]
     if refs:

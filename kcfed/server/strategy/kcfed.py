@@ -69,7 +69,7 @@ class KCFed(ClusteredFedAvg):
         threshold_rule: str = "paper",
         z: float = 2.0,
         accuracy_floor: float | None = None,
-        min_std: float = 0.02,
+        min_std: float = 0.05,
         init: str = "base",
         patience: int = 5,
         min_delta: float = 0.0,

@@ -29,7 +29,10 @@ never flag anyone in a cluster of five or fewer; and k identical newcomers among
   of newcomers up to half the cluster.
 - ``floor``: ``Tag = ACC >= accuracy_floor``: an absolute bar that any number of newcomers fail.
 
-``accuracy_floor`` can also be combined with any rule (a client must pass both).
+``accuracy_floor`` can also be combined with any rule (a client must pass both). ``min_std``
+(default 0.05) reflects that an accuracy measured on a few dozen images is noisy by a few
+points: without it, ``loo`` and ``mad`` would flag clients that differ from identical peers by
+one image.
 """
 
 from __future__ import annotations
@@ -108,7 +111,7 @@ def tag_clients(
     *,
     rule: str = "paper",
     z: float = 2.0,
-    min_std: float = 0.02,
+    min_std: float = 0.05,
     accuracy_floor: float | None = None,
 ) -> tuple[dict[str, int], dict[str, float], dict[str, float], dict[str, float]]:
     """Eq. 2 and Algorithm 2 lines 12-23: tags, per-client thresholds, cluster means and stds."""
@@ -139,7 +142,7 @@ def scm(
     *,
     rule: str = "paper",
     z: float = 2.0,
-    min_std: float = 0.02,
+    min_std: float = 0.05,
     accuracy_floor: float | None = None,
 ) -> SCMResult:
     """Algorithm 2 from an accuracy table ``acc[client][base_model]``."""
