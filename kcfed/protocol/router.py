@@ -22,10 +22,59 @@ log = logging.getLogger(__name__)
 __all__ = ["run_router"]
 
 
-def _describe(event: Any) -> str:
-    link = event.link
-    who = f" as {link.auth_identifier}" if getattr(link, "auth_identifier", None) else ""
-    return f"{link.zid} {link.dst} -> {link.src}{who}"
+def _link_key(link: Any) -> tuple[str, str, str]:
+    return (str(link.zid), str(link.dst), str(link.src))
+
+
+class _LinkLog:
+    """Logs each link once when it opens and once when it closes.
+
+    Fed by zenoh's link events and by polling ``session.info.links()`` (links that open while
+    the listener is being declared are not always reported as events).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._up: dict[tuple[str, str, str], str] = {}
+
+    def up(self, link: Any) -> None:
+        key = _link_key(link)
+        who = getattr(link, "auth_identifier", None)
+        text = f"{key[0]} {key[1]} -> {key[2]}" + (f" as {who}" if who else "")
+        with self._lock:
+            if key in self._up:
+                return
+            self._up[key] = text
+        log.info("link up: %s", text)
+
+    def down(self, key: tuple[str, str, str]) -> None:
+        with self._lock:
+            text = self._up.pop(key, None)
+        if text is not None:
+            log.info("link down: %s", text)
+
+    def on_event(self, event: Any) -> None:
+        try:
+            if event.kind == zenoh.SampleKind.PUT:
+                self.up(event.link)
+            else:
+                self.down(_link_key(event.link))
+        except Exception as exc:  # never let logging kill zenoh's thread
+            log.debug("link event not logged: %r", exc)
+
+    def poll(self, session: zenoh.Session) -> None:
+        try:
+            links = list(session.info.links())
+        except Exception as exc:
+            log.debug("cannot list links: %r", exc)
+            return
+        for link in links:
+            self.up(link)
+        now = {_link_key(link) for link in links}
+        with self._lock:
+            gone = [k for k in self._up if k not in now]
+        for key in gone:
+            self.down(key)
 
 
 def run_router(
@@ -59,30 +108,24 @@ def run_router(
     session = open_session(conf, what=where)
     stop = stop or threading.Event()
     listener = None
+    links = _LinkLog()
     try:
-
-        def on_link(event: Any) -> None:
-            try:
-                up = event.kind == zenoh.SampleKind.PUT
-                log.info("%s %s", "link up:" if up else "link down:", _describe(event))
-            except Exception as exc:  # never let logging kill zenoh's thread
-                log.debug("link event not described: %r", exc)
-
         try:
-            listener = session.info.declare_link_events_listener(on_link, history=True)
-        except Exception as exc:  # an older zenoh without link events: run without the log
+            listener = session.info.declare_link_events_listener(links.on_event, history=True)
+        except Exception as exc:  # an older zenoh without link events: polling only
             log.debug("no link events: %r", exc)
         zid = str(session.info.zid())
         log.info(
             "router %s up; listening on %s%s",
             zid,
-            ", ".join(listen) or "nothing",
+            ", ".join(listen) or "the config's endpoints",
             f"; connecting to {', '.join(connect)}" if connect else "",
         )
         if on_ready is not None:
             on_ready(zid)
+        links.poll(session)
         while not stop.wait(0.5):
-            pass
+            links.poll(session)
     finally:
         if listener is not None:
             try:
