@@ -182,6 +182,145 @@ def train_base_command(
                f" add it with: kcfed-server base add {meta.get('task')} {out} --state DIR")
 
 
+def _model_path(model: Path | None, data: Path | None) -> Path:
+    if model is not None:
+        return model
+    if data is not None:
+        from kcfed.client.fault import BEST_MODEL_NAME
+        from kcfed.data import CLIENT_DIR_NAME
+
+        return data / CLIENT_DIR_NAME / BEST_MODEL_NAME
+    fail("give --model FILE (a kept best_model.npz or train-base output) or --data FOLDER")
+
+
+@app.command("diagnose")
+def diagnose_command(
+    recordings: list[Path] = typer.Argument(..., help="Recordings (.npz, .csv) or folders."),
+    model: Path = typer.Option(None, "--model", help="Kept model [default: <data>/kcfed-client/"
+                               "best_model.npz]."),
+    data: Path = typer.Option(None, "--data", "-d", help="Use this factory folder's kept model."),
+    draws: int = typer.Option(16, "--draws", min=1, help="Augmented draws averaged per run."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the draws."),
+    as_json: bool = typer.Option(False, "--json", help="JSON lines instead of a table."),
+) -> None:
+    """Predict the assembly state of recordings with a kept model (offline)."""
+    from kcfed.client.diagnose import diagnose
+
+    with user_errors():
+        results = diagnose(_model_path(model, data), recordings, draws=draws, seed=seed,
+                           errors="report")
+    if as_json:
+        for d in results:
+            typer.echo(d.json_line())
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        labelled = any(d.expected for d in results)
+        table = Table("recording", "state", "probability", *(["expected"] if labelled else []))
+        for d in results:
+            if d.error is None:
+                row = [d.path, f"{d.state} ({d.state_name})", f"{d.probability:.3f}"]
+            else:
+                row = [d.path, "[red]error[/red]", ""]
+            if labelled:
+                mark = {True: " ✓", False: " ✗", None: ""}[d.correct]
+                row.append(f"{d.expected or ''}{mark}")
+            table.add_row(*row)
+        Console(width=200).print(table)
+        scored = [d for d in results if d.correct is not None]
+        if scored:
+            right = sum(bool(d.correct) for d in scored)
+            typer.echo(f"{right}/{len(scored)} labelled recordings diagnosed as their folder's"
+                       f" state ({right / len(scored):.3f})")
+    bad = [d for d in results if d.error is not None]
+    for d in bad:
+        typer.echo(f"error: {d.error}", err=True)
+    if bad:
+        raise typer.Exit(1)
+
+
+@app.command("export")
+def export_command(
+    out: Path = typer.Option(..., "--out", "-o", help="The exported file (.onnx or .pt)."),
+    model: Path = typer.Option(None, "--model", help="Kept model [default: <data>/kcfed-client/"
+                               "best_model.npz]."),
+    data: Path = typer.Option(None, "--data", "-d", help="Use this factory folder's kept model."),
+    fmt: str = typer.Option("onnx", "--format", "-f", help="onnx or torchscript."),
+    input_kind: str = typer.Option(
+        "recording", "--input",
+        help="recording: raw (T,12) run in; window: raw (N,1296,12) windows; image: (N,1,36,36).",
+    ),
+    draws: int = typer.Option(8, "--draws", min=1, help="Windows per run (--input recording)."),
+) -> None:
+    """Export a kept model for a controller runtime, with its input spec in <out>.json."""
+    from kcfed.client.export import EXPORT_FORMATS, EXPORT_INPUTS, export_model
+
+    if fmt not in EXPORT_FORMATS:
+        fail(f"--format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    if input_kind not in EXPORT_INPUTS:
+        fail(f"--input must be one of {', '.join(EXPORT_INPUTS)}, got {input_kind!r}")
+    with user_errors():
+        path, spec = export_model(_model_path(model, data), out, format=fmt,  # type: ignore[arg-type]
+                                  input=input_kind, draws=draws)  # type: ignore[arg-type]
+    typer.echo(f"exported {path} ({fmt}, input {input_kind}); input spec and normalisation in"
+               f" {spec}")
+
+
+@app.command("history")
+def history_command(
+    data: Path = typer.Option(..., "--data", "-d", help="This factory's data folder."),
+    plot: Path = typer.Option(None, "--plot", help="Write accuracy and confusion plots (PNG)."),
+    as_json: bool = typer.Option(False, "--json", help="One JSON object instead of tables."),
+    test_fraction: float = typer.Option(0.25, "--test-fraction", help="As the client was run."),
+    train_runs: int = typer.Option(None, "--train-runs", help="As the client was run."),
+    augment: int = typer.Option(10, "--augment", min=1, help="As the client was run."),
+    seed: int = typer.Option(0, "--seed", help="As the client was run."),
+) -> None:
+    """This client's accuracy per round and its kept model's confusion matrix on its test runs."""
+    import json
+
+    from kcfed.client.history import client_history, plot_history
+    from kcfed.data import STATES
+
+    with user_errors():
+        h = client_history(data, test_fraction=test_fraction, train_runs=train_runs,
+                           augment=augment, seed=seed)
+        if plot is not None:
+            plot_history(h, plot)
+    if as_json:
+        typer.echo(json.dumps(h.to_json(), sort_keys=True))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=120)
+    table = Table("round", "received", "after training", "best (A_max)", "kept",
+                  title=f"{data}: fits")
+
+    def f(v: float | None) -> str:
+        return "" if v is None else f"{v:.4f}"
+
+    for r in h.rounds:
+        table.add_row(str(r.round), f(r.received), f(r.test), f(r.best), "✓" if r.improved else "")
+    console.print(table)
+    typer.echo(f"{len(h.rounds)} fits, {h.evaluations} evaluations")
+    if h.confusion is not None:
+        cm = Table("true \\ predicted", *STATES,
+                   title=f"kept model (round {h.model_meta.get('round')}) on {h.test_runs} test"
+                         f" runs: accuracy {h.accuracy:.4f}")
+        for s, row in zip(STATES, h.confusion, strict=True):
+            cm.add_row(s, *(str(int(v)) for v in row))
+        console.print(cm)
+        if h.fingerprint_matches is False:
+            typer.echo("note: the kept model was measured on another split or augmentation;"
+                       " give the client's --seed/--test-fraction/--augment/--train-runs")
+    else:
+        typer.echo("no kept model yet")
+    if plot is not None:
+        typer.echo(f"plot written to {plot}")
+
+
 def main() -> None:
     """Console-script entry point."""
     run_app(app, "kcfed-client")
