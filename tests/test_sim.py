@@ -84,15 +84,15 @@ def test_four_states_differ_physically() -> None:
 def factories(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Path], float]:
     out = tmp_path_factory.mktemp("factories")
     t0 = time.perf_counter()
-    folders = generate(out, list(TASKS), runs=3, copies=2, train_runs=1, test_runs=1,
-                       test_pool=1, seed=1, workers=2)
+    folders = generate(out, list(TASKS), runs=2, train_runs=1, test_runs=1, test_pool=1,
+                       seed=1, workers=2)
     return out, folders, time.perf_counter() - t0
 
 
 def test_every_task_and_state_gives_a_loadable_folder(
         factories: tuple[Path, list[Path], float]) -> None:
     _, folders, _ = factories
-    assert sorted(f.name for f in folders) == sorted(f"{t}-{c}" for t in TASKS for c in "ab")
+    assert sorted(f.name for f in folders) == sorted(f"{t}-a" for t in TASKS)
     for folder in folders:
         data = load_factory(folder)
         assert data.manifest.task == folder.name.split("-")[0]
@@ -106,13 +106,14 @@ def test_every_task_and_state_gives_a_loadable_folder(
         assert len(train) == 4 and len(test) == 4
 
 
-def test_copies_draw_disjoint_train_runs(factories: tuple[Path, list[Path], float]) -> None:
-    out, _, _ = factories
-    a = json.loads((out / "G3-a" / "kcfed-data.json").read_text())["meta"]["runs"]
-    b = json.loads((out / "G3-b" / "kcfed-data.json").read_text())["meta"]["runs"]
+def test_copies_draw_disjoint_train_runs(tmp_path: Path) -> None:
+    folders = generate(tmp_path, ["P2"], runs=3, copies=2, train_runs=1, test_runs=1,
+                       test_pool=1, seed=1)
+    a, b = (json.loads((f / "kcfed-data.json").read_text())["meta"]["runs"] for f in folders)
     for s in STATES:
         assert set(a["train"][s]).isdisjoint(b["train"][s])
         assert set(a["train"][s]).isdisjoint(a["test"][s])
+        assert a["test"][s] == b["test"][s]  # a test pool of one run
     plans = plan_factories("P1", runs=30, copies=4, train_runs=5, test_runs=5, test_pool=10,
                            seed=0)
     for s in STATES:
@@ -126,8 +127,8 @@ def test_second_call_hits_the_cache(factories: tuple[Path, list[Path], float]) -
     out, folders, first = factories
     before = {f: (f / "train" / "tilt").iterdir().__next__().read_bytes() for f in folders[:3]}
     t0 = time.perf_counter()
-    again = generate(out, list(TASKS), runs=3, copies=2, train_runs=1, test_runs=1,
-                     test_pool=1, seed=1, workers=2)
+    again = generate(out, list(TASKS), runs=2, train_runs=1, test_runs=1, test_pool=1,
+                     seed=1, workers=2)
     assert time.perf_counter() - t0 < max(3.0, first / 4)
     assert again == folders
     for f, blob in before.items():

@@ -20,10 +20,11 @@ station) but no client has them.
 from __future__ import annotations
 
 import json
+import math
 import os
 import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +46,10 @@ class CalibrationConfig:
     splits: int = 2
     runs: int = 30
     test_runs: int = 5
-    epochs: int = 30
+    epochs: int = 20
+    #: at least this many optimiser steps (small training sets get more epochs), so a 5-run
+    #: model is trained to convergence like a 25-run one ("until it hardly changes").
+    min_steps: int = 300
     augment: int = 10
     lr: float = 1e-3
     batch_size: int = 32
@@ -54,7 +58,6 @@ class CalibrationConfig:
     cross_tasks: tuple[str, ...] = ("P1", "P2", "G1", "G2", "R1")
     cross_size: int = 25
     seed: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if max(self.sizes) + self.test_runs > self.runs:
@@ -93,16 +96,19 @@ def _dataset(config: CalibrationConfig, store: RunStore, task: str, split: int,
                         stats=stats)
 
 
-def _train(config: CalibrationConfig, data: Any, seed: int) -> Any:
+def _train(config: CalibrationConfig, data: Any, seed: int) -> tuple[Any, float]:
+    """A fresh CNN trained on ``data``; returns it and its last-epoch training accuracy."""
     import torch
 
     from kcfed.nn import FaultCNN, train_epochs
 
     torch.manual_seed(seed)
     model = FaultCNN()
-    train_epochs(model, data.x_train, data.y_train, epochs=config.epochs, lr=config.lr,
-                 batch_size=config.batch_size, seed=seed)
-    return model
+    steps_per_epoch = math.ceil(len(data.x_train) / config.batch_size)
+    epochs = max(config.epochs, math.ceil(config.min_steps / steps_per_epoch))
+    stats = train_epochs(model, data.x_train, data.y_train, epochs=epochs, lr=config.lr,
+                         batch_size=config.batch_size, seed=seed)
+    return model, float(stats["accuracy"])
 
 
 def run_calibration(
@@ -117,11 +123,12 @@ def run_calibration(
     """Simulate (cached under ``cache``), train and test; return (and write to ``out``) a report.
 
     The report holds ``baseline[task][size]`` = list of test accuracies (one per split),
-    ``baseline_mean[size]`` and, if asked, ``cross[source][target]`` accuracies.
+    ``baseline_mean[size]``, ``confusion[task][size]`` (4 × 4 counts, rows = true state) and, if
+    asked, ``cross[source][target]`` accuracies.
     """
     import torch
 
-    from kcfed.nn import evaluate
+    from kcfed.nn import evaluate, predict_proba
 
     torch.set_num_threads(1)
     tasks = list(dict.fromkeys([*config.tasks, *(config.cross_tasks if config.cross else ())]))
@@ -141,20 +148,32 @@ def run_calibration(
             progress(done, total)
 
     baseline: dict[str, dict[str, list[float]]] = {}
+    confusion: dict[str, dict[str, list[list[int]]]] = {}
+    train_acc: dict[str, dict[str, list[float]]] = {}
     for task in config.tasks:
-        baseline[task] = {}
+        baseline[task], confusion[task], train_acc[task] = {}, {}, {}
         for size in config.sizes:
-            accs = []
+            accs, fits = [], []
+            counts = np.zeros((len(STATES), len(STATES)), dtype=np.int64)
             for split in range(config.splits):
                 data = _dataset(config, store, task, split, size)
-                model = _train(config, data, seed=config.seed * 1000 + split)
+                model, fit = _train(config, data, seed=config.seed * 1000 + split)
+                fits.append(round(fit, 4))
                 accs.append(round(evaluate(model, data.x_test, data.y_test)[1], 4))
+                pred = predict_proba(model, data.x_test).argmax(1)
+                np.add.at(counts, (data.y_test, pred), 1)
                 tick()
             baseline[task][str(size)] = accs
+            train_acc[task][str(size)] = fits
+            confusion[task][str(size)] = counts.tolist()
     report: dict[str, Any] = {
         "config": asdict(config),
         "sim_params": params.to_dict(),
         "baseline": baseline,
+        "train_accuracy": train_acc,
+        "confusion": confusion,
+        "confusion_axes": "rows: true state, columns: predicted, in STATES order; test images "
+                          "summed over splits",
         "baseline_mean": {
             str(size): round(float(np.mean([baseline[t][str(size)] for t in config.tasks])), 4)
             for size in config.sizes
@@ -164,18 +183,34 @@ def run_calibration(
         targets = {t: _dataset(config, store, t, 0, config.cross_size) for t in config.cross_tasks}
         cross: dict[str, dict[str, float]] = {}
         for src in config.cross_tasks:
-            model = _train(config, targets[src], seed=config.seed * 1000 + 99)
+            model, _ = _train(config, targets[src], seed=config.seed * 1000 + 99)
             # Each target is scored with its own train-split statistics (see module docstring).
             cross[src] = {dst: round(evaluate(model, d.x_test, d.y_test)[1], 4)
                           for dst, d in targets.items()}
             tick()
         report["cross"] = cross
+        report["cross_summary"] = _cross_summary(cross)
         report["cross_normalisation"] = "target's own training-split statistics"
     if out is not None:
         path = Path(out)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(report, indent=1) + "\n")
     return report
+
+
+def _cross_summary(cross: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Per source task: mean accuracy on itself, on its family's other variants, per family."""
+    out: dict[str, dict[str, float]] = {}
+    for src, row in cross.items():
+        fam = get_task(src).family
+        groups: dict[str, list[float]] = {"self": [row[src]]}
+        for dst, acc in row.items():
+            if dst == src:
+                continue
+            g = "family" if get_task(dst).family == fam else get_task(dst).family
+            groups.setdefault(g, []).append(acc)
+        out[src] = {g: round(float(np.mean(v)), 4) for g, v in groups.items()}
+    return out
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -196,4 +231,9 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append("       " + "".join(f"{n:>7}" for n in names))
         for src in names:
             lines.append(f"{src:<7}" + "".join(f"{cross[src][d]:>7.3f}" for d in names))
+        lines.append("")
+        lines.append("per source: mean accuracy on itself / its family's other variants / "
+                     "each other family")
+        for src, groups in report.get("cross_summary", {}).items():
+            lines.append(f"{src:<7}" + "  ".join(f"{g}={a:.3f}" for g, a in groups.items()))
     return "\n".join(lines)

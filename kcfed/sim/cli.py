@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from kcfed.sim.params import SimParams
+
+if TYPE_CHECKING:
+    from rich.progress import Progress
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="pybullet simulator of robotic assembly faults for kcfed.")
@@ -58,7 +61,7 @@ def _tasks(text: str) -> list[str]:
         raise typer.BadParameter(str(exc), param_hint="--tasks") from exc
 
 
-def _progress_bar(description: str):  # type: ignore[no-untyped-def]
+def _progress_bar() -> Progress:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     return Progress("[progress.description]{task.description}", BarColumn(),
@@ -93,7 +96,7 @@ def generate(
     names = _tasks(tasks)
     if fmt not in ("npz", "csv"):
         raise typer.BadParameter("must be npz or csv", param_hint="--format")
-    with _progress_bar("simulating") as bar:
+    with _progress_bar() as bar:
         job = bar.add_task("simulating", total=None)
         try:
             folders = run_generate(
@@ -129,15 +132,13 @@ def show(
     """Draw one run of each state of a task (12 channels and the 36×36 images) to a PNG."""
     from kcfed.sim.physics import Simulator, run_seed
     from kcfed.sim.plot import plot_states
-    from kcfed.sim.tasks import STATES
+    from kcfed.sim.tasks import STATES, get_task
 
     params = parse_params(param)
-    spec = _tasks(task)
-    if len(spec) != 1:
+    names = _tasks(task)
+    if len(names) != 1:
         raise typer.BadParameter("name one task", param_hint="--task")
-    from kcfed.sim.tasks import get_task
-
-    t = get_task(spec[0])
+    t = get_task(names[0])
     with Simulator() as sim:
         runs = {s: sim.run(t, s, params, run_seed(seed, t.name, s, run)) for s in STATES}
     typer.echo(str(plot_states(runs, out, title=f"{t.name} run {run} (seed {seed})")))
@@ -148,12 +149,13 @@ def calibrate(
     out: Annotated[Path, typer.Option(help="JSON file for the results.")] = Path(
         "calibration.json"),
     tasks: Annotated[str, typer.Option(help="Tasks for the 5/15/25-run baseline.")] = "P1,G1,R1",
-    sizes: Annotated[str, typer.Option(help="Train runs per state to compare.")] = "5,15,25",
+    sizes: Annotated[str, typer.Option(help="Train runs per state to compare.")] = "5,25",
     splits: Annotated[int, typer.Option(min=1, help="Random splits per size.")] = 2,
-    epochs: Annotated[int, typer.Option(min=1, help="Training epochs per model.")] = 30,
+    epochs: Annotated[int, typer.Option(min=1, help="Training epochs per model (at least).")]
+    = 20,
     cross: Annotated[bool, typer.Option(help="Also the cross-task matrix.")] = True,
     full: Annotated[bool, typer.Option(
-        help="The full calibration: all 12 tasks, 3 splits, a 12-task cross matrix.")] = False,
+        help="All 12 tasks, sizes 5,15,25, 3 splits, a 12-task cross matrix.")] = False,
     cache: Annotated[Path, typer.Option(help="Where simulated runs are cached.")] = Path(
         "factories"),
     seed: SeedOpt = 0,
@@ -169,11 +171,12 @@ def calibrate(
     except ValueError as exc:
         raise typer.BadParameter("comma-separated integers", param_hint="--sizes") from exc
     config = CalibrationConfig(
-        tasks=tuple(_tasks("all" if full else tasks)), sizes=tuple(size_list),
+        tasks=tuple(_tasks("all" if full else tasks)),
+        sizes=(5, 15, 25) if full else tuple(size_list),
         splits=3 if full else splits, epochs=epochs, cross=cross,
         cross_tasks=tuple(_tasks("all")) if full else ("P1", "P2", "G1", "G2", "R1"),
         seed=seed)
-    with _progress_bar("calibrating") as bar:
+    with _progress_bar() as bar:
         job = bar.add_task("calibrating", total=None)
         report = run_calibration(
             config, params, cache=cache, workers=workers, out=out,

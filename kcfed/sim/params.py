@@ -46,15 +46,15 @@ class SimParams:
     """
 
     #: σ of Gaussian sensor noise added to each recorded joint torque (N·m).
-    torque_noise: float = 1.0
+    torque_noise: float = 2.0
     #: σ of Gaussian encoder noise added to each recorded joint position (rad).
     position_noise: float = 2e-4
     #: σ of the robot's horizontal position error (m), per axis, applied to the whole commanded
-    #: path; compare with the radial clearances (0.15–0.3 mm).
-    xy_error: float = 2.5e-4
+    #: path; compare with the radial clearances (0.15–0.45 mm).
+    xy_error: float = 3.0e-4
     #: σ of the robot's vertical position error (m) applied to the commanded path; compare with
     #: the 2 mm press past the seat.
-    z_error: float = 1.0e-3
+    z_error: float = 1.5e-3
     #: range of the workpiece tilt about the tool centre point in the ``tilt`` state (degrees).
     tilt_min: float = 1.0
     tilt_max: float = 4.0

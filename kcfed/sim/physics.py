@@ -8,10 +8,12 @@ The controller (one per task, shared by its four states) is a guarded, position-
 insertion, run at every step as damped-least-squares IK to a straight-down flange target followed
 by ``POSITION_CONTROL`` with the URDF effort limits as forces (so a jammed arm saturates):
 
-1. hold above the entry surface (the part's weight is on the wrist),
+1. hold above the entry surface (the part's weight is on the wrist); rings are first carried
+   sideways onto the post's axis (``traverse``),
 2. approach fast, then move down at the insertion speed until the vertical contact force on
    the part reaches ``guard_force`` or the planned bottom (seat − press) is reached,
-3. press ``press_depth`` further past the point of contact (bounded by the planned bottom),
+3. press ``press_depth`` further past the point of contact (bounded by the planned bottom);
+   gears are turned about the tool axis while they go down (``spin``), as when meshing,
 4. dwell, 5. retract twice as fast to the start height, hold.
 
 The four states use this same controller:
@@ -243,12 +245,13 @@ class Simulator:
         z_start = max(task.entry_z, task.seat_z + h) + _CLEAR + h + draw.err_z
         z_bottom = task.seat_z + h - params.press_depth + draw.err_z
 
-        def flange(z_tcp: float) -> list[float]:
-            return [tcp_x, tcp_y, z_tcp + task.grasp]
+        def flange(z_tcp: float, y_off: float = 0.0) -> list[float]:
+            return [tcp_x, tcp_y + y_off, z_tcp + task.grasp]
 
         # Start pose: converge IK from the default configuration, then reset the joints there.
         for _ in range(4):
-            q0 = p.calculateInverseKinematics(robot, _EE_LINK, flange(z_start), _DOWN,
+            q0 = p.calculateInverseKinematics(robot, _EE_LINK, flange(z_start, task.traverse),
+                                              _DOWN,
                                               maxNumIterations=100, residualThreshold=1e-9,
                                               physicsClientId=c)
             for j, q in zip(_JOINTS, q0, strict=True):
@@ -256,7 +259,8 @@ class Simulator:
 
         part = -1
         if state != "missing":
-            part = self._grasp_part(robot, task, state, draw, (tcp_x, tcp_y, z_start))
+            part = self._grasp_part(robot, task, state, draw,
+                                    (tcp_x, tcp_y + task.traverse, z_start))
         contact_bodies = [part] if part >= 0 else []
         if state == "repeated":
             seated = p.createMultiBody(task.mass, _compound(c, _part_shapes(task)), -1,
@@ -265,15 +269,22 @@ class Simulator:
 
         speed = task.speed * draw.speed_scale
         phase, phase_t, z_cmd, z_press = "hold", 0.0, z_start, z_bottom
+        y_off, yaw = task.traverse, 0.0
         rows: list[list[float]] = []
         info: dict[str, float] = {"contact_height": math.nan}
         self.last_info = info
         for step in range(_MAX_STEPS):
             if phase == "hold" and phase_t >= _HOLD_START:
-                phase, phase_t = "approach", 0.0
+                phase, phase_t = ("traverse" if y_off > 0 else "approach"), 0.0
+            elif phase == "traverse":
+                y_off -= _APPROACH_SPEEDUP * speed * min(1.0, phase_t / _RAMP) * _DT
+                if y_off <= 0.0:
+                    y_off, phase, phase_t = 0.0, "approach", 0.0
             elif phase in ("approach", "insert"):
                 if phase == "approach" and z_cmd <= z_near:
                     phase = "insert"
+                if phase == "insert":
+                    yaw += task.spin * _DT
                 fast = _APPROACH_SPEEDUP if phase == "approach" else 1.0
                 z_cmd -= fast * speed * min(1.0, phase_t / _RAMP) * _DT
                 if self._contact_force_z(contact_bodies) >= params.guard_force:
@@ -284,19 +295,22 @@ class Simulator:
                     z_cmd, phase, phase_t = z_bottom, "dwell", 0.0
             elif phase == "press":
                 z_cmd -= speed * _DT
+                yaw += task.spin * _DT
                 if z_cmd <= z_press:
                     z_cmd, phase, phase_t = z_press, "dwell", 0.0
             elif phase == "dwell" and phase_t >= _DWELL * draw.dwell_scale:
                 phase, phase_t = "retract", 0.0
             elif phase == "retract":
                 z_cmd += 2.0 * speed * min(1.0, phase_t / _RAMP) * _DT
+                yaw = max(0.0, yaw - 2.0 * task.spin * _DT)
                 if z_cmd >= z_start:
                     z_cmd, phase, phase_t = z_start, "end", 0.0
             elif phase == "end" and phase_t >= _HOLD_END and step * _DT >= _MIN_DURATION:
                 break
             phase_t += _DT
 
-            q_target = p.calculateInverseKinematics(robot, _EE_LINK, flange(z_cmd), _DOWN,
+            orn = _DOWN if yaw == 0.0 else p.getQuaternionFromEuler((math.pi, 0.0, yaw))
+            q_target = p.calculateInverseKinematics(robot, _EE_LINK, flange(z_cmd, y_off), orn,
                                                     maxNumIterations=_IK_ITERATIONS,
                                                     physicsClientId=c)
             p.setJointMotorControlArray(robot, _JOINTS, p.POSITION_CONTROL,

@@ -19,11 +19,11 @@ _COLOURS = {"normal": "tab:green", "tilt": "tab:orange", "repeated": "tab:red",
 
 def _images(runs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """One 36 × 36 image per state, normalised with the stats of the runs shown."""
-    from kcfed.data import ChannelStats, images_from_data
+    from kcfed.data import STD_FLOOR, ChannelStats, images_from_data
 
     allx = np.concatenate(list(runs.values())).astype(np.float64)
     mean, std = allx.mean(0), allx.std(0)
-    std = np.maximum(std, 1e-3 * np.maximum(1.0, np.abs(mean)))
+    std = np.maximum(std, STD_FLOOR * np.maximum(1.0, np.abs(mean)))
     stats = ChannelStats(mean=mean.astype(np.float32), std=std.astype(np.float32))
     rng = np.random.default_rng(0)
     return {s: images_from_data(d, stats, draws=1, rng=rng)[0, 0] for s, d in runs.items()}

@@ -5,10 +5,12 @@
 - **Ring** R1–R4: a thin ring is slid down a long post and seats on the base.
 
 Variants differ in size, shape, clearance, mass and depth ("slight but decisive variants"), so
-their contact physics differ, not only their label. Each family has its own station (where the
-fixture stands), grasp (where the tool centre point is on the part) and stroke; within a family
-the station is shared. Geometry is built only from primitive shapes (a mesh collider's margin
-eats sub-millimetre clearances) in compounds of at most 16 shapes.
+their contact physics differ, not only their label. Each family has its own station (where
+the fixture stands), grasp (where the tool centre point is on the part), stroke and motion
+(gears are turned while they go down, rings are carried sideways onto the post first); within
+a family these are shared, so variants of a family look alike to a model and families do not.
+Geometry is built only from primitive shapes (a mesh collider's margin eats sub-millimetre
+clearances) in compounds of at most 16 shapes.
 
 All lengths are in metres, masses in kg.
 """
@@ -67,6 +69,10 @@ class TaskSpec:
     #: the ``tilt`` state's angle is SimParams' tilt range × this: thin parts (gears, rings)
     #: self-align at the angles that jam a long peg, so they are held more askew.
     tilt_scale: float = 1.0
+    #: gears: tool rotation about its axis during insertion and press (rad/s), unwound on retract.
+    spin: float = 0.0
+    #: rings: sideways carry (m) onto the post's axis before the descent.
+    traverse: float = 0.0
 
     @property
     def entry_z(self) -> float:
@@ -89,11 +95,14 @@ class TaskSpec:
 GEAR_SHOULDER_HEIGHT = 0.010
 
 _PEG = dict(family="peg", station=(0.40, -0.14), base_z=0.02, teeth=0, inner=0.0,
-            tcp_radius=0.0, grasp=0.035, approach=0.012, speed=0.020)
+            tcp_radius=0.0, grasp=0.035, approach=0.012, speed=0.020,
+            tilt_scale=0.5)
 _GEAR = dict(family="gear", station=(0.42, 0.12), base_z=0.03, tcp_radius=0.0, grasp=0.045,
-             approach=0.010, speed=0.016, tilt_scale=2.0)
+             approach=0.010, speed=0.016, tilt_scale=2.0,
+             spin=1.0)
 _RING = dict(family="ring", station=(0.30, 0.28), base_z=0.01, teeth=0, grasp=0.030,
-             approach=0.008, speed=0.030, tilt_scale=3.5)
+             approach=0.008, speed=0.030, tilt_scale=3.5,
+             traverse=0.06)
 
 TASKS: dict[str, TaskSpec] = {
     t.name: t
@@ -107,13 +116,13 @@ TASKS: dict[str, TaskSpec] = {
         TaskSpec(name="P4", sides=0, outer=0.012, height=0.070, mass=0.25, friction=0.4,
                  clearance=0.30e-3, depth=0.030, **_PEG),
         TaskSpec(name="G1", sides=8, outer=0.030, inner=0.008, height=0.012, teeth=8,
-                 mass=0.20, friction=0.5, clearance=0.20e-3, depth=0.018, **_GEAR),
+                 mass=0.20, friction=0.5, clearance=0.40e-3, depth=0.026, **_GEAR),
         TaskSpec(name="G2", sides=8, outer=0.025, inner=0.007, height=0.010, teeth=6,
-                 mass=0.15, friction=0.5, clearance=0.15e-3, depth=0.015, **_GEAR),
+                 mass=0.15, friction=0.5, clearance=0.35e-3, depth=0.022, **_GEAR),
         TaskSpec(name="G3", sides=8, outer=0.036, inner=0.010, height=0.014, teeth=8,
-                 mass=0.30, friction=0.6, clearance=0.25e-3, depth=0.020, **_GEAR),
+                 mass=0.30, friction=0.6, clearance=0.45e-3, depth=0.028, **_GEAR),
         TaskSpec(name="G4", sides=6, outer=0.028, inner=0.008, height=0.012, teeth=6,
-                 mass=0.22, friction=0.45, clearance=0.30e-3, depth=0.018, **_GEAR),
+                 mass=0.22, friction=0.45, clearance=0.50e-3, depth=0.026, **_GEAR),
         TaskSpec(name="R1", sides=12, outer=0.028, inner=0.022, height=0.006, mass=0.08,
                  friction=0.4, clearance=0.30e-3, depth=0.040, tcp_radius=0.025, **_RING),
         TaskSpec(name="R2", sides=12, outer=0.034, inner=0.027, height=0.007, mass=0.10,
