@@ -56,8 +56,13 @@ def _align(n: int) -> int:
     return (n + ALIGN - 1) // ALIGN * ALIGN
 
 
-def encode(msg: pydantic.BaseModel) -> bytearray:
-    """Encode a message to one frame; each array is copied once into the result."""
+def encode(msg: pydantic.BaseModel) -> bytes:
+    """Encode a message to one frame; each array is copied once into the result.
+
+    The frame is assembled by one ``bytes.join`` over the header, the head, the padding and the
+    arrays' own buffers: one allocation, one copy of each array, no zero-filling first (a
+    ``bytearray`` of the frame's size, then copies into it, wrote every byte twice).
+    """
     arrays: list[tuple[np.ndarray, int]] = []
     cursor = 0
     end = 0
@@ -79,14 +84,19 @@ def encode(msg: pydantic.BaseModel) -> bytearray:
         raise TypeError(f"cannot encode {type(obj).__name__}")
 
     head = msgpack.packb(_plain(msg), use_bin_type=True, default=default)
-    base = _align(_HEADER.size + len(head))
-    buf = bytearray(base + end if arrays else _HEADER.size + len(head))
-    _HEADER.pack_into(buf, 0, MAGIC, len(head))
-    buf[_HEADER.size : _HEADER.size + len(head)] = head
-    for a, off in arrays:
-        if a.nbytes:
-            buf[base + off : base + off + a.nbytes] = memoryview(a.reshape(-1)).cast("B")
-    return buf
+    parts: list[Any] = [_HEADER.pack(MAGIC, len(head)), head]
+    if arrays:
+        base = _align(_HEADER.size + len(head))
+        pos = _HEADER.size + len(head)
+        for a, off in arrays:
+            if a.nbytes:
+                if base + off > pos:
+                    parts.append(bytes(base + off - pos))
+                parts.append(memoryview(a.reshape(-1)).cast("B"))
+                pos = base + off + a.nbytes
+        if base + end > pos:  # only zero-size arrays after the last bytes
+            parts.append(bytes(base + end - pos))
+    return b"".join(parts)
 
 
 def _plain(msg: pydantic.BaseModel) -> dict[str, Any]:

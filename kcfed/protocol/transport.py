@@ -6,14 +6,26 @@ below declare everything on a session they are given (they never open one) and u
 ``close``. Their zenoh callbacks only decode and enqueue; the work happens on the caller's thread.
 Publishers carrying models use ``CongestionControl.BLOCK`` and ``Reliability.RELIABLE``: zenoh's
 default (DROP) silently loses large messages.
+
+Large frames (:data:`SHM_MIN_BYTES` and up) are put from a zenoh shared-memory buffer
+(:class:`ShmPayloads`): to a peer on the same host zenoh then hands over the buffer instead of
+pushing the bytes through a socket (22 MB: 0.12 s → 0.03 s per round trip on loopback here), and
+to a remote peer, or one with shared memory disabled, it sends the bytes as usual. A frame sent
+to many clients is copied into shared memory once (:meth:`ZenohServerTransport.send_many`).
+Receivers copy the payload out at once (``to_bytes``) before decoding it, so a peer that keeps
+writing into its buffer cannot change a message after it was checked. Anything that goes wrong
+with shared memory (no ``/dev/shm`` room, pool full, a frame larger than the pool) falls back to a
+plain put.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -28,12 +40,15 @@ log = logging.getLogger(__name__)
 EventKind = Literal["joined", "left", "message", "rejected", "server_up", "server_down"]
 
 __all__ = [
+    "SHM_MIN_BYTES",
     "ClientTransport",
     "Event",
     "EventKind",
     "ServerTransport",
+    "ShmPayloads",
     "ZenohClientTransport",
     "ZenohServerTransport",
+    "shared_payloads",
 ]
 
 
@@ -118,6 +133,83 @@ def _decode_event(
     q.put(Event("message", cid, message=msg, key=key))
 
 
+SHM_MIN_BYTES = 1 << 20
+"""Frames at least this large go through shared memory (smaller ones gain nothing from it)."""
+_SHM_POOL_MIN = 64 << 20
+_SHM_DIR = "/dev/shm"
+
+
+class ShmPayloads:
+    """Turns large frames into zenoh shared-memory payloads, from one lazily created pool.
+
+    One instance (:func:`shared_payloads`) serves every transport of a process, so a process
+    with many sessions (a swarm of light clients) has one pool, not one each. The pool is sized
+    on the first large frame (four of it, at least 64 MiB) and only created if ``/dev/shm`` has
+    twice that free (a full tmpfs would crash the process when touched, not fail an
+    allocation). :meth:`payload` never blocks: a full pool, a frame larger than the pool or any
+    zenoh error gives back the frame itself for a plain put.
+    """
+
+    def __init__(self, enabled: bool = True, *, min_bytes: int = SHM_MIN_BYTES) -> None:
+        self.enabled = bool(enabled) and hasattr(zenoh, "shm")
+        self.min_bytes = int(min_bytes)
+        self.pool_bytes = 0
+        self.used = 0
+        self.fallbacks = 0
+        self._provider: Any = None
+        self._lock = threading.Lock()
+
+    def _pool(self, n: int) -> Any:
+        if self._provider is None and self.enabled:
+            size = max(_SHM_POOL_MIN, 4 * n)
+            try:
+                st = os.statvfs(_SHM_DIR)
+                room = st.f_bavail * st.f_frsize
+            except OSError:
+                room = 0
+            if room < 2 * size:
+                log.debug("no shared memory: %s has %d bytes free, need %d", _SHM_DIR, room,
+                          2 * size)
+                self.enabled = False
+                return None
+            self._provider = zenoh.shm.ShmProvider.default_backend(size)
+            self.pool_bytes = size
+        return self._provider
+
+    def payload(self, frame: bytes | bytearray | memoryview) -> Any:
+        """A ``zenoh.ZBytes`` in shared memory holding ``frame``, or ``frame`` itself."""
+        n = len(frame)
+        if not self.enabled or n < self.min_bytes:
+            return frame
+        try:
+            with self._lock:
+                provider = self._pool(n)
+                if provider is None or n > self.pool_bytes:
+                    self.fallbacks += 1
+                    return frame
+                buf = provider.alloc(n, policy=zenoh.shm.GarbageCollect())
+            buf[0:n] = frame if not isinstance(frame, memoryview) else bytes(frame)
+            self.used += 1
+            return zenoh.ZBytes(buf)
+        except Exception as exc:  # pool full, or no shared memory here: send it the plain way
+            self.fallbacks += 1
+            log.debug("frame of %d bytes not put through shared memory: %r", n, exc)
+            return frame
+
+
+_SHARED: ShmPayloads | None = None
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_payloads() -> ShmPayloads:
+    """The process's one :class:`ShmPayloads` (created on first use)."""
+    global _SHARED
+    with _SHARED_LOCK:
+        if _SHARED is None:
+            _SHARED = ShmPayloads()
+        return _SHARED
+
+
 def _model_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     return session.declare_publisher(
         key,
@@ -135,8 +227,10 @@ class ZenohServerTransport:
         keys: Keys,
         *,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        shm: bool = True,
     ) -> None:
         self.keys = keys
+        self.shm = shared_payloads() if shm else ShmPayloads(False)
         self._session = session
         self._q = _Queue()
         self._max = max_message_bytes
@@ -168,13 +262,26 @@ class ZenohServerTransport:
     def next_event(self, timeout: float) -> Event | None:
         return self._q.get(timeout)
 
-    def send(self, client_id: str, frame: bytes | bytearray) -> None:
+    def _publisher(self, client_id: str) -> zenoh.Publisher:
         key = self.keys.task(client_id)
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
                 pub = self._publishers[key] = _model_publisher(self._session, key)
-        pub.put(bytes(frame) if isinstance(frame, memoryview) else frame)
+        return pub
+
+    def send(self, client_id: str, frame: bytes | bytearray) -> None:
+        self.send_many([client_id], frame)
+
+    def send_many(self, client_ids: Sequence[str], frame: bytes | bytearray) -> None:
+        """Send one frame to several clients (copied into shared memory once, if large)."""
+        if not client_ids:
+            return
+        payload = self.shm.payload(frame)
+        if isinstance(payload, memoryview):
+            payload = bytes(payload)
+        for cid in client_ids:
+            self._publisher(cid).put(payload)
 
     def forget(self, client_id: str) -> None:
         """Drop the cached publisher of a client that left."""
@@ -205,9 +312,11 @@ class ZenohClientTransport:
         client_id: str,
         *,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        shm: bool = True,
     ) -> None:
         self.keys = keys
         self.client_id = client_id
+        self.shm = shared_payloads() if shm else ShmPayloads(False)
         self._q = _Queue()
         self._max = max_message_bytes
         self._declared: list[Any] = []
@@ -236,7 +345,7 @@ class ZenohClientTransport:
         self._hello.put(frame)
 
     def send_reply(self, frame: bytes | bytearray) -> None:
-        self._reply.put(frame)
+        self._reply.put(self.shm.payload(frame))
 
     def close(self) -> None:
         for obj in reversed(self._declared):

@@ -1,0 +1,177 @@
+"""A swarm: hundreds of light clients (many zenoh sessions per process) answering a round.
+
+    python bench/scale.py                            # 2, 200 and 500 clients
+    python bench/scale.py --clients 2,20 --hosts 2   # smoke
+
+The server (``run_server``, FedAvg, no federated evaluation) runs in its own process; the clients
+run in ``--hosts`` processes, each opening one zenoh session per client (client mode, connected
+to the server) and serving it with :func:`kcfed.client.app.run_client` on its own thread. Every
+client echoes a ``--size``-float32 model (default 100,000: 400 kB). Reported per swarm size:
+the time from the server's start to the end of the first round (all joined), s/round (median of
+``--rounds`` after the first), and the server's peak RSS (``VmHWM``) against the 2-client case:
+with streaming aggregation it should grow by a few model sizes, not by one model per client.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import machine, median, periods, save_json
+from bench.round_overhead import _free_port, _Procs, _wait
+
+__all__ = ["main", "run_swarm"]
+
+
+def _server(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from kcfed.server.app import run_server
+    from kcfed.server.strategy import FedAvg
+
+    t0 = time.perf_counter()
+    stamps: list[float] = []
+    rss: list[float] = []
+
+    def on_record(rec: dict[str, Any]) -> None:
+        if rec.get("event") == "round":
+            stamps.append(time.perf_counter())
+            rss.append(_self_hwm())
+
+    init = {"w": np.zeros(args.size, np.float32)}
+    before = _self_hwm()
+    run_server(FedAvg(initial_parameters=init, evaluate_every=0), num_rounds=args.rounds + 1,
+               min_clients=args.n, round_timeout=600, join_timeout=900,
+               listen=[f"tcp/127.0.0.1:{args.port}"], mode="router", on_record=on_record)
+    Path(args.out).write_text(json.dumps({
+        "start": t0, "stamps": stamps, "hwm_mb": rss, "hwm_before_mb": before,
+        "hwm_end_mb": _self_hwm(),
+    }))
+
+
+def _self_hwm() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return float(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _host(args: argparse.Namespace) -> None:
+    """Serve clients ``first .. first+count-1``, one zenoh session and thread each."""
+    from bench.echo_app import EchoClient
+    from kcfed.client.app import run_client
+    from kcfed.protocol.link import build_config, open_session
+
+    errors: list[str] = []
+
+    def serve(i: int) -> None:
+        cid = f"swarm{i:04d}"
+        try:
+            conf = build_config(mode="client", connect=[f"tcp/127.0.0.1:{args.port}"],
+                                connect_timeout_s=300)
+            with open_session(conf) as session:
+                run_client(EchoClient(size=args.size), client_id=cid, session=session,
+                           join_timeout=600)
+        except Exception as exc:  # report, keep the others going
+            errors.append(f"{cid}: {exc!r}")
+
+    threads = [threading.Thread(target=serve, args=(i,), daemon=True)
+               for i in range(args.first, args.first + args.count)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        print("\n".join(errors[:20]), file=sys.stderr)
+        sys.exit(1)
+
+
+def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path) -> dict[str, Any]:
+    """One swarm of ``n`` clients in ``hosts`` processes; timings and the server's memory."""
+    port, out = _free_port(), workdir / f"swarm-{n}.json"
+    procs = _Procs(workdir)
+    try:
+        server = procs.start("server", [
+            sys.executable, __file__, "--role", "server", "--port", str(port), "--n", str(n),
+            "--size", str(size), "--rounds", str(rounds), "--out", str(out),
+        ])  # fmt: skip
+        hosts = max(1, min(hosts, n))
+        per = -(-n // hosts)
+        for h in range(hosts):
+            first, count = h * per, min(per, n - h * per)
+            if count <= 0:
+                break
+            procs.start(f"host-{h}", [
+                sys.executable, __file__, "--role", "host", "--port", str(port),
+                "--first", str(first), "--count", str(count), "--size", str(size),
+            ])  # fmt: skip
+        _wait(server, 1800, procs, "server")
+    finally:
+        procs.stop()
+    rec = json.loads(out.read_text())
+    stamps = rec["stamps"]
+    return {
+        "clients": n,
+        "hosts": hosts,
+        "model_mb": size * 4 / 1e6,
+        "first_round_done_s": stamps[0] - rec["start"],
+        "s_per_round": median(periods(stamps, skip=0)),
+        "periods": periods(stamps, skip=0),
+        "server_peak_rss_mb": rec["hwm_end_mb"],
+        "server_rss_before_mb": rec["hwm_before_mb"],
+    }
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark; returns ``{"machine", "rows"}``."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--clients", default="2,200,500")
+    ap.add_argument("--hosts", type=int, default=5, help="client processes (sessions shared out)")
+    ap.add_argument("--size", type=int, default=100_000, help="model size, float32 values")
+    ap.add_argument("--rounds", type=int, default=3, help="timed rounds after the first")
+    ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--role", help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--first", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--count", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.role == "server":
+        _server(args)
+        return {}
+    if args.role == "host":
+        _host(args)
+        return {}
+    result: dict[str, Any] = {"machine": machine(), "rows": []}
+    print(f"# {result['machine']}")
+    print(f"{'clients':>8}{'hosts':>6}{'model MB':>9}{'1st round s':>12}{'s/round':>9}"
+          f"{'peak RSS MB':>12}{'vs 2 MB':>9}{'x model':>8}")
+    base = None
+    with tempfile.TemporaryDirectory(prefix="kcfed-scale-") as tmp:
+        for n in (int(x) for x in args.clients.split(",")):
+            work = Path(tmp) / f"n{n}"
+            work.mkdir()
+            row = run_swarm(n, args.hosts, args.size, args.rounds, work)
+            base = row["server_peak_rss_mb"] if base is None else base
+            row["growth_mb"] = row["server_peak_rss_mb"] - base
+            row["growth_models"] = row["growth_mb"] / row["model_mb"]
+            result["rows"].append(row)
+            print(f"{n:>8}{row['hosts']:>6}{row['model_mb']:>9.2f}"
+                  f"{row['first_round_done_s']:>12.2f}{row['s_per_round']:>9.3f}"
+                  f"{row['server_peak_rss_mb']:>12.1f}{row['growth_mb']:>9.1f}"
+                  f"{row['growth_models']:>8.1f}", flush=True)
+    return save_json(result, args.json)
+
+
+if __name__ == "__main__":
+    main()

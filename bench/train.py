@@ -1,0 +1,405 @@
+"""Training: the default client's throughput, and a 16-client training round against sequential
+work in one process and Flower's simulation engine, in the same run.
+
+    python bench/train.py                                  # everything (Flower if installed)
+    python bench/train.py --clients 2 --rounds 2 --systems seq,kcfed --images 40   # smoke
+
+Data: one synthetic factory folder per client (:func:`kcfed.data.write_synthetic_factory`, 13 runs
+per state, 10 train runs per state kept, 10 augmented images per run: 400 training images and
+120 test images per client). Each client is the default
+:class:`~kcfed.client.fault.FaultDiagnosisClient` (the paper's CNN, Adam, batch 32, one thread);
+one round is one ``fit`` per client: one local epoch plus the client's own evaluations (received
+model, train and test accuracy) and its A_max bookkeeping, the same call in every system:
+
+- ``throughput``: images/s of one local epoch (``train_epochs``) and of a whole ``fit``;
+- ``seq``: the 16 fits one after the other in one plain process (the work; ideal on C cores is
+  this divided by C);
+- ``kcfed``: ``run_server`` (FedAvg, no federated evaluation) and 16 client processes forked from
+  one warm parent that imported torch once (``--launch fork``, default), or 16 plain
+  ``kcfed-client --data`` processes (``kcfed-cli``), on loopback over zenoh;
+- ``flwr-sim`` / ``flwr-sim-2``: Flower's simulation engine (Ray, ``run_simulation``) with the same
+  client wrapped in a Flower ``ClientApp``: default resources (2 CPUs per client: one actor here)
+  and 1 CPU per client (two actors), in ``bench/.venv-flwr``.
+
+Reported: s/round (median period between round completions after the first round), the ratio to
+the ideal, the time from launch until every client is connected (and until the first round is
+done), and the peak PSS of all processes of the system (sampled every 0.25 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import (
+    child_env,
+    cnn_arrays,
+    flwr_python,
+    machine,
+    median,
+    periods,
+    pss_mb,
+    save_json,
+)
+from bench.round_overhead import _free_port, _Procs, _wait
+
+SYSTEMS = ("throughput", "seq", "kcfed", "kcfed-cli", "flwr-sim", "flwr-sim-2")
+RUNS_PER_STATE = 13
+TRAIN_RUNS = 10
+
+__all__ = ["main", "make_factories"]
+
+
+def make_factories(root: Path, n: int, runs_per_state: int = RUNS_PER_STATE) -> list[Path]:
+    """``n`` synthetic factory folders under ``root`` (seeded by index)."""
+    from kcfed.data import write_synthetic_factory
+
+    out = []
+    for i in range(n):
+        folder = root / f"factory{i:02d}"
+        if not (folder / "manifest.json").exists():
+            write_synthetic_factory(folder, runs_per_state=runs_per_state, seed=100 + i)
+        out.append(folder)
+    return out
+
+
+def _client(folder: Path, state: Path, train_runs: int) -> Any:
+    from kcfed.client.fault import FaultDiagnosisClient
+
+    return FaultDiagnosisClient(folder, train_runs=train_runs, state_dir=state, num_threads=1)
+
+
+# -- roles ----------------------------------------------------------------------------------
+def _role_throughput(args: argparse.Namespace) -> None:
+    import torch
+
+    from kcfed.nn import FaultCNN, train_epochs
+
+    c = _client(Path(args.folders[0]), Path(args.out).parent / "tp-state", args.train_runs)
+    ds = c.dataset
+    model = FaultCNN()
+    epoch = []
+    for rep in range(args.repeats):
+        t0 = time.perf_counter()
+        train_epochs(model, ds.x_train, ds.y_train, epochs=1, lr=1e-3, batch_size=32, seed=rep)
+        epoch.append(time.perf_counter() - t0)
+    params = c.get_parameters({})
+    fit = []
+    for rep in range(args.repeats):
+        t0 = time.perf_counter()
+        c.fit(params, {"local_epochs": 1, "server_round": rep + 1})
+        fit.append(time.perf_counter() - t0)
+    n = len(ds.y_train)
+    Path(args.out).write_text(json.dumps({
+        "images": n, "threads": torch.get_num_threads(), "epoch_s": median(epoch),
+        "fit_s": median(fit), "images_per_s": n / median(epoch),
+        "fit_images_per_s": n / median(fit),
+    }))
+
+
+def _role_seq(args: argparse.Namespace) -> None:
+    t0 = time.perf_counter()
+    root = Path(args.out).parent
+    clients = [_client(Path(f), root / f"seq-state-{i}", args.train_runs)
+               for i, f in enumerate(args.folders)]
+    load = time.perf_counter() - t0
+    params = {k: v.copy() for k, v in cnn_arrays(256).items()}
+    stamps = [time.perf_counter()]
+    for r in range(args.rounds):
+        for c in clients:
+            c.fit(params, {"local_epochs": 1, "server_round": r + 1})
+        stamps.append(time.perf_counter())
+    Path(args.out).write_text(json.dumps({"load_s": load, "stamps": stamps}))
+
+
+class _ReadyLog(logging.Handler):
+    """Stamps the moment the engine logs that ``n`` clients are ready."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n = n
+        self.stamp: float | None = None
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if self.stamp is None and "connected (%d ready)" in str(record.msg):
+            if record.args and record.args[-1] >= self.n:  # type: ignore[index,operator]
+                self.stamp = time.monotonic()
+
+
+def _role_server(args: argparse.Namespace) -> None:
+    from kcfed.server.app import run_server
+    from kcfed.server.strategy import FedAvg
+
+    ready = _ReadyLog(args.n)
+    eng = logging.getLogger("kcfed.server.engine")
+    eng.addHandler(ready)
+    eng.setLevel(logging.INFO)
+    stamps: list[float] = []
+
+    def on_record(rec: dict[str, Any]) -> None:
+        if rec.get("event") == "round":
+            stamps.append(time.monotonic())
+
+    strategy = FedAvg(initial_parameters=cnn_arrays(256), evaluate_every=0)
+    run_server(strategy, num_rounds=args.rounds, min_clients=args.n, round_timeout=900,
+               join_timeout=600, listen=[f"tcp/127.0.0.1:{args.port}"], mode="router",
+               on_record=on_record)
+    Path(args.out).write_text(json.dumps({"ready": ready.stamp, "stamps": stamps}))
+
+
+def _role_fork_host(args: argparse.Namespace) -> None:
+    """Import torch and kcfed once, then fork one client process per folder."""
+    import torch  # noqa: F401  (imported once, shared copy-on-write by the children)
+
+    import kcfed.client.app
+    import kcfed.client.fault
+
+    root = Path(args.out).parent
+    pids = []
+    for i, folder in enumerate(args.folders):
+        pid = os.fork()
+        if pid == 0:  # the child: its own data, its own zenoh session
+            code = 1
+            try:
+                client = _client(Path(folder), root / f"kcfed-state-{i}", args.train_runs)
+                kcfed.client.app.run_client(client, client_id=f"trainer{i:02d}",
+                                            connect=[f"tcp/127.0.0.1:{args.port}"],
+                                            join_timeout=300)
+                code = 0
+            except BaseException as exc:
+                print(f"client {i}: {exc!r}", file=sys.stderr, flush=True)
+            finally:
+                os._exit(code)
+        pids.append(pid)
+    failed = 0
+    for pid in pids:
+        _, status = os.waitpid(pid, 0)
+        failed += os.waitstatus_to_exitcode(status) != 0
+    sys.exit(1 if failed else 0)
+
+
+# -- Flower simulation (runs in bench/.venv-flwr) ---------------------------------------------
+_FLWR_CLIENTS: dict[int, Any] = {}
+
+
+def _role_flwr_sim(args: argparse.Namespace) -> None:
+    import numpy as np
+    from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
+    from flwr.clientapp import ClientApp
+    from flwr.serverapp import Grid, ServerApp
+    from flwr.serverapp.strategy import FedAvg
+    from flwr.simulation import run_simulation
+
+    folders, train_runs = list(args.folders), args.train_runs
+    state_root = str(Path(args.out).parent / "flwr-state")
+    stamps: list[float] = []
+    names = list(cnn_arrays(256))
+
+    class TimedFedAvg(FedAvg):
+        def aggregate_train(self, server_round, replies):  # type: ignore[no-untyped-def]
+            res = super().aggregate_train(server_round, replies)
+            stamps.append(time.monotonic())
+            return res
+
+    client_app = ClientApp()
+
+    @client_app.train()
+    def train(msg: Message, context: Context) -> Message:
+        pid = int(context.node_config["partition-id"])
+        if pid not in _FLWR_CLIENTS:  # data loaded once per actor, as a kcfed client does
+            _FLWR_CLIENTS[pid] = _client(Path(folders[pid]), Path(state_root) / str(pid),
+                                         train_runs)
+        c = _FLWR_CLIENTS[pid]
+        arrays = msg.content["arrays"].to_numpy_ndarrays()
+        params = {k: np.asarray(a, dtype=np.float32) for k, a in zip(names, arrays, strict=True)}
+        new, n, _ = c.fit(params, {"local_epochs": 1, "server_round": 1})
+        content = RecordDict({"arrays": ArrayRecord([new[k] for k in names]),
+                              "metrics": MetricRecord({"num-examples": n})})
+        return Message(content=content, reply_to=msg)
+
+    server_app = ServerApp()
+
+    @server_app.main()
+    def main(grid: Grid, context: Context) -> None:
+        strategy = TimedFedAvg(fraction_train=1.0, fraction_evaluate=0.0,
+                               min_train_nodes=len(folders), min_available_nodes=len(folders))
+        init = ArrayRecord(list(cnn_arrays(256).values()))
+        strategy.start(grid=grid, initial_arrays=init, num_rounds=args.rounds)
+
+    backend = {"client_resources": {"num_cpus": args.cpus_per_client, "num_gpus": 0.0}}
+    run_simulation(server_app=server_app, client_app=client_app,
+                   num_supernodes=len(folders), backend_config=backend)
+    Path(args.out).write_text(json.dumps({"stamps": stamps}))
+
+
+# -- driver ---------------------------------------------------------------------------------------
+class _PssSampler:
+    """Peak of the summed PSS of some processes and all their descendants."""
+
+    def __init__(self, procs: _Procs, interval: float = 0.25) -> None:
+        self.procs, self.interval, self.peak = procs, interval, 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        import psutil
+
+        while not self._stop.is_set():
+            pids: set[int] = set()
+            for p in list(self.procs.procs):
+                try:
+                    root = psutil.Process(p.pid)
+                    pids.add(root.pid)
+                    pids.update(c.pid for c in root.children(recursive=True))
+                except psutil.Error:
+                    continue
+            self.peak = max(self.peak, pss_mb(sorted(pids)))
+            self._stop.wait(self.interval)
+
+    def __enter__(self) -> _PssSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work: Path,
+                flwr_py: str | None) -> dict[str, Any]:
+    out = work / "out.json"
+    common = ["--folders", *map(str, folders), "--train-runs", str(args.train_runs),
+              "--out", str(out)]
+    procs = _Procs(work)
+    t0 = time.monotonic()
+    row: dict[str, Any] = {"system": system, "clients": len(folders)}
+    with _PssSampler(procs) as pss:
+        try:
+            if system == "throughput":
+                p = procs.start(system, [sys.executable, __file__, "--role", "throughput",
+                                         "--repeats", str(args.repeats), *common])
+                _wait(p, 900, procs, system)
+                row.update(json.loads(out.read_text()))
+            elif system == "seq":
+                p = procs.start(system, [sys.executable, __file__, "--role", "seq", "--rounds",
+                                         str(args.rounds), *common])
+                _wait(p, 3600, procs, system)
+                rec = json.loads(out.read_text())
+                row["load_s"] = rec["load_s"]
+                row["periods"] = periods(rec["stamps"], skip=0)
+            elif system in ("kcfed", "kcfed-cli"):
+                port = _free_port()
+                server = procs.start("server", [
+                    sys.executable, __file__, "--role", "server", "--port", str(port),
+                    "--n", str(len(folders)), "--rounds", str(args.rounds + 1), *common])
+                if system == "kcfed":
+                    procs.start("fork-host", [sys.executable, __file__, "--role", "fork-host",
+                                              "--port", str(port), *common])
+                else:
+                    for i, f in enumerate(folders):
+                        procs.start(f"client-{i}", [
+                            sys.executable, "-m", "kcfed.client.cli", "--data", str(f),
+                            "--train-runs", str(args.train_runs), "--id", f"trainer{i:02d}",
+                            "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"])
+                _wait(server, 3600, procs, "server")
+                rec = json.loads(out.read_text())
+                row["ready_s"] = rec["ready"] - t0 if rec["ready"] else None
+                row["first_round_done_s"] = rec["stamps"][0] - t0
+                row["periods"] = periods(rec["stamps"], skip=0)
+            else:
+                assert flwr_py is not None
+                cpus = 2 if system == "flwr-sim" else 1
+                p = procs.start(system, [
+                    flwr_py, __file__, "--role", "flwr-sim", "--rounds", str(args.rounds + 1),
+                    "--cpus-per-client", str(cpus), *common], env=child_env(RAY_DEDUP_LOGS="0"))
+                _wait(p, 3600, procs, system)
+                rec = json.loads(out.read_text())
+                row["first_round_done_s"] = rec["stamps"][0] - t0
+                row["periods"] = periods(rec["stamps"], skip=0)
+        finally:
+            procs.stop()
+    row["peak_pss_mb"] = pss.peak
+    row["wall_s"] = time.monotonic() - t0
+    if "periods" in row:
+        row["s_per_round"] = median(row["periods"])
+    return row
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark; returns ``{"machine", "rows"}``."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--clients", type=int, default=16)
+    ap.add_argument("--rounds", type=int, default=3, help="timed rounds (after the first)")
+    ap.add_argument("--repeats", type=int, default=3, help="throughput repeats")
+    ap.add_argument("--train-runs", type=int, default=TRAIN_RUNS, help="train runs per state")
+    ap.add_argument("--runs-per-state", type=int, default=RUNS_PER_STATE)
+    ap.add_argument("--systems", default=",".join(SYSTEMS))
+    ap.add_argument("--setup-flwr", action="store_true")
+    ap.add_argument("--data", help="where the factory folders go (default: a temporary folder)")
+    ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--role", help=argparse.SUPPRESS)
+    ap.add_argument("--folders", nargs="*", default=[], help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--cpus-per-client", type=float, default=2.0, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    roles = {"throughput": _role_throughput, "seq": _role_seq, "server": _role_server,
+             "fork-host": _role_fork_host, "flwr-sim": _role_flwr_sim}
+    if args.role:
+        roles[args.role](args)
+        return {}
+    systems = [s for s in args.systems.split(",") if s]
+    flwr_py = flwr_python(args.setup_flwr) if any(s.startswith("flwr") for s in systems) else None
+    if flwr_py is None:
+        skipped = [s for s in systems if s.startswith("flwr")]
+        if skipped:
+            print(f"flwr not available: skipping {skipped}", file=sys.stderr)
+        systems = [s for s in systems if not s.startswith("flwr")]
+    result: dict[str, Any] = {"machine": machine(), "cores": os.cpu_count(), "rows": []}
+    print(f"# {result['machine']}")
+    with tempfile.TemporaryDirectory(prefix="kcfed-train-") as tmp:
+        root = Path(args.data) if args.data else Path(tmp) / "factories"
+        folders = make_factories(root, args.clients, args.runs_per_state)
+        seq = None
+        print(f"{'system':<12}{'s/round':>9}{'x ideal':>9}{'ready s':>9}{'1st round s':>12}"
+              f"{'peak PSS MB':>12}  notes")
+        for system in systems:
+            work = Path(tmp) / system
+            work.mkdir()
+            try:
+                row = _run_system(system, args, folders, work, flwr_py)
+            except Exception as exc:
+                row = {"system": system, "error": f"{type(exc).__name__}: {exc}"[:3000]}
+            if system == "seq" and "s_per_round" in row:
+                seq = row["s_per_round"]
+            if seq and "s_per_round" in row:
+                row["ideal_s"] = seq / (os.cpu_count() or 1)
+                row["x_ideal"] = row["s_per_round"] / row["ideal_s"]
+            result["rows"].append(row)
+            note = row.get("error", "")
+            if system == "throughput" and not note:
+                note = (f"{row['images_per_s']:.0f} images/s one epoch,"
+                        f" {row['fit_images_per_s']:.0f} images/s whole fit"
+                        f" ({row['images']} images, {row['threads']} thread)")
+            print(f"{system:<12}{row.get('s_per_round', float('nan')):>9.2f}"
+                  f"{row.get('x_ideal', float('nan')):>9.2f}"
+                  f"{row.get('ready_s') or float('nan'):>9.2f}"
+                  f"{row.get('first_round_done_s', float('nan')):>12.2f}"
+                  f"{row.get('peak_pss_mb', float('nan')):>12.0f}  {note[:300]}", flush=True)
+    return save_json(result, args.json)
+
+
+if __name__ == "__main__":
+    main()

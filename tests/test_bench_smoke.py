@@ -1,0 +1,271 @@
+"""The benchmarks' fast paths are correct, and every benchmark still runs (at a tiny size).
+
+No figure is checked here: timings belong in ``bench/RESULTS.md``, not in a test. The Flower
+parts run only where ``bench/.venv-flwr`` has flwr (CI does not need it).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from kcfed.protocol import codec
+from kcfed.protocol.codec import decode, encode
+from kcfed.protocol.keys import Keys
+from kcfed.protocol.messages import ModelResult, Reply, Status, Task
+from kcfed.protocol.transport import (
+    SHM_MIN_BYTES,
+    ShmPayloads,
+    ZenohClientTransport,
+    ZenohServerTransport,
+)
+from kcfed.server.engine import _all_finite
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from bench import codec as bench_codec  # noqa: E402
+from bench import round_overhead, scale, train  # noqa: E402
+from bench.common import cnn_arrays, flwr_python  # noqa: E402
+
+HAVE_FLWR = flwr_python() is not None
+needs_flwr = pytest.mark.skipif(not HAVE_FLWR, reason="flwr not installed in bench/.venv-flwr")
+
+
+# -- the codec's encoder: bit for bit the frame the previous (bytearray) encoder wrote ----------
+def _reference_encode(msg: Any) -> bytes:
+    """The encoder before the single-join fast path: a zeroed bytearray, arrays copied in."""
+    arrays: list[tuple[np.ndarray, int]] = []
+    state = {"cursor": 0, "end": 0}
+
+    def default(obj: Any) -> Any:
+        if isinstance(obj, np.ndarray):
+            a = obj if obj.flags.c_contiguous else np.ascontiguousarray(obj).reshape(obj.shape)
+            off = state["cursor"]
+            state["end"] = off + a.nbytes
+            state["cursor"] = codec._align(state["end"])
+            arrays.append((a, off))
+            meta = msgpack.packb([a.dtype.str, list(a.shape), off, a.nbytes], use_bin_type=True)
+            return msgpack.ExtType(codec.ARRAY_EXT, meta)
+        if isinstance(obj, np.generic):
+            return obj.item()
+        raise TypeError(type(obj).__name__)
+
+    head = msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True, default=default)
+    size = struct.calcsize("<4sI")
+    base = codec._align(size + len(head))
+    buf = bytearray(base + state["end"] if arrays else size + len(head))
+    struct.pack_into("<4sI", buf, 0, codec.MAGIC, len(head))
+    buf[size : size + len(head)] = head
+    for a, off in arrays:
+        if a.nbytes:
+            buf[base + off : base + off + a.nbytes] = memoryview(a.reshape(-1)).cast("B")
+    return bytes(buf)
+
+
+def _task(models: dict[str, dict[str, np.ndarray]]) -> Task:
+    return Task(task_id="t", server_round=1, op="fit", models=models, config={"k": 1},
+                timeout_s=5.0)
+
+
+RNG = np.random.default_rng(7)
+CASES = {
+    "cnn": {"m": cnn_arrays(256)},
+    "no arrays": {},
+    "zero-size first and last": {"m": {"a": np.zeros(0, np.float32),
+                                       "b": RNG.standard_normal(5).astype(np.float32),
+                                       "c": np.zeros((0, 3), np.float64)}},
+    "only zero-size": {"m": {"a": np.zeros(0, np.float32)}},
+    "0-d, odd sizes, dtypes": {"m": {"s": np.array(3.5, np.float64),
+                                     "i": np.arange(7, dtype=np.int64),
+                                     "h": np.ones(3, np.float16),
+                                     "u": np.arange(5, dtype=np.uint8)}},
+    "non-contiguous": {"m": {"t": RNG.standard_normal((6, 4)).astype(np.float32).T,
+                             "s": np.arange(20, dtype=np.float32)[::3]},
+                       "n": {"x": np.full((2, 2), -0.0, np.float32)}},
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_encode_is_bit_for_bit_the_reference_frame(name: str) -> None:
+    msg = _task(CASES[name])
+    frame = encode(msg)
+    assert frame == _reference_encode(msg)
+    back = decode(frame)
+    for model, arrays in CASES[name].items():
+        for k, a in arrays.items():
+            got = back.models[model][k]
+            assert got.dtype == a.dtype and got.shape == a.shape
+            assert got.tobytes() == np.ascontiguousarray(a).tobytes()
+            assert not got.flags.writeable
+
+
+def test_encode_reply_and_status_match_the_reference() -> None:
+    reply = Reply(task_id="t", server_round=2, client_id="c", op="fit",
+                  results={"m": ModelResult(num_examples=3, arrays=cnn_arrays(256, seed=3),
+                                            arrays_kind="delta")})
+    status = Status(server_id="s", state="running", server_round=1, num_rounds=2, num_clients=0)
+    for msg in (reply, status):
+        assert encode(msg) == _reference_encode(msg)
+
+
+# -- the engine's finite check: the same answer as np.isfinite(a).all() ----------------------
+def _finite_cases() -> list[np.ndarray]:
+    out = []
+    for dt in (np.float32, np.float64, np.float16):
+        base = RNG.standard_normal(1000).astype(dt)
+        out.append(base)
+        for bad in (np.nan, np.inf, -np.inf):
+            for pos in (0, 500, 999):
+                a = base.copy()
+                a[pos] = bad
+                out.append(a)
+        out.append(np.zeros(0, dt))
+        out.append(np.full((3, 3), np.finfo(dt).max, dt))  # squares overflow: exact check
+    both = RNG.standard_normal(10).astype(np.float32)
+    both[2], both[7] = np.inf, -np.inf  # +inf and -inf: no cancellation in a sum of squares
+    out.append(both)
+    out.append(np.array([1 + 2j, np.inf], np.complex64))
+    out.append(np.array(np.nan, np.float32))
+    return out
+
+
+@pytest.mark.parametrize("i", range(len(_finite_cases())))
+def test_all_finite_matches_numpy(i: int) -> None:
+    a = _finite_cases()[i]
+    assert _all_finite(a) == bool(np.isfinite(a).all())
+
+
+# -- shared memory payloads ---------------------------------------------------------------------
+def test_shm_payloads_small_disabled_and_too_large_fall_back() -> None:
+    small = b"x" * 100
+    assert ShmPayloads().payload(small) is small
+    big = bytes(SHM_MIN_BYTES + 5)
+    assert ShmPayloads(False).payload(big) is big
+    shm = ShmPayloads(min_bytes=1)
+    first = shm.payload(b"abc" * 1000)
+    if not shm.enabled:
+        pytest.skip("no shared memory on this machine")
+    assert isinstance(first, zenoh.ZBytes) and first.to_bytes() == b"abc" * 1000
+    huge = bytearray(shm.pool_bytes + 1)
+    assert shm.payload(huge) is huge and shm.fallbacks == 1
+
+
+def _session(mode: str, port: int) -> zenoh.Session:
+    from kcfed.protocol.link import build_config, open_session
+
+    ep = [f"tcp/127.0.0.1:{port}"]
+    if mode == "router":
+        return open_session(build_config(mode="router", listen=ep))
+    return open_session(build_config(mode="client", connect=ep, connect_timeout_s=5))
+
+
+def _next_message(t: Any, timeout: float = 10.0) -> Any:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        ev = t.next_event(0.2)
+        if ev is not None and ev.kind == "message":
+            return ev
+        if ev is not None and ev.kind == "rejected":
+            raise AssertionError(ev)
+    raise AssertionError("no message")
+
+
+def test_large_frames_through_shared_memory_arrive_bit_for_bit() -> None:
+    port = round_overhead._free_port()
+    keys = Keys("shmtest")
+    arrays = cnn_arrays(256, seed=11)  # 2.5 MB: over SHM_MIN_BYTES
+    with _session("router", port) as s0, _session("client", port) as s1, \
+            _session("client", port) as s2:
+        server = ZenohServerTransport(s0, keys)
+        clients = [ZenohClientTransport(s, keys, f"c{i}") for i, s in enumerate((s1, s2))]
+        try:
+            time.sleep(0.5)  # subscriptions propagate
+            frame = encode(_task({"m": arrays}))
+            server.send_many(["c0", "c1"], frame)
+            for c in clients:
+                got = _next_message(c).message.models["m"]
+                assert {k: v.tobytes() for k, v in got.items()} == {
+                    k: v.tobytes() for k, v in arrays.items()}
+            reply = Reply(task_id="t", server_round=1, client_id="c0", op="fit",
+                          results={"m": ModelResult(num_examples=1, arrays=arrays,
+                                                    arrays_kind="delta")})
+            clients[0].send_reply(encode(reply))
+            ev = _next_message(server)
+            assert ev.client_id == "c0"
+            assert ev.message.results["m"].arrays["fc1.weight"].tobytes() == \
+                arrays["fc1.weight"].tobytes()
+            assert server.shm.used >= 1 or not server.shm.enabled
+        finally:
+            for c in clients:
+                c.close()
+            server.close()
+
+
+# -- the benchmarks themselves, tiny ------------------------------------------------------------
+def _ok(rows: list[dict[str, Any]], key: str) -> None:
+    assert rows
+    for r in rows:
+        assert not r.get("error"), r.get("error")
+        assert math.isfinite(r[key]) and r[key] > 0, r
+
+
+def test_codec_bench_runs() -> None:
+    res = bench_codec.main(["--sizes", "cnn", "--repeats", "2", "--no-flwr"])
+    _ok(res["rows"], "encode")
+    assert res["rows"][0]["frame_bytes"] >= res["rows"][0]["nbytes"]
+
+
+@pytest.mark.slow
+def test_round_overhead_bench_runs(tmp_path: Path) -> None:
+    res = round_overhead.main(["--clients", "2", "--sizes", "cnn", "--rounds", "2",
+                               "--systems", "kcfed,tcp", "--json", str(tmp_path / "r.json")])
+    _ok(res["rows"], "median_s")
+    assert {r["system"] for r in res["rows"]} == {"kcfed", "tcp"}
+    assert all(len(r["periods"]) == 2 for r in res["rows"])
+
+
+@needs_flwr
+@pytest.mark.slow
+def test_round_overhead_bench_runs_flower() -> None:
+    res = round_overhead.main(["--clients", "2", "--sizes", "cnn", "--rounds", "1",
+                               "--deploy-rounds", "1", "--systems", "flwr-grpc,flwr-deploy"])
+    _ok(res["rows"], "median_s")
+
+
+@pytest.mark.slow
+def test_scale_bench_runs() -> None:
+    res = scale.main(["--clients", "2,12", "--hosts", "2", "--rounds", "1", "--size", "1000"])
+    _ok(res["rows"], "s_per_round")
+    assert [r["clients"] for r in res["rows"]] == [2, 12]
+
+
+@pytest.mark.slow
+def test_train_bench_runs(tmp_path: Path) -> None:
+    res = train.main(["--clients", "2", "--rounds", "1", "--repeats", "1", "--runs-per-state",
+                      "4", "--train-runs", "2", "--systems", "throughput,seq,kcfed",
+                      "--data", str(tmp_path / "data")])
+    rows = {r["system"]: r for r in res["rows"]}
+    assert not any(r.get("error") for r in rows.values()), rows
+    assert rows["throughput"]["images_per_s"] > 0
+    assert rows["seq"]["s_per_round"] > 0 and rows["kcfed"]["s_per_round"] > 0
+    assert rows["kcfed"]["ready_s"] is not None and rows["kcfed"]["peak_pss_mb"] > 0
+
+
+@needs_flwr
+@pytest.mark.slow
+def test_train_bench_runs_flower(tmp_path: Path) -> None:
+    res = train.main(["--clients", "2", "--rounds", "1", "--runs-per-state", "4",
+                      "--train-runs", "2", "--systems", "flwr-sim-2",
+                      "--data", str(tmp_path / "data")])
+    _ok(res["rows"], "s_per_round")
