@@ -42,6 +42,7 @@ def run_server(
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     lease_ms: int | None = None,
     on_record: Callable[[dict[str, Any]], None] | None = None,
+    monitor: Callable[[dict[str, Any]], None] | None = None,
     session: Session | None = None,
 ) -> dict[str, Arrays]:
     """Run a federation and return the final global model(s) by name.
@@ -52,6 +53,8 @@ def run_server(
     registry (KCFed's knowledge) is ``registry_dir``, by default ``<state_dir>/base-models``.
     ``lease_ms`` is the zenoh lease this server announces: how soon *clients* see a frozen server
     gone (a frozen client is seen gone after the lease the client announces: its ``--lease-ms``).
+    ``on_record`` gets every metrics record, ``monitor`` the engine's live snapshots
+    (:meth:`RoundEngine.snapshot`; what the dashboard shows).
     """
     strat = load_strategy(strategy, strategy_args)
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
@@ -83,6 +86,7 @@ def run_server(
             strategy_spec=spec,
             on_record=on_record,
             registry=registry,
+            monitor=monitor,
         )
         return engine.run()
     finally:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +152,17 @@ def main_command(
         help="Zenoh lease, ms: how soon clients see this server gone if frozen [10000].",
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    dashboard: str = typer.Option(
+        None, "--dashboard", help="Serve a live read-only dashboard on HOST:PORT (e.g."
+        " 127.0.0.1:8080; port 0 picks one)."
+    ),
+    dashboard_token: str = typer.Option(
+        None, "--dashboard-token", envvar="KCFED_DASHBOARD_TOKEN",
+        help="Token the dashboard's data needs (required off loopback); open ?token=...",
+    ),
+    dashboard_linger: float = typer.Option(
+        0.0, "--dashboard-linger", min=0, help="Seconds the dashboard stays up after the run."
+    ),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
 ) -> None:
     """Run a federation: wait for clients, run rounds, checkpoint into --state."""
@@ -172,32 +184,76 @@ def main_command(
             usrpwd_file=usrpwd_file, acl=acl, user=user, password=password,
         )  # fmt: skip
     display = _Display(rounds, progress)
-    with user_errors(), display.progress:
-        models = run_server(
-            strategy,
-            strategy_args=args,
-            num_rounds=rounds,
-            min_clients=min_clients,
-            round_timeout=round_timeout,
-            join_timeout=join_timeout,
-            state_dir=state,
-            registry_dir=registry,
-            keep_checkpoints=keep_checkpoints,
-            listen=listen or (["tcp/127.0.0.1:7447"] if not connect else []),
-            connect=connect or [],
-            mode=mode,
-            federation=federation,
-            config_file=str(config) if config else None,
-            zenoh_overrides=zenoh_overrides,
-            max_message_bytes=int(max_message_mb * 1024 * 1024),
-            lease_ms=lease_ms,
-            on_record=display,
-        )
+    on_record: Any = display
+    monitor = dash = None
+    if dashboard is not None:
+        from kcfed.cli_common import fail
+        from kcfed.server.dashboard import LiveStatus, start_dashboard
+
+        live = LiveStatus(federation=federation)
+        try:
+            dash = start_dashboard(dashboard, live, token=dashboard_token)
+        except (ValueError, OSError) as exc:
+            fail(f"--dashboard {dashboard}: {exc}")
+        typer.echo(f"dashboard: {dash.url}" + ("?token=..." if dashboard_token else ""))
+
+        def on_record(record: dict[str, Any]) -> None:
+            live.on_record(record)
+            display(record)
+
+        monitor = live.on_engine
+    try:
+        with user_errors(), display.progress:
+            models = run_server(
+                strategy,
+                strategy_args=args,
+                num_rounds=rounds,
+                min_clients=min_clients,
+                round_timeout=round_timeout,
+                join_timeout=join_timeout,
+                state_dir=state,
+                registry_dir=registry,
+                keep_checkpoints=keep_checkpoints,
+                listen=listen or (["tcp/127.0.0.1:7447"] if not connect else []),
+                connect=connect or [],
+                mode=mode,
+                federation=federation,
+                config_file=str(config) if config else None,
+                zenoh_overrides=zenoh_overrides,
+                max_message_bytes=int(max_message_mb * 1024 * 1024),
+                lease_ms=lease_ms,
+                on_record=on_record,
+                monitor=monitor,
+            )
+        if dash is not None and dashboard_linger > 0:
+            typer.echo(f"dashboard stays up {dashboard_linger:g} s more (Ctrl-C to stop)")
+            with user_errors():
+                time.sleep(dashboard_linger)
+    finally:
+        if dash is not None:
+            dash.close()
     where = f" in {state}" if state else ""
     sizes = ", ".join(
         f"{m}: {sum(a.size for a in arrs.values())} parameters" for m, arrs in models.items()
     )
     typer.echo(f"federation finished; final model{where} ({sizes})")
+
+
+@app.command("report")
+def report_command(
+    state: Path = typer.Option(..., "--state", help="The server's state folder."),
+    out: Path = typer.Option(Path("report.html"), "--out", "-o", help="The HTML file to write."),
+    registry: Path = typer.Option(
+        None, "--registry", help="Base-model registry folder [default: <state>/base-models]."
+    ),
+    title: str = typer.Option(None, "--title", help="Page title."),
+) -> None:
+    """Write one self-contained HTML report of a federation from its state folder."""
+    from kcfed.server.report import build_report
+
+    with user_errors():
+        path = build_report(state, out, registry_dir=registry, title=title)
+    typer.echo(f"report written to {path}")
 
 
 base_app = typer.Typer(

@@ -76,6 +76,9 @@ class RoundEngine:
         state: where checkpoints and the metrics log go; a folder with a completed round is
             resumed from.
         on_record: called with every metrics record (progress display).
+        monitor: called, on the engine's thread, with :meth:`snapshot` whenever membership,
+            the phase of a round or its deadline change (at most every 0.2 s for rejections):
+            the live dashboard's feed. It must be quick and must not raise.
     """
 
     def __init__(
@@ -93,6 +96,7 @@ class RoundEngine:
         on_record: Callable[[dict[str, Any]], None] | None = None,
         poll_interval: float = 0.25,
         registry: BaseModelStore | None = None,
+        monitor: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         if num_rounds < 1:
             raise ValueError(f"num_rounds must be >= 1, got {num_rounds}")
@@ -124,6 +128,11 @@ class RoundEngine:
         self._closed_tasks: set[str] = set()
         self._round_rejections: Counter[str] = Counter()
         self._state_name = "waiting"
+        self.monitor = monitor
+        self._phase = "waiting"
+        self._deadline: float | None = None  # wall-clock end of the current exchange
+        self._notified = 0.0
+        self._dirty = False
 
     # -- membership --------------------------------------------------------------------------
     @property
@@ -131,9 +140,50 @@ class RoundEngine:
         """Clients that are alive (liveliness token) and have said hello, sorted."""
         return sorted(self.alive & self.greeted)
 
+    def snapshot(self) -> dict[str, Any]:
+        """What the engine knows now (copies): membership, round, phase, deadline, counters."""
+        return {
+            "time": time.time(),
+            "server_id": self.server_id,
+            "strategy": self.strategy_spec,
+            "state": self._state_name,
+            "phase": self._phase,
+            "round": self.current_round,
+            "num_rounds": self.num_rounds,
+            "min_clients": self.min_clients,
+            "round_timeout": self.round_timeout,
+            "deadline": self._deadline,
+            "alive": sorted(self.alive),
+            "ready": self.ready,
+            "pending": sorted({p.client_id for p in self._pending.values()}),
+            "rejections": dict(self.rejections),
+            "failures": dict(self.failures),
+        }
+
+    def _notify(self, force: bool = True) -> None:
+        if self.monitor is None:
+            return
+        now = time.monotonic()
+        if not force and now - self._notified < 0.2:
+            self._dirty = True
+            return
+        self._notified, self._dirty = now, False
+        try:
+            self.monitor(self.snapshot())
+        except Exception as exc:  # a broken monitor must not stop the federation
+            log.warning("monitor failed: %r; disabled", exc)
+            self.monitor = None
+
+    def _next_event(self, timeout: float) -> Event | None:
+        ev = self.transport.next_event(timeout)
+        if self._dirty:
+            self._notify(force=False)
+        return ev
+
     def _reject(self, reason: str, detail: str, client_id: str | None, key: str = "") -> None:
         self.rejections[reason] += 1
         self._round_rejections[reason] += 1
+        self._notify(force=False)
         self._warn(reason, "rejected a message from %s (%s): %s", client_id or key or "?", reason,
                    detail)
 
@@ -150,6 +200,7 @@ class RoundEngine:
             self.alive.add(cid)
             if cid in self.greeted and not was_ready:
                 self._welcome(cid, new=True)
+            self._notify()
         elif ev.kind == "left" and cid:
             self.alive.discard(cid)
             self.greeted.discard(cid)
@@ -160,6 +211,7 @@ class RoundEngine:
                 if p.client_id == cid:
                     self._fail(key, "disconnected", "its liveliness token went away", failures)
             log.info("client %s left (%d ready)", cid, len(self.ready))
+            self._notify()
         elif ev.kind == "rejected":
             self._reject(ev.reason, ev.detail, cid, ev.key)
         elif ev.kind == "message":
@@ -178,6 +230,8 @@ class RoundEngine:
             self.greeted.add(cid)
             if cid in self.alive:
                 self._welcome(cid, new=new)
+            if new:
+                self._notify()
         elif isinstance(msg, Reply):
             self._handle_reply(msg, cid, results, failures)
         elif isinstance(msg, ErrorMsg):
@@ -199,6 +253,7 @@ class RoundEngine:
         self._failed.add(key)
         self.failures[reason] += 1
         failures.append(Failure(p.client_id, p.op, reason, detail))  # type: ignore[arg-type]
+        self._notify(force=False)
         log.warning("client %s failed %s: %s (%s)", p.client_id, p.op, reason, detail)
 
     def _handle_reply(
@@ -262,7 +317,7 @@ class RoundEngine:
         end = time.monotonic() + timeout
         while True:
             left = end - time.monotonic()
-            ev = self.transport.next_event(max(0.0, min(left, self.poll_interval)))
+            ev = self._next_event(max(0.0, min(left, self.poll_interval)))
             if ev is not None:
                 self._handle(ev, [], [])
             if left <= 0:
@@ -292,7 +347,6 @@ class RoundEngine:
                 for m, arrays in msg.models.items()
             }
             ready = set(self.ready)
-            targets: list[str] = []
             for cid in t.client_ids:
                 if cid not in ready:
                     self.failures["not_connected"] += 1
@@ -301,25 +355,25 @@ class RoundEngine:
                 self._pending[(task_id, cid)] = _Pending(
                     task_id, cid, t.op, server_round, sent, time.monotonic()
                 )
-                targets.append(cid)
-            send_many = getattr(self.transport, "send_many", None)
-            if callable(send_many):  # one copy into shared memory for the whole group
-                send_many(targets, frame)
-            else:
-                for cid in targets:
-                    self.transport.send(cid, frame)
+                self.transport.send(cid, frame)
             del frame
         deadline = time.monotonic() + self.round_timeout
+        self._phase = tasks[0].op if tasks else self._phase
+        self._deadline = time.time() + self.round_timeout
+        self._notify()
         while self._pending:
             left = deadline - time.monotonic()
             if left <= 0:
                 break
-            ev = self.transport.next_event(min(left, self.poll_interval))
+            ev = self._next_event(min(left, self.poll_interval))
             if ev is not None:
                 self._handle(ev, results, failures)
         for key in list(self._pending):
             self._fail(key, "timeout", f"no reply within {self.round_timeout:g} s", failures)
         self._closed_tasks.update(task_ids)
+        self._deadline = None
+        self._phase = "aggregating"
+        self._notify()
         return results, failures
 
     def wait_for_clients(self, n: int, timeout: float) -> list[str]:
@@ -337,7 +391,7 @@ class RoundEngine:
             if now - last_status > 2.0:
                 self._publish_status("waiting")
                 last_status = now
-            ev = self.transport.next_event(min(deadline - now, self.poll_interval))
+            ev = self._next_event(min(deadline - now, self.poll_interval))
             if ev is not None:
                 self._handle(ev, [], [])
         return self.ready
@@ -351,7 +405,12 @@ class RoundEngine:
             self.pump(interval)
 
     def _publish_status(self, state: str) -> None:
+        changed = state != self._state_name
         self._state_name = state
+        if state != "running":
+            self._phase = state
+        if changed or state == "running":
+            self._notify()
         msg = Status(
             server_id=self.server_id,
             state=state,  # type: ignore[arg-type]
@@ -579,22 +638,6 @@ def _check_results(msg: Reply, p: _Pending) -> tuple[str, str] | None:
         elif not r.arrays:
             return "models", f"{model}: no parameters returned"
         for name, a in r.arrays.items():
-            if a.dtype.kind in "fc" and not _all_finite(a):
+            if a.dtype.kind in "fc" and not np.isfinite(a).all():
                 return "nonfinite", f"{model}/{name} has NaN or Inf values"
     return None
-
-
-def _all_finite(a: np.ndarray) -> bool:
-    """Whether every value of ``a`` is finite.
-
-    Fast path for float32/float64: ``dot(a, a)`` is a sum of squares, so it is NaN or Inf if any
-    value is (no cancellation) and one BLAS pass tells; only when it is not finite (a bad value,
-    or squares too large for the dtype) is the exact element-wise check run.
-    """
-    if a.dtype in (np.float32, np.float64) and a.size:
-        flat = a.reshape(-1)
-        with np.errstate(over="ignore", invalid="ignore"):
-            square_sum = float(np.dot(flat, flat))
-        if math.isfinite(square_sum):
-            return True
-    return bool(np.isfinite(a).all())

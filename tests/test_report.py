@@ -1,0 +1,155 @@
+"""The federation report: one self-contained HTML page from a server's state folder."""
+
+from __future__ import annotations
+
+import re
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from kcfed.protocol import ModelResult, Reply, Task
+from kcfed.server import MemoryTransport, RoundEngine, ServerState
+from kcfed.server.cli import app
+from kcfed.server.registry import BaseModelRegistry
+from kcfed.server.report import FederationView, build_report, read_records, round_summary
+from kcfed.server.strategy import KCFed
+from kcfed.sim.launcher import Federation
+
+runner = CliRunner()
+
+
+def toy(cid: str, target: float, *, bad_shape_round: int | None = None):
+    """A client of one array ``w`` whose accuracy is exp(-|w - target|)."""
+
+    def handler(task: Task) -> Reply | None:
+        results = {}
+        if task.op == "get_parameters":  # KAM asks for the best model
+            results["best"] = ModelResult(num_examples=0, arrays_kind="parameters",
+                                          arrays={"w": np.full(3, target, np.float32)})
+        for name, arrays in task.models.items():
+            w = float(np.mean(arrays["w"])) if "w" in arrays else 0.0
+            acc = float(np.exp(-abs(w - target)))
+            if task.op == "evaluate":
+                results[name] = ModelResult(num_examples=10, loss=1 - acc,
+                                            metrics={"accuracy": acc})
+            else:
+                shape = (2,) if task.server_round == bad_shape_round else arrays["w"].shape
+                new = w + 0.5 * (target - w)
+                results[name] = ModelResult(
+                    num_examples=10, arrays_kind="delta",
+                    arrays={"w": np.full(shape, 0.5 * (target - w), np.float32)},
+                    metrics={"test_accuracy": float(np.exp(-abs(new - target))),
+                             "best_test_accuracy": float(np.exp(-abs(new - target)))})
+        return Reply(task_id=task.task_id, server_round=task.server_round, client_id=cid,
+                     op=task.op, results=results)
+
+    return handler
+
+
+def silent(task: Task) -> None:
+    return None
+
+
+@pytest.fixture
+def kcfed_state(tmp_path: Path) -> Path:
+    """A state folder written by the real engine: KCFed over the in-memory transport, with a
+    newcomer (Tag 0, KAM), a wrong-shape reply, a client that never answers, a garbage frame."""
+    state = tmp_path / "state"
+    reg = BaseModelRegistry(state / "base-models")
+    reg.add("P2", {"w": np.full(3, 2.0, np.float32)}, {"origin": "prior", "task": "P2",
+                                                       "accuracy": 0.93, "note": "reference"})
+    reg.add("G2", {"w": np.full(3, 4.0, np.float32)}, {"origin": "prior", "task": "G2"})
+    t = MemoryTransport()
+    for cid, target in (("p1", 2.0), ("p2", 2.2), ("p3", 1.9), ("g1", 4.0), ("g2", 4.1),
+                        ("g3", 3.8), ("r1", 2.95)):
+        t.add_client(cid, toy(cid, target, bad_shape_round=2 if cid == "g3" else None))
+    t.add_client("mute", silent)
+    strategy = KCFed(patience=10, threshold_rule="loo", evaluate_every=1)
+    eng = RoundEngine(strategy, t, num_rounds=3, min_clients=8, round_timeout=0.3,
+                      join_timeout=2, registry=reg, state=ServerState(state))
+    t.inject("p1", b"not a kcfed frame")
+    eng.run()
+    return state
+
+
+def test_round_summary_and_view_from_a_real_engine(kcfed_state: Path) -> None:
+    bases = list(BaseModelRegistry(kcfed_state / "base-models").entries())
+    assert bases[:2] == ["P2", "G2"] and "kam-r1" in bases
+    view = FederationView(read_records(kcfed_state), bases=bases)
+    assert [r["round"] for r in view.rounds] == [1, 2, 3]
+    scm = view.scm()
+    assert {c: r["cluster"] for c, r in scm.items()} == {
+        "p1": "P2", "p2": "P2", "p3": "P2", "r1": "P2", "g1": "G2", "g2": "G2", "g3": "G2"}
+    assert scm["r1"]["tag"] == 0 and scm["p1"]["tag"] == 1
+    assert set(scm["p1"]["acc"]) == {"P2", "G2"} and view.base_order() == ["P2", "G2"]
+    first = view.rounds[0]
+    assert first["accuracy_source"] == "evaluate" and set(first["accuracy"]) == {"P2", "G2"}
+    assert view.membership()["g1"] == "G2"
+    assert view.totals("failures")["timeout"] >= 3  # the mute client, every exchange
+    assert view.totals("failures")["shape"] == 1  # g3's wrong-shape reply in round 2
+    assert view.totals("rejections")["not_msgpack"] == 1
+    # a round without federated evaluation falls back to the clients' test accuracy
+    s = round_summary({"round": 1, "fit_clients": {"a": {"model": "global", "num_examples": 1,
+                                                         "test_accuracy": 0.5}}})
+    assert s["accuracy"] == {"global": 0.5} and s["accuracy_source"] == "fit"
+
+
+def _check_page(page: str) -> None:
+    assert page.startswith("<!doctype html>")
+    # self-contained: no script, no outside resource; plots are inline PNGs
+    assert "<script" not in page and not re.search(r'(src|href)="(https?:)?//', page)
+    assert len(re.findall(r'src="data:image/png;base64,[A-Za-z0-9+/=]+"', page)) >= 2
+
+
+def test_report_builds_from_the_state_folder(kcfed_state: Path, tmp_path: Path) -> None:
+    out = build_report(kcfed_state, tmp_path / "r" / "report.html")
+    page = out.read_text()
+    _check_page(page)
+    for text in ("acc on P2", "acc on G2", "0 (new)", "kam-r1", "reference", "prior",
+                 "timeout", "no reply before the round", "shape", "not_msgpack",
+                 "the paper&#x27;s Fig. 6 view", "rounds completed"):
+        assert text in page, text
+    assert page.count("<img") == 3  # accuracy, SCM scatter (Fig. 6), failures per round
+    assert "<td>r1</td><td>P2</td><td class=\"tag0\">" in page.replace("'", '"')
+    res = runner.invoke(app, ["report", "--state", str(kcfed_state), "--out",
+                              str(tmp_path / "cli.html"), "--title", "<b>x</b>"])
+    assert res.exit_code == 0, res.output
+    assert "&lt;b&gt;x&lt;/b&gt;" in (tmp_path / "cli.html").read_text()  # escaped
+    res = runner.invoke(app, ["report", "--state", str(tmp_path / "nope")])
+    assert res.exit_code == 1 and "state folder does not exist" in res.output
+    (tmp_path / "empty").mkdir()
+    res = runner.invoke(app, ["report", "--state", str(tmp_path / "empty")])
+    assert res.exit_code == 1 and "no metrics log" in res.output
+
+
+@pytest.mark.slow
+def test_report_of_a_real_kcfed_federation_over_zenoh(fed: Federation, tmp_path: Path) -> None:
+    """Server and six toy clients as processes over zenoh; one SIGKILLed mid-run."""
+    state = tmp_path / "state"
+    reg = BaseModelRegistry(state / "base-models")
+    reg.add("A", {"w": np.full(1000, 2.0, np.float32)}, {"origin": "prior", "task": "A"})
+    reg.add("B", {"w": np.full(1000, 4.0, np.float32)}, {"origin": "prior", "task": "B"})
+    fed.start_server(strategy="kcfed", rounds=4, min_clients=5, state=state, round_timeout=30,
+                     join_timeout=60, extra=["--strategy-arg", "threshold_rule=loo",
+                                             "--strategy-arg", "evaluate_every=1"])
+    for name, target in (("a1", 2.0), ("a2", 2.3), ("a3", 1.8), ("b1", 4.0), ("b2", 3.7),
+                         ("n1", 2.9)):
+        fed.start_client(name, app="apps:make_client",
+                         extra=["--app-arg", f"target={target}", "--app-arg", "delay=0.3"])
+    victim = fed.procs["a3"]
+    deadline = time.monotonic() + 60
+    while "round 2: fit" not in victim.output() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    victim.signal(signal.SIGKILL)
+    fed.wait_server(timeout=120)
+    page = build_report(state, tmp_path / "report.html").read_text()
+    _check_page(page)
+    for text in ("acc on A", "acc on B", "a1", "n1", "kam", "disconnected"):
+        assert text in page, text
+    view = FederationView(read_records(state))
+    assert view.scm()["a1"]["cluster"] == "A" and view.scm()["b1"]["cluster"] == "B"
+    assert view.totals("failures")["disconnected"] >= 1
