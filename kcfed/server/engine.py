@@ -347,6 +347,7 @@ class RoundEngine:
                 for m, arrays in msg.models.items()
             }
             ready = set(self.ready)
+            targets: list[str] = []
             for cid in t.client_ids:
                 if cid not in ready:
                     self.failures["not_connected"] += 1
@@ -355,7 +356,13 @@ class RoundEngine:
                 self._pending[(task_id, cid)] = _Pending(
                     task_id, cid, t.op, server_round, sent, time.monotonic()
                 )
-                self.transport.send(cid, frame)
+                targets.append(cid)
+            send_many = getattr(self.transport, "send_many", None)
+            if callable(send_many):  # one copy into shared memory for the whole group
+                send_many(targets, frame)
+            else:
+                for cid in targets:
+                    self.transport.send(cid, frame)
             del frame
         deadline = time.monotonic() + self.round_timeout
         self._phase = tasks[0].op if tasks else self._phase
@@ -638,6 +645,22 @@ def _check_results(msg: Reply, p: _Pending) -> tuple[str, str] | None:
         elif not r.arrays:
             return "models", f"{model}: no parameters returned"
         for name, a in r.arrays.items():
-            if a.dtype.kind in "fc" and not np.isfinite(a).all():
+            if a.dtype.kind in "fc" and not _all_finite(a):
                 return "nonfinite", f"{model}/{name} has NaN or Inf values"
     return None
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    """Whether every value of ``a`` is finite.
+
+    Fast path for float32/float64: ``dot(a, a)`` is a sum of squares, so it is NaN or Inf if any
+    value is (no cancellation) and one BLAS pass tells; only when it is not finite (a bad value,
+    or squares too large for the dtype) is the exact element-wise check run.
+    """
+    if a.dtype in (np.float32, np.float64) and a.size:
+        flat = a.reshape(-1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            square_sum = float(np.dot(flat, flat))
+        if math.isfinite(square_sum):
+            return True
+    return bool(np.isfinite(a).all())
