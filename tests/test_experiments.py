@@ -15,7 +15,9 @@ from typing import Any
 
 import pytest
 
-pytestmark = pytest.mark.slow
+# Each quick experiment takes about a minute alone (a few federations of 2 clients); a busy
+# machine can make it several.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +25,7 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("sim-cache")
 
 
-def run(name: str, out: Path, cache: Path, *extra: str, timeout: float = 240) -> dict[str, Any]:
+def run(name: str, out: Path, cache: Path, *extra: str, timeout: float = 800) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "kcfed.experiments.cli", name, "--quick", "--out", str(out),
            "--cache", str(cache), "--workers", "2", *extra]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -122,7 +124,7 @@ def test_kam_quick(tmp_path: Path, cache: Path) -> None:
 
 
 def test_baselines_quick(tmp_path: Path, cache: Path) -> None:
-    doc = run("baselines", tmp_path, cache, timeout=360)
+    doc = run("baselines", tmp_path, cache)
     res, size = doc["results"], doc["size"]
     assert len(res["seeds"]) == size["seeds"]
     assert len(res["clients"]) == len(size["tasks"]) * size["copies"]

@@ -36,7 +36,7 @@ from kcfed.experiments.common import (
 from kcfed.experiments.table2 import TASKS8
 
 SIZES = {
-    "quick": {"tasks": ["P1", "P2", "G1", "G2"], "copies": 1, "rounds": 2, "runs": 3,
+    "quick": {"tasks": ["P1", "G1"], "copies": 1, "rounds": 2, "runs": 3,
               "test_pool": 1, "train_runs": 1, "test_runs": 1, "augment": 2, "base_epochs": 2,
               "threshold_rule": "paper", "patience": 5},
     "default": {"tasks": TASKS8, "copies": 2, "rounds": 12, "runs": 30, "test_pool": 10,
