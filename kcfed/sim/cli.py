@@ -79,7 +79,7 @@ def generate(
     = 5,
     test_runs: Annotated[int, typer.Option(min=1, help="Test runs per state per factory.")] = 5,
     test_pool: Annotated[int | None, typer.Option(
-        help="Runs per state held out as the task's test pool [default: runs // 3].")] = None,
+        help="Runs per state held out as the task's test pool (default: runs // 3).")] = None,
     seed: SeedOpt = 0,
     fmt: Annotated[str, typer.Option("--format", help="npz or csv.")] = "npz",
     workers: WorkersOpt = 1,
