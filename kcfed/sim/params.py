@@ -55,7 +55,8 @@ class SimParams:
     #: σ of the robot's vertical position error (m) applied to the commanded path; compare with
     #: the 2 mm press past the seat.
     z_error: float = 1.5e-3
-    #: range of the workpiece tilt about the tool centre point in the ``tilt`` state (degrees).
+    #: range of the workpiece tilt about the tool centre point in the ``tilt`` state (degrees),
+    #: times the task's ``tilt_scale`` (peg 0.5, gear 2, ring 3.5: thin parts self-align).
     tilt_min: float = 1.0
     tilt_max: float = 4.0
     #: relative spread of the part's mass: mass × U(1 − m, 1 + m).

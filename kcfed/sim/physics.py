@@ -19,8 +19,9 @@ by ``POSITION_CONTROL`` with the URDF effort limits as forces (so a jammed arm s
 The four states use this same controller:
 
 - ``normal``: the part is held upright and seats; the press gives a seating-force spike;
-- ``tilt``: the part is held tilted by U(tilt_min, tilt_max) degrees about the tool centre
-  point, so its lower edge lands off the hole/shaft/post and jams (small tilts may slide in);
+- ``tilt``: the part is held tilted by U(tilt_min, tilt_max) × the task's ``tilt_scale``
+  degrees about the tool centre point, so its lower edge lands off the hole/shaft/post and
+  jams (small tilts may slide in);
 - ``repeated``: a part is already seated; the new one is pressed onto it, one part-height higher;
 - ``missing``: the gripper is empty; the same motion, no contact.
 
