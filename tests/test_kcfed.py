@@ -325,3 +325,24 @@ def test_registry_add_list_remove_and_integrity(tmp_path: Path) -> None:
         again.add("bad/name", {"w": np.zeros(1)}, {})
     with pytest.raises(StateError):
         again.remove("nope")
+
+
+def test_kcfed_tags_do_not_depend_on_the_order_clients_join(tmp_path: Path) -> None:
+    """A lone client cannot be flagged; once its cluster fills up, its Tag is recomputed."""
+    reg = _registry(tmp_path)
+    t = MemoryTransport()
+    seen: dict = {}
+    t.add_client("r1", fake_client("r1", 1.0, seen))  # first, alone in G2's cluster
+    strategy = KCFed(kam=False, patience=50)
+    orig = strategy.configure_fit
+
+    def configure_fit(server_round, clients):
+        if server_round == 1:
+            for i in range(7):
+                t.add_client(f"g{i}", fake_client(f"g{i}", 1.0, seen))
+        return orig(server_round, clients)
+
+    strategy.configure_fit = configure_fit  # type: ignore[method-assign]
+    _run(t, strategy, rounds=3, registry=reg, min_clients=1)
+    assert strategy.assignment["r1"] == "G2"
+    assert strategy.tags["r1"] == 0 and all(strategy.tags[f"g{i}"] == 1 for i in range(7))

@@ -6,7 +6,9 @@ diagnosis in robotic assembly" — sections 4.2 and 5, Algorithms 1 and 2, Eq. 1
 1. **SCM** (Algorithm 2, :mod:`kcfed.server.strategy.scm`): every client evaluates every base
    model on its local data and returns only the accuracies; ``Cluster_i = argmax_j Acc_ij``
    (Eq. 1), per cluster ``Threshold_j = Mean_j - 2 Std_j`` (Eq. 2), ``Tag_i = ACC_i >= Threshold``.
-   Clients that join a running federation are clustered in the round they join.
+   Clients that join a running federation are clustered in the round they join, and the Tags of
+   their cluster's members are recomputed with them in it (so the Tags never depend on the order
+   in which clients joined; only the deltas of later rounds are affected by a change).
 2. **Training** (Algorithm 1): each cluster's global model starts from its base model
    (``init="base"``; or ``"scratch"``); every round its clients receive it, fine-tune, test and keep
    their best model (A_max, done by the client); the server averages the deltas of the Tag=1
@@ -192,7 +194,7 @@ class KCFed(ClusteredFedAvg):
             res = scm(table, order, rule=self.threshold_rule, z=self.z, min_std=self.min_std,
                       accuracy_floor=self.accuracy_floor)
             cluster, best, tags, thr = res.cluster, res.best, res.tag, res.threshold
-        else:  # newcomers: clustered now, tagged against their cluster with them in it
+        else:  # newcomers: clustered now; every member's Tag is recomputed with them in it
             cluster, best = assign_clusters(table, order)
             all_best = {**self.best, **best}
             all_cluster = {**self.assignment, **cluster}
@@ -203,6 +205,17 @@ class KCFed(ClusteredFedAvg):
             tags = {c: all_tags[c] for c in cluster}
             thr = {c: all_thr[c] for c in cluster}
         metrics: Metrics = {}
+        if not first:
+            # The statistics changed, so the earlier members' Tags may too (a cluster of one
+            # cannot flag anyone; with a second member it can): the tags always reflect the
+            # cluster as it is now. Only the deltas of later rounds are affected.
+            for cid in self.assignment:
+                if all_tags[cid] != self.tags.get(cid):
+                    log.info("SCM: %s Tag %s -> %d (cluster %s now has newcomers)",
+                             cid, self.tags.get(cid), all_tags[cid], self.assignment[cid])
+                    self.tags[cid] = all_tags[cid]
+                    metrics[f"scm/{cid}/tag"] = all_tags[cid]
+                    metrics[f"scm/{cid}/threshold"] = all_thr[cid]
         for cid in sorted(cluster):
             self.acc[cid] = table[cid]
             self.assignment[cid] = cluster[cid]
