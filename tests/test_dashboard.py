@@ -244,6 +244,7 @@ def test_dashboard_in_chromium_follows_a_real_federation(fed: Federation, browse
         return int(_attr(browser, "round", "data-completed") or 0)
 
     _wait(lambda: completed() >= 2, 60, "two rounds")
+    _wait(lambda: "Tag 0" in _text(browser, "clusters"), 30, "the new task flagged")
     clusters = _text(browser, "clusters")
     assert "P2:" in clusters and "G2:" in clusters and "Tag 0" in clusters, clusters
     # it updates when a round ends...
