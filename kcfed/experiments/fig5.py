@@ -82,7 +82,8 @@ def run(ctx: Context) -> Report:
     fa = federate(ctx, "fig5-fedavg", clients, strategy="fedavg", rounds=ctx["rounds"],
                   strategy_args={"evaluate_every": 0})
     scm = scm_table(kc)
-    clusters = sorted({row["cluster"] for row in scm.values() if "cluster" in row})
+    used = {row["cluster"] for row in scm.values() if "cluster" in row}
+    clusters = [b for b in base_acc if b in used]  # registry order: Cluster0 = P2's, as the paper
     curves = cluster_curves(kc, clusters)
     fed_curve = mean_series(fa, "test_accuracy")
     kc_all = mean_series(kc, "test_accuracy")

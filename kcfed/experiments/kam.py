@@ -44,10 +44,12 @@ from kcfed.experiments.common import (
 SIZES = {
     "quick": {"rings": ["R1"], "peers": 1, "newcomers": 1, "rounds": 2, "runs": 3,
               "test_pool": 1, "train_runs": 1, "test_runs": 1, "augment": 2, "base_epochs": 2,
-              "threshold_rule": "loo", "patience": 5, "target": 0.92},
+              "threshold_rule": "loo", "patience": 5, "target": 0.92,
+              "extra_targets": [0.8]},
     "default": {"rings": ["R1", "R2", "R3"], "peers": 3, "newcomers": 3, "rounds": 12,
                 "runs": 30, "test_pool": 10, "train_runs": 5, "test_runs": 5, "augment": 5,
-                "base_epochs": 15, "threshold_rule": "loo", "patience": 12, "target": 0.92},
+                "base_epochs": 15, "threshold_rule": "loo", "patience": 12, "target": 0.92,
+                "extra_targets": [0.8, 0.85]},
 }
 
 PAPER = {
@@ -60,7 +62,9 @@ PAPER = {
 }
 
 
-def _ring_stats(res: Any, ring_clients: list[str], target: float) -> dict[str, Any]:
+def _ring_stats(
+    res: Any, ring_clients: list[str], target: float, extra: list[float]
+) -> dict[str, Any]:
     best = mean_series(res, "best_test_accuracy", ring_clients)
     test = mean_series(res, "test_accuracy", ring_clients)
     scm = scm_table(res)
@@ -69,6 +73,7 @@ def _ring_stats(res: Any, ring_clients: list[str], target: float) -> dict[str, A
         "mean_best_test_accuracy": best,
         "mean_test_accuracy": test,
         "rounds_to_target": first_round_reaching(best, target),
+        "rounds_to": {str(t): first_round_reaching(best, t) for t in [target, *extra]},
         "rounds_run": len(res.rounds),
         "final_accuracy": best[-1] if best else None,
         "final_test_accuracy": test[-1] if test else None,
@@ -107,7 +112,7 @@ def run(ctx: Context) -> Report:
             res = federate(ctx, f"kam-{ring}-b-{when}", [*base, *b_clients], strategy="kcfed",
                            rounds=ctx["rounds"], strategy_args={**args, "kam": False},
                            server_args=["--registry", str(reg)])
-            out[when] = _ring_stats(res, b_names, ctx["target"])
+            out[when] = _ring_stats(res, b_names, ctx["target"], list(ctx["extra_targets"]))
         b, a = out["before"], out["after"]
         out["epoch_decrease"] = (
             (b["rounds_to_target"] - a["rounds_to_target"]) / b["rounds_to_target"]
@@ -128,6 +133,10 @@ def run(ctx: Context) -> Report:
           ["Decreasing level", *[None if per[r]["epoch_decrease"] is None
                                  else f"{100 * per[r]['epoch_decrease']:.1f}%"
                                  for r in rings_list]]]
+    for t in ctx["extra_targets"]:  # lower bars, for data on which 0.92 is out of reach
+        for when in ("before", "after"):
+            t3.append([f"{when.capitalize()} KAM, to {t}",
+                       *[per[r][when]["rounds_to"][str(t)] or lim for r in rings_list]])
     t4 = [["Before KAM", *[per[r]["before"]["final_accuracy"] for r in rings_list]],
           ["After KAM", *[per[r]["after"]["final_accuracy"] for r in rings_list]],
           ["Increasing level", *[None if per[r]["accuracy_increase"] is None

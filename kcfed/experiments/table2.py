@@ -64,11 +64,12 @@ def run(ctx: Context) -> Report:
         best = per_client_series(res, "best_test_accuracy")
         test = per_client_series(res, "test_accuracy")
         train = per_client_series(res, "train_accuracy")
-        improved = per_client_series(res, "improved")
         rows = {}
         for f in folders:
             cid = f.name
-            imp = [i + 1 for i, v in enumerate(improved[cid]) if v]
+            b = best[cid]
+            imp = [i + 1 for i, v in enumerate(b)
+                   if v is not None and (i == 0 or b[i - 1] is None or v > b[i - 1])]
             rows[cid.rsplit("-", 1)[0]] = {
                 "client": cid,
                 "best_test_accuracy": _last(best[cid]),
