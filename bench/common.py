@@ -12,6 +12,7 @@ import itertools
 import json
 import os
 import platform
+import signal
 import statistics
 import subprocess
 import sys
@@ -39,6 +40,7 @@ __all__ = [
     "child_env",
     "cnn_arrays",
     "cnn_shapes",
+    "exit_on_sigterm",
     "flwr_python",
     "machine",
     "median",
@@ -143,6 +145,15 @@ def flwr_python(setup: bool = False) -> str | None:
         print(f"flwr does not import in {FLWR_VENV}: {r.stderr[-500:]}", file=sys.stderr)
         return None
     return str(py)
+
+
+def exit_on_sigterm() -> None:
+    """Turn SIGTERM into ``SystemExit`` so the benchmark's ``finally`` blocks stop its children."""
+
+    def handler(signum: int, frame: object) -> None:
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
 
 
 def save_json(result: dict[str, Any], path: str | None) -> dict[str, Any]:

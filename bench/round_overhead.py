@@ -45,6 +45,7 @@ from bench.common import (
     child_env,
     cnn_arrays,
     cnn_shapes,
+    exit_on_sigterm,
     flwr_python,
     machine,
     median,
@@ -117,6 +118,20 @@ class _Procs:
                 k.kill()
             except psutil.Error:
                 pass
+
+
+def _wait_port(port: int, timeout: float, proc: subprocess.Popen[bytes] | None = None) -> None:
+    """Wait until something accepts TCP connections on 127.0.0.1:``port`` (bounded)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"the process meant to listen on {port} exited ({proc.returncode})")
+        with socket.socket() as s:
+            s.settimeout(0.5)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise RuntimeError(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")
 
 
 def _wait(p: subprocess.Popen[bytes], timeout: float, procs: _Procs, name: str) -> None:
@@ -267,7 +282,7 @@ def run_flwr_grpc(py: str, n: int, hidden: int, rounds: int, workdir: Path) -> l
             py, __file__, "--role", "flwr-grpc-server", "--port", str(port), "--n", str(n),
             "--hidden", str(hidden), "--rounds", str(rounds + 2), "--out", str(out),
         ])  # fmt: skip
-        time.sleep(2.0)  # start_client gives up if nothing listens yet
+        _wait_port(port, 120, server)  # start_client gives up if nothing listens yet
         for i in range(n):
             procs.start(f"flwr-grpc-client-{i}", [
                 py, __file__, "--role", "flwr-grpc-client", "--port", str(port),
@@ -383,10 +398,10 @@ def run_flwr_deploy(py: str, n: int, hidden: int, rounds: int, workdir: Path) ->
         # Flower 1.42: the SuperLink serves the Fleet, ServerAppIo and Control APIs on one port
         procs.start("flwr-superlink", [
             str(bindir / "flower-superlink"), "--insecure", "--host", "127.0.0.1",
-            "--port", str(link), "--database", str(workdir / f"state-{n}-{hidden}.db"),
-            "--disable-runtime-dependency-installation",
+            "--port", str(link), "--disable-runtime-dependency-installation",
         ], env=env)  # fmt: skip
-        time.sleep(3.0)
+        _wait_port(link, 120, procs.procs[-1])
+        time.sleep(1.0)  # the port opens before the SuperLink's start-up has finished
         for i in range(n):
             procs.start(f"flwr-supernode-{i}", [
                 str(bindir / "flower-supernode"), "--insecure",
@@ -396,18 +411,21 @@ def run_flwr_deploy(py: str, n: int, hidden: int, rounds: int, workdir: Path) ->
         cfg = f'clients={n} hidden={hidden} rounds={rounds + 2} out="{out}"'
         run = procs.start("flwr-run", [str(bindir / "flwr"), "run", str(app), "bench",
                                        "--run-config", cfg, "--stream"], env=env, cwd=app)
-        deadline = time.monotonic() + 120 + 60 * (rounds + 2) * max(1, n // 4)
-        while time.monotonic() < deadline:
+        stall = 180 + 15 * n  # no round completed for this long: the deployment is stuck
+        last, seen = time.monotonic(), 0
+        while True:
             lines = out.read_text().split() if out.exists() else []
             if len(lines) >= rounds + 2:
                 break
-            if run.poll() not in (None, 0):
-                raise RuntimeError(f"flwr run exited with {run.returncode}:\n"
-                                   f"{procs.log('flwr-run')}\n{procs.log('flwr-superlink')}")
+            if len(lines) > seen:
+                last, seen = time.monotonic(), len(lines)
+            exited = run.poll() is not None
+            if exited or time.monotonic() - last > stall:
+                why = f"flwr run exited with {run.returncode}" if exited else (
+                    f"no round completed for {stall} s")
+                raise RuntimeError(f"{why} after {seen} rounds:\n{procs.log('flwr-run')}\n"
+                                   f"{procs.log('flwr-superlink')}")
             time.sleep(0.5)
-        else:
-            raise RuntimeError(f"the Flower deployment did not finish {rounds + 2} rounds:\n"
-                               f"{procs.log('flwr-run')}\n{procs.log('flwr-superlink')}")
     finally:
         procs.stop()
     return periods([float(x) for x in out.read_text().split()])
@@ -440,6 +458,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.role:
         roles[args.role](args)
         return {}
+    exit_on_sigterm()
     systems = [s for s in args.systems.split(",") if s]
     unknown = set(systems) - set(SYSTEMS)
     if unknown:

@@ -8,8 +8,10 @@ run in ``--hosts`` processes, each opening one zenoh session per client (client 
 to the server) and serving it with :func:`kcfed.client.app.run_client` on its own thread. Every
 client echoes a ``--size``-float32 model (default 100,000: 400 kB). Reported per swarm size:
 the time from the server's start to the end of the first round (all joined), s/round (median of
-``--rounds`` after the first), and the server's peak RSS (``VmHWM``) against the 2-client case:
-with streaming aggregation it should grow by a few model sizes, not by one model per client.
+``--rounds`` after the first), the server's peak RSS (``VmHWM``; it also counts the pages of the
+clients' zenoh shared-memory pools that the server maps) and its peak private memory
+(``RssAnon``, sampled every 20 ms) against the 2-client case: with streaming aggregation that
+should grow by a few model sizes, not by one model per client.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import machine, median, periods, save_json
+from bench.common import exit_on_sigterm, machine, median, periods, save_json
 from bench.round_overhead import _free_port, _Procs, _wait
 
 __all__ = ["main", "run_swarm"]
@@ -49,13 +51,37 @@ def _server(args: argparse.Namespace) -> None:
 
     init = {"w": np.zeros(args.size, np.float32)}
     before = _self_hwm()
+    anon = _AnonPeak()
     run_server(FedAvg(initial_parameters=init, evaluate_every=0), num_rounds=args.rounds + 1,
-               min_clients=args.n, round_timeout=600, join_timeout=900,
+               min_clients=args.n, round_timeout=600, join_timeout=args.join_timeout,
                listen=[f"tcp/127.0.0.1:{args.port}"], mode="router", on_record=on_record)
+    anon.stop()
     Path(args.out).write_text(json.dumps({
         "start": t0, "stamps": stamps, "hwm_mb": rss, "hwm_before_mb": before,
-        "hwm_end_mb": _self_hwm(),
+        "hwm_end_mb": _self_hwm(), "anon_peak_mb": anon.peak,
     }))
+
+
+class _AnonPeak:
+    """Samples this process's private resident memory (``RssAnon``: heap, not mapped files or
+    the peers' shared-memory segments that ``VmHWM`` also counts) every 20 ms; keeps the peak."""
+
+    def __init__(self) -> None:
+        self.peak = 0.0
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._done.is_set():
+            for line in Path("/proc/self/status").read_text().splitlines():
+                if line.startswith("RssAnon:"):
+                    self.peak = max(self.peak, float(line.split()[1]) / 1024)
+            self._done.wait(0.02)
+
+    def stop(self) -> None:
+        self._done.set()
+        self._thread.join()
 
 
 def _self_hwm() -> float:
@@ -72,13 +98,16 @@ def _host(args: argparse.Namespace) -> None:
     from kcfed.protocol.link import build_config, open_session
 
     errors: list[str] = []
+    opening = threading.Lock()  # hundreds of concurrent zenoh.open calls stalled (500 clients)
 
     def serve(i: int) -> None:
         cid = f"swarm{i:04d}"
         try:
             conf = build_config(mode="client", connect=[f"tcp/127.0.0.1:{args.port}"],
-                                connect_timeout_s=300)
-            with open_session(conf) as session:
+                                connect_timeout_s=300, overrides=json.loads(args.zenoh))
+            with opening:
+                session = open_session(conf)
+            with session:
                 run_client(EchoClient(size=args.size), client_id=cid, session=session,
                            join_timeout=600)
         except Exception as exc:  # report, keep the others going
@@ -95,7 +124,8 @@ def _host(args: argparse.Namespace) -> None:
         sys.exit(1)
 
 
-def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path) -> dict[str, Any]:
+def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
+              zenoh: str = "{}", join_timeout: float = 240.0) -> dict[str, Any]:
     """One swarm of ``n`` clients in ``hosts`` processes; timings and the server's memory."""
     port, out = _free_port(), workdir / f"swarm-{n}.json"
     procs = _Procs(workdir)
@@ -103,6 +133,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path) -> dict
         server = procs.start("server", [
             sys.executable, __file__, "--role", "server", "--port", str(port), "--n", str(n),
             "--size", str(size), "--rounds", str(rounds), "--out", str(out),
+            "--join-timeout", str(join_timeout),
         ])  # fmt: skip
         hosts = max(1, min(hosts, n))
         per = -(-n // hosts)
@@ -113,6 +144,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path) -> dict
             procs.start(f"host-{h}", [
                 sys.executable, __file__, "--role", "host", "--port", str(port),
                 "--first", str(first), "--count", str(count), "--size", str(size),
+                "--zenoh", zenoh,
             ])  # fmt: skip
         _wait(server, 1800, procs, "server")
     finally:
@@ -128,6 +160,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path) -> dict
         "periods": periods(stamps, skip=0),
         "server_peak_rss_mb": rec["hwm_end_mb"],
         "server_rss_before_mb": rec["hwm_before_mb"],
+        "server_peak_anon_mb": rec["anon_peak_mb"],
     }
 
 
@@ -138,6 +171,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--hosts", type=int, default=5, help="client processes (sessions shared out)")
     ap.add_argument("--size", type=int, default=100_000, help="model size, float32 values")
     ap.add_argument("--rounds", type=int, default=3, help="timed rounds after the first")
+    ap.add_argument("--zenoh", default="{}", help="zenoh config overrides of the clients (JSON)")
+    ap.add_argument("--join-timeout", type=float, default=240.0,
+                    help="seconds the server waits for the whole swarm")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--role", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -152,24 +188,32 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.role == "host":
         _host(args)
         return {}
+    exit_on_sigterm()
     result: dict[str, Any] = {"machine": machine(), "rows": []}
     print(f"# {result['machine']}")
     print(f"{'clients':>8}{'hosts':>6}{'model MB':>9}{'1st round s':>12}{'s/round':>9}"
-          f"{'peak RSS MB':>12}{'vs 2 MB':>9}{'x model':>8}")
+          f"{'peak RSS MB':>12}{'anon MB':>9}{'anon vs 2':>10}{'x model':>8}")
     base = None
     with tempfile.TemporaryDirectory(prefix="kcfed-scale-") as tmp:
         for n in (int(x) for x in args.clients.split(",")):
             work = Path(tmp) / f"n{n}"
             work.mkdir()
-            row = run_swarm(n, args.hosts, args.size, args.rounds, work)
-            base = row["server_peak_rss_mb"] if base is None else base
-            row["growth_mb"] = row["server_peak_rss_mb"] - base
+            try:
+                row = run_swarm(n, args.hosts, args.size, args.rounds, work, args.zenoh,
+                                args.join_timeout)
+            except RuntimeError as exc:  # e.g. not every client could join: report it
+                row = {"clients": n, "error": str(exc)[-1500:]}
+                result["rows"].append(row)
+                print(f"{n:>8}  ERROR {row['error'][-400:]}", flush=True)
+                continue
+            base = row["server_peak_anon_mb"] if base is None else base
+            row["growth_mb"] = row["server_peak_anon_mb"] - base
             row["growth_models"] = row["growth_mb"] / row["model_mb"]
             result["rows"].append(row)
             print(f"{n:>8}{row['hosts']:>6}{row['model_mb']:>9.2f}"
                   f"{row['first_round_done_s']:>12.2f}{row['s_per_round']:>9.3f}"
-                  f"{row['server_peak_rss_mb']:>12.1f}{row['growth_mb']:>9.1f}"
-                  f"{row['growth_models']:>8.1f}", flush=True)
+                  f"{row['server_peak_rss_mb']:>12.1f}{row['server_peak_anon_mb']:>9.1f}"
+                  f"{row['growth_mb']:>10.1f}{row['growth_models']:>8.1f}", flush=True)
     return save_json(result, args.json)
 
 

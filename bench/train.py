@@ -45,6 +45,7 @@ if __package__ in (None, ""):
 from bench.common import (
     child_env,
     cnn_arrays,
+    exit_on_sigterm,
     flwr_python,
     machine,
     median,
@@ -89,12 +90,14 @@ def _role_throughput(args: argparse.Namespace) -> None:
     c = _client(Path(args.folders[0]), Path(args.out).parent / "tp-state", args.train_runs)
     ds = c.dataset
     model = FaultCNN()
+    train_epochs(model, ds.x_train, ds.y_train, epochs=1, lr=1e-3, batch_size=32, seed=99)  # warm
     epoch = []
     for rep in range(args.repeats):
         t0 = time.perf_counter()
         train_epochs(model, ds.x_train, ds.y_train, epochs=1, lr=1e-3, batch_size=32, seed=rep)
         epoch.append(time.perf_counter() - t0)
     params = c.get_parameters({})
+    c.fit(params, {"local_epochs": 1, "server_round": 99})  # warm-up
     fit = []
     for rep in range(args.repeats):
         t0 = time.perf_counter()
@@ -116,7 +119,7 @@ def _role_seq(args: argparse.Namespace) -> None:
     load = time.perf_counter() - t0
     params = {k: v.copy() for k, v in cnn_arrays(256).items()}
     stamps = [time.perf_counter()]
-    for r in range(args.rounds):
+    for r in range(args.rounds + 1):  # the first round warms up, as in the federations
         for c in clients:
             c.fit(params, {"local_epochs": 1, "server_round": r + 1})
         stamps.append(time.perf_counter())
@@ -297,7 +300,7 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                 _wait(p, 3600, procs, system)
                 rec = json.loads(out.read_text())
                 row["load_s"] = rec["load_s"]
-                row["periods"] = periods(rec["stamps"], skip=0)
+                row["periods"] = periods(rec["stamps"], skip=1)
             elif system in ("kcfed", "kcfed-cli"):
                 port = _free_port()
                 server = procs.start("server", [
@@ -360,6 +363,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.role:
         roles[args.role](args)
         return {}
+    exit_on_sigterm()
     systems = [s for s in args.systems.split(",") if s]
     flwr_py = flwr_python(args.setup_flwr) if any(s.startswith("flwr") for s in systems) else None
     if flwr_py is None:
