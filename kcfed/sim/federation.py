@@ -72,7 +72,7 @@ def run_federation(
     server, or Ctrl-C, every process is stopped by PID and :class:`LaunchError` (or
     ``KeyboardInterrupt``) propagates.
     """
-    out = Path(out)
+    out = Path(out).resolve()  # the children run with out as their working directory
     out.mkdir(parents=True, exist_ok=True)
     state = out / "server-state"
     if state.exists():

@@ -121,7 +121,7 @@ class Federation:
         env: dict[str, str] | None = None,
         python: str = sys.executable,
     ) -> None:
-        self.workdir = Path(workdir)
+        self.workdir = Path(workdir).resolve()  # children run in it: keep paths absolute
         self.logs = self.workdir / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.port = port or free_port()
@@ -174,7 +174,7 @@ class Federation:
         name: str = "server",
     ) -> Proc:
         """Start ``kcfed-server`` listening on this federation's endpoint."""
-        state = Path(state) if state is not None else self.workdir / "server-state"
+        state = Path(state).resolve() if state is not None else self.workdir / "server-state"
         args = [
             "-m", "kcfed.server.cli",
             "--strategy", strategy,
