@@ -6,26 +6,18 @@ torques (KCFed paper, section 4.1.2). See :mod:`kcfed.sim.physics` for the contr
 :class:`SimParams` for the difficulty knobs and :mod:`kcfed.sim.generate` for folders and cache.
 """
 
-import importlib
-from typing import Any
-
-# Names are resolved on first use, so that importing a light module of this package (the
-# launcher, the demo's CLI) does not load pybullet, which prints a banner on import.
-_WHERE = {
-    "FactoryPlan": "generate", "cache_root": "generate", "factory_name": "generate",
-    "generate": "generate", "plan_factories": "generate", "simulate_runs": "generate",
-    "write_factory": "generate", "SIM_VERSION": "params", "SOLVER": "params",
-    "SimParams": "params", "SAMPLE_RATE_HZ": "physics", "Simulator": "physics",
-    "run_seed": "physics", "simulate_run": "physics", "FAMILIES": "tasks", "STATES": "tasks",
-    "TASKS": "tasks", "TaskSpec": "tasks", "get_task": "tasks", "parse_tasks": "tasks",
-}  # fmt: skip
-
-
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        return getattr(importlib.import_module(f"kcfed.sim.{_WHERE[name]}"), name)
-    raise AttributeError(f"module 'kcfed.sim' has no attribute {name!r}")
-
+from kcfed.sim.generate import (
+    FactoryPlan,
+    cache_root,
+    factory_name,
+    generate,
+    plan_factories,
+    simulate_runs,
+    write_factory,
+)
+from kcfed.sim.params import SIM_VERSION, SOLVER, SimParams
+from kcfed.sim.physics import SAMPLE_RATE_HZ, Simulator, run_seed, simulate_run
+from kcfed.sim.tasks import FAMILIES, STATES, TASKS, TaskSpec, get_task, parse_tasks
 
 __all__ = [
     "FAMILIES",
