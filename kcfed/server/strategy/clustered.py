@@ -34,7 +34,7 @@ from kcfed.server.strategy.base import (
     TaskIns,
     weighted_metrics,
 )
-from kcfed.server.strategy.fedavg import parse_share, shared_names
+from kcfed.server.strategy.fedavg import build_fit_config, parse_share, shared_names
 
 log = logging.getLogger(__name__)
 
@@ -124,11 +124,9 @@ class ClusteredFedAvg(Strategy):
         self.share = parse_share(share)
         self.evaluate_every = int(evaluate_every)
         self.seed = int(seed)
-        cfg: dict[str, Scalar] = dict(fit_config or {})
-        for key, val in (("local_epochs", local_epochs), ("lr", lr), ("batch_size", batch_size)):
-            if val is not None:
-                cfg[key] = val
-        self.fit_config = cfg
+        self.fit_config = build_fit_config(
+            fit_config, local_epochs=local_epochs, lr=lr, batch_size=batch_size
+        )
         self._acc: dict[str, WeightedMeanAccumulator] = {}
         self._warned: set[str] = set()
 

@@ -62,7 +62,29 @@ SHARE_ALIASES: dict[str, tuple[str, ...]] = {
 
 AGGREGATORS = ("mean", "median", "trimmed_mean")
 
-__all__ = ["AGGREGATORS", "SHARE_ALIASES", "FedAvg", "parse_share", "shared_names"]
+__all__ = [
+    "AGGREGATORS",
+    "SHARE_ALIASES",
+    "FedAvg",
+    "build_fit_config",
+    "parse_share",
+    "shared_names",
+]
+
+
+def build_fit_config(
+    fit_config: Mapping[str, Scalar] | None,
+    *,
+    local_epochs: int | None = None,
+    lr: float | None = None,
+    batch_size: int | None = None,
+) -> dict[str, Scalar]:
+    """The config sent with every fit: ``fit_config`` plus the shortcuts that were given."""
+    cfg: dict[str, Scalar] = dict(fit_config or {})
+    for key, val in (("local_epochs", local_epochs), ("lr", lr), ("batch_size", batch_size)):
+        if val is not None:
+            cfg[key] = val
+    return cfg
 
 
 def parse_share(share: str | Sequence[str]) -> tuple[str, ...]:
@@ -166,11 +188,9 @@ class FedAvg(Strategy):
         self.evaluate_every = int(evaluate_every)
         self.seed = int(seed)
         self.model_name = model_name
-        cfg: dict[str, Scalar] = dict(fit_config or {})
-        for key, val in (("local_epochs", local_epochs), ("lr", lr), ("batch_size", batch_size)):
-            if val is not None:
-                cfg[key] = val
-        self.fit_config = cfg
+        self.fit_config = build_fit_config(
+            fit_config, local_epochs=local_epochs, lr=lr, batch_size=batch_size
+        )
         self.parameters: Arrays | None = (
             {k: np.array(v) for k, v in initial_parameters.items()}
             if initial_parameters is not None
