@@ -140,8 +140,14 @@ def federate(
     strategy_args: Mapping[str, Any] | None = None,
     server_args: Sequence[str] = (),
     seed: int | None = None,
+    reuse: bool = True,
 ) -> FederationResult:
     """One federation over ``folders`` (client id = folder name), in ``<out>/runs/<tag>``.
+
+    A finished registry-free run with the same fingerprint (:func:`run_fingerprint`) under
+    ``<out>/runs`` is reused instead of trained again (Fig. 4's federated arms are Fig. 3's
+    Full0 and ALL, Fig. 5's FedAvg is Fig. 3's ALL); ``reuse=False`` or the size knob
+    ``reuse_runs: false`` turns that off.
 
     Each client's kept state (its A_max model, ``<folder>/kcfed-client``) is wiped first: a
     factory used by several runs must not resume the previous run's best model. The clients get
@@ -150,8 +156,6 @@ def federate(
     from kcfed.data import CLIENT_DIR_NAME
     from kcfed.sim.federation import run_federation
 
-    for f in folders:
-        shutil.rmtree(Path(f) / CLIENT_DIR_NAME, ignore_errors=True)
     seed = ctx.seed if seed is None else seed
     client_args = [
         "--augment", str(ctx["augment"]), "--seed", str(seed),
@@ -159,6 +163,20 @@ def federate(
         "--lr", str(ctx.size.get("lr", 1e-3)),
     ]  # fmt: skip
     out = ctx.out / "runs" / tag
+    # A run with a registry (KCFed) has side effects (KAM uploads) and depends on the registry's
+    # contents, so only registry-free runs are reused.
+    key = None
+    if reuse and ctx.size.get("reuse_runs", True) and "--registry" not in server_args:
+        key = run_fingerprint(folders, strategy=strategy, rounds=rounds,
+                              strategy_args=strategy_args or {}, client_args=client_args,
+                              server_args=server_args)
+        found = find_run(ctx.out / "runs", key)
+        if found is not None:
+            ctx.say(f"run {tag}: the same run is in {found.parent.name}, reused")
+            return found_result(found)
+    for f in folders:
+        shutil.rmtree(Path(f) / CLIENT_DIR_NAME, ignore_errors=True)
+    (out / RUN_FILE).unlink(missing_ok=True)
     ctx.say(f"run {tag}: {strategy}, {len(folders)} clients, {rounds} rounds")
 
     def on_round(r: dict[str, Any]) -> None:
@@ -175,7 +193,73 @@ def federate(
         server_args=list(server_args), timeout=ctx.timeout, on_round=on_round,
     )  # fmt: skip
     ctx.say(f"run {tag} done in {time.monotonic() - t0:.0f} s")
+    if key is not None:
+        from kcfed.atomic import write_json
+
+        write_json(out / RUN_FILE, {"fingerprint": key, "tag": tag, "seconds": res.seconds})
     return res
+
+
+RUN_FILE = "run.json"
+
+
+def run_fingerprint(
+    folders: Sequence[Path],
+    *,
+    strategy: str,
+    rounds: int,
+    strategy_args: Mapping[str, Any],
+    client_args: Sequence[str],
+    server_args: Sequence[str],
+) -> str:
+    """What makes two federations the same run: the factories' contents, strategy and arguments.
+
+    A factory counts by its name, its ``kcfed-data.json`` and the names and sizes of its files
+    (the generator writes a run's file once, so a changed recording changes a name or a size).
+    """
+    import hashlib
+
+    from kcfed.data import CLIENT_DIR_NAME
+
+    h = hashlib.sha256()
+    spec = {"strategy": strategy, "rounds": rounds, "strategy_args": dict(strategy_args),
+            "client_args": list(client_args), "server_args": list(server_args)}
+    h.update(json.dumps(spec, sort_keys=True, default=str).encode())
+    for f in sorted(Path(x) for x in folders):
+        h.update(f.name.encode())
+        for p in sorted(f.rglob("*")):
+            rel = p.relative_to(f)
+            if p.is_file() and rel.parts[0] != CLIENT_DIR_NAME:
+                h.update(f"{rel}:{p.stat().st_size}".encode())
+        meta = f / "kcfed-data.json"
+        if meta.exists():
+            h.update(meta.read_bytes())
+    return h.hexdigest()
+
+
+def find_run(runs: Path, key: str) -> Path | None:
+    """A finished run's ``run.json`` under ``runs`` with this fingerprint, if any."""
+    if not runs.is_dir():
+        return None
+    for p in sorted(runs.glob(f"*/{RUN_FILE}")):
+        try:
+            if json.loads(p.read_text()).get("fingerprint") == key:
+                if (p.parent / "server-state" / "metrics.jsonl").exists():
+                    return p
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def found_result(run_file: Path) -> FederationResult:
+    """The :class:`FederationResult` of a finished run, read back from its folder."""
+    from kcfed.sim.federation import _read_metrics
+
+    run = run_file.parent
+    info = json.loads(run_file.read_text())
+    state = run / "server-state"
+    return FederationResult(_read_metrics(state), state, run / "logs",
+                            float(info.get("seconds", 0.0)))
 
 
 def local_assignment(folders: Sequence[Path]) -> dict[str, Any]:

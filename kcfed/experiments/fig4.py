@@ -50,7 +50,8 @@ def run(ctx: Context) -> Report:
     folders = [f for fs in by_task.values() for f in fs]
     plans = {
         "Local": ("clustered", local_assignment(folders)),
-        "Hard-Federated": ("fedavg", {"share": "conv", "evaluate_every": 0}),
+        # The same arguments as Fig. 3's Full0 and ALL, so those runs are reused when present.
+        "Hard-Federated": ("fedavg", {"share": "full0", "evaluate_every": 0}),
         "Uniform-Federated": ("fedavg", {"share": "all", "evaluate_every": 0}),
     }
     arms: dict[str, Any] = {}

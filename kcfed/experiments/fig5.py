@@ -80,7 +80,7 @@ def run(ctx: Context) -> Report:
                                  "patience": ctx["patience"], "kam": False},
                   server_args=["--registry", str(registry)])
     fa = federate(ctx, "fig5-fedavg", clients, strategy="fedavg", rounds=ctx["rounds"],
-                  strategy_args={"evaluate_every": 0})
+                  strategy_args={"share": "all", "evaluate_every": 0})  # = Fig. 3's ALL
     scm = scm_table(kc)
     used = {row["cluster"] for row in scm.values() if "cluster" in row}
     clusters = [b for b in base_acc if b in used]  # registry order: Cluster0 = P2's, as the paper
