@@ -87,3 +87,25 @@ def test_client_errors_become_error_replies_with_the_reason() -> None:
     assert r.results["global"].arrays_kind == "parameters"
     r = handle_task(Client(), _task("evaluate", {"global": W}), "me")
     assert r.results["global"].loss == 0.5 and r.results["global"].metrics == {"accuracy": 1.0}
+
+
+def test_fit_delta_is_in_the_received_dtype_with_the_bits_of_the_plain_expression() -> None:
+    rng = np.random.default_rng(0)
+    sent = {"a": rng.standard_normal((70, 33)).astype(np.float32),
+            "b": rng.standard_normal(5).astype(np.float64),
+            "c": np.asarray(1.5, np.float32)}
+
+    class F64(NumPyClient):  # returns float64 (as a torch .double() model would)
+        def fit(self, parameters, config):
+            return {k: np.asarray(v.astype(np.float64) * 1.1 + 0.3)
+                    for k, v in parameters.items()}, 1, {}
+
+    r = handle_task(F64(), _task("fit", {"global": sent}), "me")
+    assert r.status == "ok"
+    for k, old in sent.items():
+        new = old.astype(np.float64) * 1.1 + 0.3
+        want = (new.astype(old.dtype, copy=False) - old).astype(old.dtype)
+        got = r.results["global"].arrays[k]
+        assert got.dtype == old.dtype and got.shape == old.shape
+        assert np.array_equal(np.ascontiguousarray(got).view(np.uint8).reshape(-1),
+                              np.ascontiguousarray(want).view(np.uint8).reshape(-1))

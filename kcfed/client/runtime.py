@@ -66,7 +66,9 @@ def handle_task(client: Any, task: Task, client_id: str) -> Reply:
                         raise TypeError(
                             f"fit() returned {name} with shape {value.shape}, received {old.shape}"
                         )
-                    delta[name] = (value.astype(old.dtype, copy=False) - old).astype(old.dtype)
+                    # one pass, one allocation: value is cast to old's dtype on the fly
+                    delta[name] = np.subtract(value, old, dtype=old.dtype, casting="unsafe",
+                                              out=np.empty(old.shape, old.dtype))
                 results[model] = ModelResult(
                     num_examples=n, metrics=metrics, arrays=delta, arrays_kind="delta"
                 )

@@ -44,13 +44,33 @@ __all__ = [
 ]
 
 
+_BLOCK = 1 << 15
+"""Elements per block of the fused loops: 256 KiB of float64 scratch, which stays in cache."""
+
+
+def _flat(a: np.ndarray) -> np.ndarray:
+    """A 1-d view of ``a`` (a copy only if ``a`` is not contiguous)."""
+    return np.ascontiguousarray(a).reshape(-1)
+
+
+def _blocks(n: int) -> Iterable[tuple[int, int]]:
+    for i in range(0, n, _BLOCK):
+        yield i, min(n, i + _BLOCK)
+
+
 class WeightedMeanAccumulator:
-    """Running ``sum(w_i * x_i)`` and ``sum(w_i)`` over named arrays of one fixed layout."""
+    """Running ``sum(w_i * x_i)`` and ``sum(w_i)`` over named arrays of one fixed layout.
+
+    The sums are float64. :meth:`add` works block by block through one cache-sized scratch
+    buffer (``s += w * x`` without a model-sized temporary): the same float64 operations as the
+    plain expression, so the same bits, at about half the memory traffic.
+    """
 
     def __init__(self) -> None:
         self._sum: dict[str, np.ndarray] = {}
         self._shapes: dict[str, tuple[int, ...]] = {}
         self._dtypes: dict[str, np.dtype] = {}
+        self._scratch = np.empty(_BLOCK, dtype=np.float64)
         self.weight_sum = 0.0
         self.count = 0
 
@@ -60,7 +80,9 @@ class WeightedMeanAccumulator:
             raise ValueError(f"weight must be > 0, got {weight}")
         if self.count == 0:
             for name, a in arrays.items():
-                self._sum[name] = np.asarray(a, dtype=np.float64) * weight
+                a = np.asarray(a)
+                self._sum[name] = np.multiply(a, weight, dtype=np.float64,
+                                              out=np.empty(a.shape, np.float64))
                 self._shapes[name] = a.shape
                 self._dtypes[name] = a.dtype
         else:
@@ -70,8 +92,12 @@ class WeightedMeanAccumulator:
             for name, a in arrays.items():
                 if a.shape != self._shapes[name]:
                     raise ValueError(f"{name}: shape {a.shape} differs from {self._shapes[name]}")
-                # in place: no temporary of the model's size beyond the float64 product
-                self._sum[name] += np.multiply(a, weight, dtype=np.float64)
+            for name, a in arrays.items():
+                s, x, tmp = self._sum[name].reshape(-1), _flat(a), self._scratch
+                for i, j in _blocks(s.size):
+                    t = tmp[: j - i]
+                    np.multiply(x[i:j], weight, out=t, dtype=np.float64)
+                    np.add(s[i:j], t, out=s[i:j])
         self.weight_sum += float(weight)
         self.count += 1
 
@@ -79,10 +105,21 @@ class WeightedMeanAccumulator:
         """The weighted mean, in each array's original dtype."""
         if self.count == 0:
             raise ValueError("no contributions to average")
-        return {
-            name: (s / self.weight_sum).astype(self._dtypes[name], copy=False)
-            for name, s in self._sum.items()
-        }
+        out: Arrays = {}
+        for name, s in self._sum.items():
+            dtype = self._dtypes[name]
+            if dtype == np.float64:
+                out[name] = s / self.weight_sum
+                continue
+            res = np.empty(s.shape, dtype=dtype)
+            flat, tmp = res.reshape(-1), self._scratch
+            src = s.reshape(-1)
+            for i, j in _blocks(src.size):
+                t = tmp[: j - i]
+                np.divide(src[i:j], self.weight_sum, out=t)
+                flat[i:j] = t  # cast, as (s / w).astype(dtype)
+            out[name] = res
+        return out
 
 
 def weighted_mean(items: Iterable[tuple[Mapping[str, np.ndarray], float]]) -> Arrays:
@@ -96,14 +133,31 @@ def weighted_mean(items: Iterable[tuple[Mapping[str, np.ndarray], float]]) -> Ar
 def apply_delta(
     params: Mapping[str, np.ndarray], delta: Mapping[str, np.ndarray], lr: float = 1.0
 ) -> Arrays:
-    """``params + lr * delta`` for the names in ``delta``; other names are passed through."""
+    """``params + lr * delta`` for the names in ``delta``; other names are passed through.
+
+    Computed in float64 and cast back to each parameter's dtype, block by block (the same bits
+    as ``(p.astype(float64) + lr * d.astype(float64)).astype(p.dtype)``, without its three
+    model-sized temporaries).
+    """
     unknown = set(delta) - set(params)
     if unknown:
         raise ValueError(f"delta has names the model lacks: {sorted(unknown)}")
     out = dict(params)
+    tmp = np.empty(_BLOCK, dtype=np.float64)
+    tmp2 = np.empty(_BLOCK, dtype=np.float64)
     for name, d in delta.items():
         p = params[name]
-        out[name] = (p.astype(np.float64) + lr * d.astype(np.float64)).astype(p.dtype)
+        if np.shape(d) != p.shape:
+            raise ValueError(f"{name}: delta shape {np.shape(d)} differs from {p.shape}")
+        res = np.empty(p.shape, dtype=p.dtype)
+        rf, pf, df = res.reshape(-1), _flat(p), _flat(np.asarray(d))
+        for i, j in _blocks(rf.size):
+            t, t2 = tmp[: j - i], tmp2[: j - i]
+            np.multiply(df[i:j], lr, out=t, dtype=np.float64)
+            t2[...] = pf[i:j]
+            np.add(t2, t, out=t)
+            rf[i:j] = t
+        out[name] = res
     return out
 
 
