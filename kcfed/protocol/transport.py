@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import logging
 import os
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
@@ -40,10 +40,12 @@ log = logging.getLogger(__name__)
 EventKind = Literal["joined", "left", "message", "rejected", "server_up", "server_down"]
 
 __all__ = [
+    "INBOX_MIN_BYTES",
     "SHM_MIN_BYTES",
     "ClientTransport",
     "Event",
     "EventKind",
+    "Inbox",
     "ServerTransport",
     "ShmPayloads",
     "ZenohClientTransport",
@@ -99,18 +101,94 @@ class ClientTransport(Protocol):
     def close(self) -> None: ...
 
 
-class _Queue:
-    def __init__(self) -> None:
-        self._q: queue.SimpleQueue[Event] = queue.SimpleQueue()
+INBOX_MIN_BYTES = 4 << 20
+"""The smallest inbox budget: :class:`Inbox` holds at most about this much of undecided messages,
+or four of the largest message seen, whichever is more."""
 
-    def put(self, ev: Event) -> None:
-        self._q.put(ev)
+
+class Inbox:
+    """The transport's event queue, bounded in bytes: back-pressure instead of a growing backlog.
+
+    zenoh's callback threads :meth:`reserve` a message's bytes *before* copying it out of zenoh;
+    while the queued messages already hold the budget, the callback waits, so the payload stays
+    in zenoh's receive path and the sender's ``BLOCK`` publisher slows down, instead of replies
+    piling up decoded in the receiver's memory. The bytes are given back when the consumer takes
+    the event. The budget is ``max_bytes``, or adaptively ``max(INBOX_MIN_BYTES, 4 × the largest
+    message seen)``. A message is always admitted when the queue holds no bytes (so one larger
+    than the budget still passes), and a wait is bounded by ``max_wait_s``: past it the message
+    is admitted anyway (counted in ``overflows``), so a stalled consumer can never stall zenoh's
+    threads long enough to cost a session its lease. Membership events carry no bytes and never
+    wait. ``close`` releases every waiter.
+    """
+
+    def __init__(self, max_bytes: int | None = None, *, max_wait_s: float = 2.0) -> None:
+        self.max_bytes = max_bytes
+        self.max_wait_s = float(max_wait_s)
+        self._q: deque[tuple[Event, int]] = deque()
+        self._cv = threading.Condition()
+        self._closed = False
+        self.queued_bytes = 0
+        self.peak_bytes = 0
+        self.largest = 0
+        self.waits = 0
+        self.overflows = 0
+
+    def budget(self) -> int:
+        if self.max_bytes is not None:
+            return int(self.max_bytes)
+        return max(INBOX_MIN_BYTES, 4 * self.largest)
+
+    def reserve(self, nbytes: int) -> None:
+        """Wait (bounded) until ``nbytes`` more fit the budget, then count them as queued."""
+        with self._cv:
+            self.largest = max(self.largest, nbytes)
+            limit = self.budget()
+            if self.queued_bytes > 0 and self.queued_bytes + nbytes > limit and not self._closed:
+                self.waits += 1
+                deadline = time.monotonic() + self.max_wait_s
+                while self.queued_bytes > 0 and self.queued_bytes + nbytes > limit:
+                    left = deadline - time.monotonic()
+                    if self._closed:
+                        break
+                    if left <= 0:
+                        self.overflows += 1
+                        log.debug("inbox over budget for %.1f s: admitting %d bytes",
+                                  self.max_wait_s, nbytes)
+                        break
+                    self._cv.wait(left)
+            self.queued_bytes += nbytes
+            self.peak_bytes = max(self.peak_bytes, self.queued_bytes)
+
+    def put(self, ev: Event, nbytes: int = 0) -> None:
+        """Queue ``ev``; ``nbytes`` is what :meth:`reserve` counted for it (given back on get)."""
+        with self._cv:
+            self._q.append((ev, nbytes))
+            self._cv.notify_all()
 
     def get(self, timeout: float) -> Event | None:
-        try:
-            return self._q.get(timeout=max(0.0, timeout))
-        except queue.Empty:
-            return None
+        deadline = time.monotonic() + max(0.0, timeout)
+        with self._cv:
+            while not self._q:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cv.wait(left)
+            ev, nbytes = self._q.popleft()
+            if nbytes:
+                self.queued_bytes -= nbytes
+                self._cv.notify_all()
+            return ev
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+
+    def stats(self) -> dict[str, int]:
+        """Budget, peak queued bytes, waits and overflows so far."""
+        with self._cv:
+            return {"budget_bytes": self.budget(), "peak_bytes": self.peak_bytes,
+                    "waits": self.waits, "overflows": self.overflows}
 
 
 def _payload(sample: zenoh.Sample) -> bytes:
@@ -118,19 +196,21 @@ def _payload(sample: zenoh.Sample) -> bytes:
 
 
 def _decode_event(
-    q: _Queue, keys: Keys, sample: zenoh.Sample, max_bytes: int, *, from_client: bool
+    q: Inbox, keys: Keys, sample: zenoh.Sample, max_bytes: int, *, from_client: bool
 ) -> None:
     key = str(sample.key_expr)
     cid = keys.client_of(key) if from_client else None
+    size = len(sample.payload)
+    q.reserve(size)
     try:
         msg = decode(_payload(sample), max_bytes=max_bytes)
     except ProtocolError as exc:
-        q.put(Event("rejected", cid, reason=exc.reason, detail=str(exc), key=key))
+        q.put(Event("rejected", cid, reason=exc.reason, detail=str(exc), key=key), size)
         return
     except Exception as exc:  # never let a hostile payload kill zenoh's callback thread
-        q.put(Event("rejected", cid, reason="internal", detail=repr(exc), key=key))
+        q.put(Event("rejected", cid, reason="internal", detail=repr(exc), key=key), size)
         return
-    q.put(Event("message", cid, message=msg, key=key))
+    q.put(Event("message", cid, message=msg, key=key), size)
 
 
 SHM_MIN_BYTES = 1 << 20
@@ -228,11 +308,12 @@ class ZenohServerTransport:
         *,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         shm: bool = True,
+        inbox_bytes: int | None = None,
     ) -> None:
         self.keys = keys
         self.shm = shared_payloads() if shm else ShmPayloads(False)
         self._session = session
-        self._q = _Queue()
+        self._q = self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -294,6 +375,7 @@ class ZenohServerTransport:
         self._status_pub.put(frame)
 
     def close(self) -> None:
+        self.inbox.close()  # first: a callback waiting for inbox room must not hold up undeclare
         with self._lock:
             pubs = list(self._publishers.values())
             self._publishers.clear()
@@ -313,11 +395,12 @@ class ZenohClientTransport:
         *,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         shm: bool = True,
+        inbox_bytes: int | None = None,
     ) -> None:
         self.keys = keys
         self.client_id = client_id
         self.shm = shared_payloads() if shm else ShmPayloads(False)
-        self._q = _Queue()
+        self._q = self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
         self._declared: list[Any] = []
         self._declared.append(session.declare_subscriber(keys.task(client_id), self._on_message))
@@ -348,6 +431,7 @@ class ZenohClientTransport:
         self._reply.put(self.shm.payload(frame))
 
     def close(self) -> None:
+        self.inbox.close()
         for obj in reversed(self._declared):
             _undeclare(obj)
         self._declared.clear()
