@@ -11,7 +11,7 @@ import pytest
 
 from kcfed.client import NumPyClient, handle_task
 from kcfed.errors import StateError
-from kcfed.protocol import Reply, Task, encode
+from kcfed.protocol import Reply, Task, decode, encode
 from kcfed.server import FedAvg, MemoryTransport, NotEnoughClientsError, RoundEngine, ServerState
 
 
@@ -218,3 +218,51 @@ def test_corrupt_checkpoint_is_refused(tmp_path: Path) -> None:
     ckpt.write_bytes(ckpt.read_bytes()[:-10])
     with pytest.raises(StateError, match="sha256"):
         ServerState(tmp_path).load()
+
+
+class _Counting(MemoryTransport):
+    """Counts tasks out (sent, reply not yet taken by the engine) and their peak."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.out = 0
+        self.peak = 0
+
+    def send(self, client_id, frame):
+        if decode(bytes(frame)).kind == "task":
+            self.out += 1
+            self.peak = max(self.peak, self.out)
+        super().send(client_id, frame)
+
+    def next_event(self, timeout):
+        ev = super().next_event(timeout)
+        if ev is not None and ev.kind == "message" and ev.message.kind == "reply":
+            self.out -= 1
+        return ev
+
+
+@pytest.mark.parametrize("limit", [None, 1, 2, 5])
+def test_max_parallel_caps_tasks_out_and_gives_the_same_model(limit) -> None:
+    t = _Counting()
+    for i in range(5):
+        t.add_client(f"c{i}", _handler(Adder(float(i), n=10 + i), f"c{i}"))
+    eng = _engine(t, num_rounds=2, min_clients=5, round_timeout=5, max_parallel=limit)
+    models = eng.run()
+    assert t.peak == (limit or 5)
+    step = sum(i * (10 + i) for i in range(5)) / sum(10 + i for i in range(5))
+    np.testing.assert_allclose(models["global"]["w"], 2 * step, rtol=1e-6)
+    assert sum(eng.failures.values()) == 0
+
+
+def test_max_parallel_counts_clients_whose_turn_never_came() -> None:
+    t = MemoryTransport()
+    t.add_client("a", lambda task: None)  # never replies: holds the only slot
+    t.add_client("b", _handler(Adder(1.0), "b"))
+    init = {"w": np.zeros(4, np.float32), "b": np.zeros(2, np.float32)}
+    eng = _engine(t, num_rounds=1, min_clients=2, round_timeout=0.3, max_parallel=1,
+                  strategy=FedAvg(initial_parameters=init, evaluate_every=0))
+    eng.run()
+    assert eng.failures["timeout"] == 2  # a timed out, b was never sent its task
+    assert [c for c, kind in t.sent if kind == "task"] == ["a"]
+    with pytest.raises(ValueError, match="max_parallel"):
+        _engine(MemoryTransport(), max_parallel=0)

@@ -78,10 +78,12 @@ def test_sigkilled_client_does_not_stall_the_round(fed: Federation, tmp_path: Pa
 
 def test_custom_strategy_and_custom_client(fed: Federation, tmp_path: Path) -> None:
     state = tmp_path / "state"
+    # clients taking turns (--max-parallel 1) and without shared memory: the same result
     fed.start_server(strategy="apps:HalfStepFedAvg", rounds=3, min_clients=2, state=state,
-                     extra=["--strategy-arg", "tag=mine", "--strategy-arg", "evaluate_every=1"])
+                     extra=["--strategy-arg", "tag=mine", "--strategy-arg", "evaluate_every=1",
+                            "--max-parallel", "1", "--no-shm"])
     fed.start_client("a", app="apps:make_client", extra=["--app-arg", "target=2"])
-    fed.start_client("b", app="apps:make_client", extra=["--app-arg", "target=4"])
+    fed.start_client("b", app="apps:make_client", extra=["--app-arg", "target=4", "--no-shm"])
     fed.wait_server(timeout=120)
     rounds = [r for r in read_metrics(state) if r["event"] == "round"]
     assert [r["fit"]["tag"] for r in rounds] == ["mine"] * 3

@@ -9,7 +9,7 @@ from typing import Any
 
 from kcfed.client.runtime import ClientLoop
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
-from kcfed.protocol.link import Session, build_config, open_session
+from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
 from kcfed.protocol.messages import check_id
 from kcfed.protocol.transport import ZenohClientTransport
 
@@ -39,12 +39,15 @@ def run_client(
     lease_ms: int | None = None,
     zenoh_overrides: Mapping[str, Any] | None = None,
     session: Session | None = None,
+    shm: bool = True,
 ) -> int:
     """Serve ``client`` (a NumPyClient-shaped object) in the federation; returns tasks answered.
 
     Opens the zenoh session unless one is given; waits up to ``join_timeout`` seconds for the
     server (first to connect, then to be welcomed) and raises
     :class:`~kcfed.errors.TransportError` with a one-line reason if it does not come.
+    ``shm=False`` turns off zenoh's shared-memory transport and kcfed's shared-memory payloads
+    (for many sessions on one host: see the README).
     """
     check_id(client_id)
     keys = Keys(federation)
@@ -57,11 +60,11 @@ def run_client(
             config_file=config_file,
             connect_timeout_s=join_timeout,
             lease_ms=lease_ms,
-            overrides=zenoh_overrides,
+            overrides={**({} if shm else NO_SHM), **(zenoh_overrides or {})},
         )
         where = f"to {', '.join(connect)}" if connect else ""
         session = open_session(conf, what=where)
-    transport = ZenohClientTransport(session, keys, client_id)
+    transport = ZenohClientTransport(session, keys, client_id, shm=shm)
     try:
         loop = ClientLoop(
             client, transport, client_id, join_timeout=join_timeout, exit_on_finish=exit_on_finish

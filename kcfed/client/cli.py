@@ -93,6 +93,9 @@ def main_command(
         help="Zenoh lease, ms: how soon the server sees this client gone if frozen [10000].",
     ),
     stay: bool = typer.Option(False, "--stay", help="Keep serving after the federation ends."),
+    shm: bool = typer.Option(
+        True, "--shm/--no-shm", help="Zenoh shared memory with peers on this host."
+    ),
     test_fraction: float = typer.Option(0.25, "--test-fraction", help="Runs held out per state."),
     train_runs: int = typer.Option(None, "--train-runs", help="Use at most N train runs/state."),
     augment: int = typer.Option(10, "--augment", min=1, help="Augmented images per run."),
@@ -155,6 +158,7 @@ def main_command(
             join_timeout=None if join_timeout <= 0 else join_timeout,
             exit_on_finish=not stay,
             lease_ms=lease_ms,
+            shm=shm,
         )
     typer.echo(f"client {client_id}: federation finished after {n} tasks")
 

@@ -23,7 +23,13 @@ log = logging.getLogger(__name__)
 Session = zenoh.Session
 """The zenoh session type, for annotations outside this package (which never import zenoh)."""
 
-__all__ = ["Session", "build_config", "open_session"]
+__all__ = ["NO_SHM", "Session", "build_config", "open_session"]
+
+
+NO_SHM: dict[str, Any] = {"transport/shared_memory/enabled": False}
+"""zenoh overrides that turn its shared-memory transport off. Each session that has it on gives
+its peers a shared-memory segment to map; one router session here stopped accepting sessions at
+about 350 such peers (500 join with it off; bench/RESULTS.md)."""
 
 
 def build_config(

@@ -354,13 +354,16 @@ class ZenohServerTransport:
     def send(self, client_id: str, frame: bytes | bytearray) -> None:
         self.send_many([client_id], frame)
 
-    def send_many(self, client_ids: Sequence[str], frame: bytes | bytearray) -> None:
-        """Send one frame to several clients (copied into shared memory once, if large)."""
+    def prepare(self, frame: bytes | bytearray) -> Any:
+        """The frame as it will be put: copied into shared memory once if large (reusable)."""
+        payload = self.shm.payload(frame)
+        return bytes(payload) if isinstance(payload, memoryview) else payload
+
+    def send_many(self, client_ids: Sequence[str], frame: Any) -> None:
+        """Send one frame, or a :meth:`prepare`-d one, to several clients (one SHM copy)."""
         if not client_ids:
             return
-        payload = self.shm.payload(frame)
-        if isinstance(payload, memoryview):
-            payload = bytes(payload)
+        payload = frame if isinstance(frame, zenoh.ZBytes) else self.prepare(frame)
         for cid in client_ids:
             self._publisher(cid).put(payload)
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
-from kcfed.protocol.link import Session, build_config, open_session
+from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
 from kcfed.protocol.transport import ZenohServerTransport
 from kcfed.server.engine import RoundEngine
 from kcfed.server.registry import BaseModelRegistry
@@ -44,6 +44,8 @@ def run_server(
     on_record: Callable[[dict[str, Any]], None] | None = None,
     monitor: Callable[[dict[str, Any]], None] | None = None,
     session: Session | None = None,
+    max_parallel: int | None = None,
+    shm: bool = True,
 ) -> dict[str, Arrays]:
     """Run a federation and return the final global model(s) by name.
 
@@ -54,7 +56,9 @@ def run_server(
     ``lease_ms`` is the zenoh lease this server announces: how soon *clients* see a frozen server
     gone (a frozen client is seen gone after the lease the client announces: its ``--lease-ms``).
     ``on_record`` gets every metrics record, ``monitor`` the engine's live snapshots
-    (:meth:`RoundEngine.snapshot`; what the dashboard shows).
+    (:meth:`RoundEngine.snapshot`; what the dashboard shows). ``max_parallel`` caps the tasks
+    out at once (:class:`RoundEngine`); ``shm=False`` turns off zenoh's shared-memory transport
+    and kcfed's shared-memory payloads (many local sessions; see the README).
     """
     strat = load_strategy(strategy, strategy_args)
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
@@ -70,10 +74,12 @@ def run_server(
             listen=listen,
             config_file=config_file,
             lease_ms=lease_ms,
-            overrides=zenoh_overrides,
+            overrides={**({} if shm else NO_SHM), **(zenoh_overrides or {})},
         )
         session = open_session(conf, what=f"listening on {', '.join(listen)}" if listen else "")
-    transport = ZenohServerTransport(session, Keys(federation), max_message_bytes=max_message_bytes)
+    transport = ZenohServerTransport(
+        session, Keys(federation), max_message_bytes=max_message_bytes, shm=shm
+    )
     try:
         engine = RoundEngine(
             strat,
@@ -87,6 +93,7 @@ def run_server(
             on_record=on_record,
             registry=registry,
             monitor=monitor,
+            max_parallel=max_parallel,
         )
         return engine.run()
     finally:

@@ -151,6 +151,13 @@ def main_command(
         None, "--lease-ms", min=100,
         help="Zenoh lease, ms: how soon clients see this server gone if frozen [10000].",
     ),
+    max_parallel: int = typer.Option(
+        0, "--max-parallel", min=0,
+        help="At most N tasks out at once (clients take turns; 0: all at once).",
+    ),
+    shm: bool = typer.Option(
+        True, "--shm/--no-shm", help="Zenoh shared memory with peers on this host."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     dashboard: str = typer.Option(
         None, "--dashboard", help="Serve a live read-only dashboard on HOST:PORT (e.g."
@@ -224,6 +231,8 @@ def main_command(
                 lease_ms=lease_ms,
                 on_record=on_record,
                 monitor=monitor,
+                max_parallel=max_parallel or None,
+                shm=shm,
             )
         if dash is not None and dashboard_linger > 0:
             typer.echo(f"dashboard stays up {dashboard_linger:g} s more (Ctrl-C to stop)")

@@ -22,7 +22,7 @@ import logging
 import math
 import time
 import uuid
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -79,6 +79,12 @@ class RoundEngine:
         monitor: called, on the engine's thread, with :meth:`snapshot` whenever membership,
             the phase of a round or its deadline change (at most every 0.2 s for rejections):
             the live dashboard's feed. It must be quick and must not raise.
+        max_parallel: at most this many tasks out at once in an exchange (``None``: all at
+            once). Clients on one host then take turns instead of all training together: with
+            ``max_parallel`` = the host's cores a round of many local clients runs at the speed
+            of the cores, without the time slicing of more busy processes than cores (Flower's
+            simulation limits its actors the same way). The next task goes out as soon as one
+            is settled; a client that left before its turn counts as ``not_connected``.
     """
 
     def __init__(
@@ -97,7 +103,11 @@ class RoundEngine:
         poll_interval: float = 0.25,
         registry: BaseModelStore | None = None,
         monitor: Callable[[dict[str, Any]], None] | None = None,
+        max_parallel: int | None = None,
     ) -> None:
+        if max_parallel is not None and max_parallel < 1:
+            raise ValueError(f"max_parallel must be >= 1, got {max_parallel}")
+        self.max_parallel = max_parallel
         if num_rounds < 1:
             raise ValueError(f"num_rounds must be >= 1, got {num_rounds}")
         if min_clients < 1:
@@ -330,6 +340,9 @@ class RoundEngine:
         results: list[ClientRes] = []
         failures: list[Failure] = []
         task_ids: list[str] = []
+        groups: list[tuple[str, TaskIns, Any, dict[str, Any]]] = []
+        waiting: deque[tuple[int, str]] = deque()  # (group, client) not sent yet
+        prepare = getattr(self.transport, "prepare", None)
         for t in tasks:
             task_id = f"r{server_round}-{t.op}-{uuid.uuid4().hex[:12]}"
             task_ids.append(task_id)
@@ -342,13 +355,24 @@ class RoundEngine:
                 timeout_s=self.round_timeout,
             )
             frame = encode(msg)  # once per group, however many clients receive it
+            # one copy into shared memory for the whole group, whenever its clients get it
+            payload = prepare(frame) if callable(prepare) else frame
+            del frame
             sent = {
                 m: {n: (tuple(a.shape), a.dtype.str) for n, a in arrays.items()}
                 for m, arrays in msg.models.items()
             }
+            waiting.extend((len(groups), cid) for cid in t.client_ids)
+            groups.append((task_id, t, payload, sent))
+        limit = self.max_parallel or max(1, len(waiting))
+        send_many = getattr(self.transport, "send_many", None)
+
+        def dispatch() -> None:
+            by_group: dict[int, list[str]] = {}
             ready = set(self.ready)
-            targets: list[str] = []
-            for cid in t.client_ids:
+            while waiting and len(self._pending) < limit:
+                g, cid = waiting.popleft()
+                task_id, t, _, sent = groups[g]
                 if cid not in ready:
                     self.failures["not_connected"] += 1
                     failures.append(Failure(cid, t.op, "not_connected", "not connected"))
@@ -356,25 +380,34 @@ class RoundEngine:
                 self._pending[(task_id, cid)] = _Pending(
                     task_id, cid, t.op, server_round, sent, time.monotonic()
                 )
-                targets.append(cid)
-            send_many = getattr(self.transport, "send_many", None)
-            if callable(send_many):  # one copy into shared memory for the whole group
-                send_many(targets, frame)
-            else:
-                for cid in targets:
-                    self.transport.send(cid, frame)
-            del frame
+                by_group.setdefault(g, []).append(cid)
+            for g, targets in by_group.items():
+                if callable(send_many):
+                    send_many(targets, groups[g][2])
+                else:
+                    for cid in targets:
+                        self.transport.send(cid, groups[g][2])
+
+        dispatch()
         deadline = time.monotonic() + self.round_timeout
         self._phase = tasks[0].op if tasks else self._phase
         self._deadline = time.time() + self.round_timeout
         self._notify()
-        while self._pending:
+        while self._pending or waiting:
             left = deadline - time.monotonic()
             if left <= 0:
                 break
             ev = self._next_event(min(left, self.poll_interval))
             if ev is not None:
                 self._handle(ev, results, failures)
+            if waiting:
+                dispatch()
+        for g, cid in waiting:  # never sent: the round's time ran out before their turn
+            self.failures["timeout"] += 1
+            failures.append(Failure(cid, groups[g][1].op, "timeout",
+                                    f"not sent within {self.round_timeout:g} s (max_parallel)"))
+        waiting.clear()
+        groups.clear()
         for key in list(self._pending):
             self._fail(key, "timeout", f"no reply within {self.round_timeout:g} s", failures)
         self._closed_tasks.update(task_ids)
