@@ -54,7 +54,8 @@ def _server(args: argparse.Namespace) -> None:
     anon = _AnonPeak()
     run_server(FedAvg(initial_parameters=init, evaluate_every=0), num_rounds=args.rounds + 1,
                min_clients=args.n, round_timeout=600, join_timeout=args.join_timeout,
-               listen=[f"tcp/127.0.0.1:{args.port}"], mode="router", on_record=on_record)
+               listen=[f"tcp/127.0.0.1:{args.port}"], mode="router", on_record=on_record,
+               max_parallel=args.max_parallel or None)
     anon.stop()
     Path(args.out).write_text(json.dumps({
         "start": t0, "stamps": stamps, "hwm_mb": rss, "hwm_before_mb": before,
@@ -95,7 +96,7 @@ def _host(args: argparse.Namespace) -> None:
     """Serve clients ``first .. first+count-1``, one zenoh session and thread each."""
     from bench.echo_app import EchoClient
     from kcfed.client.app import run_client
-    from kcfed.protocol.link import build_config, open_session
+    from kcfed.protocol.link import NO_SHM, build_config, open_session
 
     errors: list[str] = []
     opening = threading.Lock()  # hundreds of concurrent zenoh.open calls stalled (500 clients)
@@ -103,13 +104,15 @@ def _host(args: argparse.Namespace) -> None:
     def serve(i: int) -> None:
         cid = f"swarm{i:04d}"
         try:
+            extra = {} if args.client_shm else dict(NO_SHM)
             conf = build_config(mode="client", connect=[f"tcp/127.0.0.1:{args.port}"],
-                                connect_timeout_s=300, overrides=json.loads(args.zenoh))
+                                connect_timeout_s=300,
+                                overrides={**extra, **json.loads(args.zenoh)})
             with opening:
                 session = open_session(conf)
             with session:
                 run_client(EchoClient(size=args.size), client_id=cid, session=session,
-                           join_timeout=600)
+                           join_timeout=600, shm=args.client_shm)
         except Exception as exc:  # report, keep the others going
             errors.append(f"{cid}: {exc!r}")
 
@@ -125,7 +128,8 @@ def _host(args: argparse.Namespace) -> None:
 
 
 def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
-              zenoh: str = "{}", join_timeout: float = 240.0) -> dict[str, Any]:
+              zenoh: str = "{}", join_timeout: float = 240.0,
+              client_shm: bool = False, max_parallel: int = 0) -> dict[str, Any]:
     """One swarm of ``n`` clients in ``hosts`` processes; timings and the server's memory."""
     port, out = _free_port(), workdir / f"swarm-{n}.json"
     procs = _Procs(workdir)
@@ -133,7 +137,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
         server = procs.start("server", [
             sys.executable, __file__, "--role", "server", "--port", str(port), "--n", str(n),
             "--size", str(size), "--rounds", str(rounds), "--out", str(out),
-            "--join-timeout", str(join_timeout),
+            "--join-timeout", str(join_timeout), "--max-parallel", str(max_parallel),
         ])  # fmt: skip
         hosts = max(1, min(hosts, n))
         per = -(-n // hosts)
@@ -144,7 +148,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
             procs.start(f"host-{h}", [
                 sys.executable, __file__, "--role", "host", "--port", str(port),
                 "--first", str(first), "--count", str(count), "--size", str(size),
-                "--zenoh", zenoh,
+                "--zenoh", zenoh, *(["--client-shm"] if client_shm else []),
             ])  # fmt: skip
         _wait(server, 1800, procs, "server")
     finally:
@@ -154,6 +158,8 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
     return {
         "clients": n,
         "hosts": hosts,
+        "client_shm": client_shm,
+        "max_parallel": max_parallel,
         "model_mb": size * 4 / 1e6,
         "first_round_done_s": stamps[0] - rec["start"],
         "s_per_round": median(periods(stamps, skip=0)),
@@ -172,6 +178,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--size", type=int, default=100_000, help="model size, float32 values")
     ap.add_argument("--rounds", type=int, default=3, help="timed rounds after the first")
     ap.add_argument("--zenoh", default="{}", help="zenoh config overrides of the clients (JSON)")
+    ap.add_argument("--max-parallel", type=int, default=0,
+                    help="the server's max_parallel: tasks out at once (0: all)")
+    ap.add_argument("--client-shm", action="store_true",
+                    help="keep zenoh shared memory on in the client sessions (off by default: "
+                         "one router stops accepting sessions at ~350 shared-memory peers)")
     ap.add_argument("--join-timeout", type=float, default=240.0,
                     help="seconds the server waits for the whole swarm")
     ap.add_argument("--json", help="write the results here")
@@ -200,7 +211,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             work.mkdir()
             try:
                 row = run_swarm(n, args.hosts, args.size, args.rounds, work, args.zenoh,
-                                args.join_timeout)
+                                args.join_timeout, args.client_shm, args.max_parallel)
             except RuntimeError as exc:  # e.g. not every client could join: report it
                 row = {"clients": n, "error": str(exc)[-1500:]}
                 result["rows"].append(row)

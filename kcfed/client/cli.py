@@ -66,15 +66,19 @@ def load_app(spec: str, data: Path | None, app_args: dict[str, Any]) -> Any:
 @app.callback(invoke_without_command=True)
 def main_command(
     ctx: typer.Context,
-    data: Path = typer.Option(None, "--data", "-d", help="This factory's data folder."),
+    data: list[Path] = typer.Option(
+        None, "--data", "-d",
+        help="This factory's data folder; repeat it to fork one client process per folder.",
+    ),
     connect: list[str] = typer.Option(
         None, "--connect", "-e", help="Server endpoint [default: tcp/127.0.0.1:7447]."
     ),
     listen: list[str] = typer.Option(None, "--listen", "-l", help="Zenoh endpoint to listen on."),
     mode: str = typer.Option("client", "--mode", "-m", help="Zenoh mode: client, peer, router."),
     config: Path = typer.Option(None, "--config", "-c", help="A zenoh JSON5 config file."),
-    client_id: str = typer.Option(
-        None, "--id", help="This client's id (stable across restarts) [default: host-folder]."
+    client_id: list[str] = typer.Option(
+        None, "--id",
+        help="This client's id (stable across restarts; one per --data) [default: host-folder].",
     ),
     federation: str = typer.Option("default", "--federation", help="Federation name."),
     tls_ca: Path = TLS_CA,
@@ -113,42 +117,45 @@ def main_command(
     from kcfed.client.app import default_client_id, run_client
     from kcfed.protocol.messages import check_id
 
-    if app_spec is None and data is None:
+    folders = list(data or [])
+    if app_spec is None and not folders:
         fail("give --data FOLDER (the factory's recordings), or --app for your own client")
-    if client_id is None:
-        client_id = default_client_id(data.resolve().name if data else "client")
-    try:
-        check_id(client_id)
-    except ValueError as exc:
-        fail(f"--id: {exc}")
+    ids = list(client_id or [])
+    if not ids:
+        ids = [default_client_id(f.resolve().name) for f in folders]
+        ids = ids or [default_client_id("client")]
+    if len(folders) > 1 and len(ids) != len(folders):
+        fail(f"--id: give one per --data ({len(folders)}), or none")
+    if len(folders) <= 1 and len(ids) > 1:
+        fail("--id: one client id per --data folder")
+    for cid in ids:
+        try:
+            check_id(cid)
+        except ValueError as exc:
+            fail(f"--id: {exc}")
+
+    def make_client(folder: Path | None) -> Any:
+        if app_spec is not None:
+            return load_app(app_spec, folder, parse_pairs(app_arg, "--app-arg"))
+        from kcfed.client.fault import FaultDiagnosisClient
+
+        return FaultDiagnosisClient(
+            folder,
+            test_fraction=test_fraction,
+            train_runs=train_runs,
+            augment=augment,
+            seed=seed,
+            lr=lr,
+            batch_size=batch_size,
+            local_epochs=local_epochs,
+        )
+
     with user_errors():
         zenoh_overrides = overrides(
             "client", tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, mtls=mtls,
             user=user, password=password,
         )  # fmt: skip
-        if app_spec is not None:
-            client = load_app(app_spec, data, parse_pairs(app_arg, "--app-arg"))
-        else:
-            from kcfed.client.fault import FaultDiagnosisClient
-
-            client = FaultDiagnosisClient(
-                data,
-                test_fraction=test_fraction,
-                train_runs=train_runs,
-                augment=augment,
-                seed=seed,
-                lr=lr,
-                batch_size=batch_size,
-                local_epochs=local_epochs,
-            )
-        log.info(
-            "client %s ready; connecting to %s",
-            client_id,
-            ", ".join(connect or ["tcp/127.0.0.1:7447"]),
-        )
-        n = run_client(
-            client,
-            client_id=client_id,
+        run_kwargs: dict[str, Any] = dict(
             connect=connect or (["tcp/127.0.0.1:7447"] if not listen else []),
             listen=listen or [],
             mode=mode,
@@ -160,7 +167,25 @@ def main_command(
             lease_ms=lease_ms,
             shm=shm,
         )
-    typer.echo(f"client {client_id}: federation finished after {n} tasks")
+        where = ", ".join(connect or ["tcp/127.0.0.1:7447"])
+        if len(folders) > 1:
+            from kcfed.client.fleet import run_fleet
+
+            if app_spec is None:
+                import kcfed.client.fault  # noqa: F401  (torch and the model, imported once)
+
+            log.info("forking %d clients (%s); connecting to %s", len(ids), ", ".join(ids), where)
+            status = run_fleet(folders, ids, make_client, run_kwargs=run_kwargs)
+            bad = {cid: code for cid, code in status.items() if code != 0}
+            if bad:
+                fail(f"{len(bad)} of {len(ids)} clients failed: "
+                     + ", ".join(f"{c} (exit {code})" for c, code in sorted(bad.items())), 1)
+            typer.echo(f"{len(ids)} clients: federation finished")
+            return
+        client = make_client(folders[0] if folders else None)
+        log.info("client %s ready; connecting to %s", ids[0], where)
+        n = run_client(client, client_id=ids[0], **run_kwargs)
+    typer.echo(f"client {ids[0]}: federation finished after {n} tasks")
 
 
 @app.command("train-base")

@@ -65,13 +65,19 @@ def run_federation(
     timeout: float = 1800.0,
     on_round: Callable[[dict[str, Any]], None] | None = None,
     poll: float = 0.5,
+    launch: str = "fork",
 ) -> FederationResult:
     """Run ``kcfed-server`` and one ``kcfed-client`` per folder on loopback until it finishes.
 
-    Client ids are the folder names. ``timeout`` bounds the whole run; on expiry, an error in the
-    server, or Ctrl-C, every process is stopped by PID and :class:`LaunchError` (or
-    ``KeyboardInterrupt``) propagates.
+    Client ids are the folder names. ``launch="fork"`` (default) starts the clients with one
+    ``kcfed-client --data ... --data ...`` that forks a process per folder from one warm parent
+    (torch imported once: 16 clients ready in seconds); ``"process"`` starts one
+    ``kcfed-client`` per folder. Either way each client is its own OS process with only its own
+    folder. ``timeout`` bounds the whole run; on expiry, an error in the server, or Ctrl-C, every
+    process is stopped by PID and :class:`LaunchError` (or ``KeyboardInterrupt``) propagates.
     """
+    if launch not in ("fork", "process"):
+        raise ValueError(f"launch must be fork or process, got {launch!r}")
     out = Path(out).resolve()  # the children run with out as their working directory
     out.mkdir(parents=True, exist_ok=True)
     state = out / "server-state"
@@ -97,8 +103,11 @@ def run_federation(
             join_timeout=min(timeout, 300.0),
             extra=extra,
         )
-        for folder in folders:
-            fed.start_client(folder.name, data=folder, join_timeout=120.0, extra=client_args)
+        if launch == "fork":
+            fed.start_fleet(folders, join_timeout=120.0, extra=client_args)
+        else:
+            for folder in folders:
+                fed.start_client(folder.name, data=folder, join_timeout=120.0, extra=client_args)
         assert fed.server is not None
         deadline = t0 + timeout
         while fed.server.alive():
@@ -110,7 +119,7 @@ def run_federation(
                     on_round(r)
                 seen = len(rounds_now)
             dead = [p.name for p in fed.clients() if not p.alive() and p.popen.returncode != 0]
-            if dead and len(dead) == len(folders):
+            if dead and len(dead) == len(fed.clients()):
                 raise LaunchError(
                     f"every client failed; first one's log:\n{fed.procs[dead[0]].output()[-2000:]}"
                 )

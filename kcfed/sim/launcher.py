@@ -215,6 +215,30 @@ class Federation:
             args += ["--app", app]
         return self.spawn(name, [*args, *extra])
 
+    def start_fleet(
+        self,
+        folders: Sequence[str | Path],
+        *,
+        ids: Sequence[str] | None = None,
+        join_timeout: float = 60.0,
+        extra: Sequence[str] = (),
+        name: str = "fleet",
+    ) -> Proc:
+        """Start one ``kcfed-client --data f1 --data f2 ...``: a warm parent that forks one
+        client process per folder (ids: the folder names unless given). Stopping this
+        :class:`Proc` by its PID stops every client of the fleet."""
+        folders = [Path(f).resolve() for f in folders]
+        ids = list(ids) if ids is not None else [f.name for f in folders]
+        args = [
+            "-m", "kcfed.client.cli",
+            "--connect", self.endpoint,
+            "--federation", self.federation,
+            "--join-timeout", str(join_timeout),
+        ]  # fmt: skip
+        for folder, cid in zip(folders, ids, strict=True):
+            args += ["--data", str(folder), "--id", cid]
+        return self.spawn(name, [*args, *extra])
+
     def clients(self) -> list[Proc]:
         """Every client process started (not the servers)."""
         return [p for n, p in self.procs.items() if n not in self._server_names]

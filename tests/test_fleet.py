@@ -1,0 +1,73 @@
+"""``kcfed-client --data f1 --data f2 ...``: one warm parent forks a client process per folder."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+from conftest import read_metrics
+
+from kcfed.atomic import read_npz
+from kcfed.data import write_synthetic_factory
+from kcfed.sim.federation import run_federation
+from kcfed.sim.launcher import Federation
+
+pytestmark = pytest.mark.slow
+
+
+def _factories(root: Path, n: int) -> list[Path]:
+    return [write_synthetic_factory(root / f"f{i}", runs_per_state=5, seed=i, difficulty=6.0)
+            for i in range(n)]
+
+
+def test_forked_clients_give_the_same_model_as_separate_processes(tmp_path: Path) -> None:
+    folders = _factories(tmp_path / "data", 3)
+    models = {}
+    for launch in ("fork", "process"):
+        for f in folders:  # each run starts from the clients' empty kept state
+            for p in (f / "kcfed-client").glob("*"):
+                p.unlink()
+        res = run_federation(folders, out=tmp_path / launch, strategy="fedavg", rounds=2,
+                             client_args=["--augment", "3"], timeout=300, launch=launch)
+        rounds = res.rounds
+        assert [r["round"] for r in rounds] == [1, 2]
+        assert all(set(r["fit_clients"]) == {"f0", "f1", "f2"} for r in rounds)
+        models[launch] = read_npz(res.state_dir / "global_model.npz")
+        logs = sorted(p.name for p in res.logs_dir.iterdir())
+        assert logs == (["fleet.log", "server.log"] if launch == "fork"
+                        else ["f0.log", "f1.log", "f2.log", "server.log"])
+    assert models["fork"].keys() == models["process"].keys()
+    for k in models["fork"]:
+        assert np.array_equal(models["fork"][k], models["process"][k]), k
+
+
+def test_stopping_the_fleet_by_its_pid_stops_every_client(fed: Federation,
+                                                           tmp_path: Path) -> None:
+    folders = _factories(tmp_path / "data", 3)
+    state = tmp_path / "state"
+    fed.start_server(strategy="fedavg", rounds=1000, min_clients=3, state=state,
+                     extra=["--strategy-arg", "evaluate_every=0"])
+    fleet = fed.start_fleet(folders, extra=["--augment", "2"])
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not [
+            r for r in (read_metrics(state) if (state / "metrics.jsonl").exists() else [])
+            if r.get("event") == "round"]:
+        time.sleep(0.2)
+    children = psutil.Process(fleet.pid).children()
+    assert len(children) == 3
+    fleet.signal(signal.SIGTERM)
+    assert fleet.wait(timeout=30) == 1  # the parent reports its interrupted clients
+    gone, alive = psutil.wait_procs(children, timeout=30)
+    assert not alive, [p.pid for p in alive]
+    assert not fleet.alive()
+
+
+def test_one_id_per_folder_or_a_clear_error(fed: Federation, tmp_path: Path) -> None:
+    folders = _factories(tmp_path / "data", 2)
+    p = fed.start_fleet(folders, ids=["a", "b"], extra=["--id", "c"])
+    assert p.wait(timeout=60) == 2
+    assert "--id: give one per --data (2), or none" in p.output()
