@@ -14,9 +14,12 @@ model, train and test accuracy) and its A_max bookkeeping, the same call in ever
 - ``throughput``: images/s of one local epoch (``train_epochs``) and of a whole ``fit``;
 - ``seq``: the 16 fits one after the other in one plain process (the work; ideal on C cores is
   this divided by C);
-- ``kcfed``: ``run_server`` (FedAvg, no federated evaluation) and 16 client processes forked from
-  one warm parent that imported torch once (``--launch fork``, default), or 16 plain
-  ``kcfed-client --data`` processes (``kcfed-cli``), on loopback over zenoh;
+- ``kcfed``: ``run_server`` (FedAvg, no federated evaluation) and the 16 clients of one
+  ``kcfed-client --data f1 ... --data f16`` (one process per client, forked from one warm parent
+  that imported torch once: ``kcfed.client.fleet``), on loopback over zenoh, every client
+  training at once; ``kcfed-mp``: the same with the server's ``max_parallel`` = the cores
+  (clients take turns, as Flower's simulation runs one actor per core); ``kcfed-cli``: 16 plain
+  ``kcfed-client --data`` processes (each imports torch itself);
 - ``flwr-sim`` / ``flwr-sim-2``: Flower's simulation engine (Ray, ``run_simulation``) with the same
   client wrapped in a Flower ``ClientApp``: default resources (2 CPUs per client: one actor here)
   and 1 CPU per client (two actors), in ``bench/.venv-flwr``.
@@ -32,6 +35,7 @@ import argparse
 import json
 import logging
 import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -55,7 +59,7 @@ from bench.common import (
 )
 from bench.round_overhead import _free_port, _Procs, _wait
 
-SYSTEMS = ("throughput", "seq", "kcfed", "kcfed-cli", "flwr-sim", "flwr-sim-2")
+SYSTEMS = ("throughput", "seq", "kcfed", "kcfed-mp", "kcfed-cli", "flwr-sim", "flwr-sim-2")
 RUNS_PER_STATE = 13
 TRAIN_RUNS = 10
 
@@ -157,39 +161,8 @@ def _role_server(args: argparse.Namespace) -> None:
     strategy = FedAvg(initial_parameters=cnn_arrays(256), evaluate_every=0)
     run_server(strategy, num_rounds=args.rounds, min_clients=args.n, round_timeout=900,
                join_timeout=600, listen=[f"tcp/127.0.0.1:{args.port}"], mode="router",
-               on_record=on_record)
+               on_record=on_record, max_parallel=args.max_parallel or None)
     Path(args.out).write_text(json.dumps({"ready": ready.stamp, "stamps": stamps}))
-
-
-def _role_fork_host(args: argparse.Namespace) -> None:
-    """Import torch and kcfed once, then fork one client process per folder."""
-    import torch  # noqa: F401  (imported once, shared copy-on-write by the children)
-
-    import kcfed.client.app
-    import kcfed.client.fault
-
-    root = Path(args.out).parent
-    pids = []
-    for i, folder in enumerate(args.folders):
-        pid = os.fork()
-        if pid == 0:  # the child: its own data, its own zenoh session
-            code = 1
-            try:
-                client = _client(Path(folder), root / f"kcfed-state-{i}", args.train_runs)
-                kcfed.client.app.run_client(client, client_id=f"trainer{i:02d}",
-                                            connect=[f"tcp/127.0.0.1:{args.port}"],
-                                            join_timeout=300)
-                code = 0
-            except BaseException as exc:
-                print(f"client {i}: {exc!r}", file=sys.stderr, flush=True)
-            finally:
-                os._exit(code)
-        pids.append(pid)
-    failed = 0
-    for pid in pids:
-        _, status = os.waitpid(pid, 0)
-        failed += os.waitstatus_to_exitcode(status) != 0
-    sys.exit(1 if failed else 0)
 
 
 # -- Flower simulation (runs in bench/.venv-flwr) ---------------------------------------------
@@ -301,14 +274,23 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                 rec = json.loads(out.read_text())
                 row["load_s"] = rec["load_s"]
                 row["periods"] = periods(rec["stamps"], skip=1)
-            elif system in ("kcfed", "kcfed-cli"):
+            elif system in ("kcfed", "kcfed-mp", "kcfed-cli"):
+                for f in folders:  # no kept model from an earlier system's run
+                    shutil.rmtree(f / "kcfed-client", ignore_errors=True)
                 port = _free_port()
+                mp = (os.cpu_count() or 1) if system == "kcfed-mp" else 0
                 server = procs.start("server", [
                     sys.executable, __file__, "--role", "server", "--port", str(port),
-                    "--n", str(len(folders)), "--rounds", str(args.rounds + 1), *common])
-                if system == "kcfed":
-                    procs.start("fork-host", [sys.executable, __file__, "--role", "fork-host",
-                                              "--port", str(port), *common])
+                    "--n", str(len(folders)), "--rounds", str(args.rounds + 1),
+                    "--max-parallel", str(mp), *common])
+                row["max_parallel"] = mp or None
+                if system in ("kcfed", "kcfed-mp"):
+                    fleet = [sys.executable, "-m", "kcfed.client.cli", "--train-runs",
+                             str(args.train_runs), "--connect", f"tcp/127.0.0.1:{port}",
+                             "--log-level", "WARNING"]
+                    for i, f in enumerate(folders):
+                        fleet += ["--data", str(f), "--id", f"trainer{i:02d}"]
+                    procs.start("fleet", fleet)
                 else:
                     for i, f in enumerate(folders):
                         procs.start(f"client-{i}", [
@@ -357,9 +339,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--cpus-per-client", type=float, default=2.0, help=argparse.SUPPRESS)
+    ap.add_argument("--max-parallel", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     roles = {"throughput": _role_throughput, "seq": _role_seq, "server": _role_server,
-             "fork-host": _role_fork_host, "flwr-sim": _role_flwr_sim}
+             "flwr-sim": _role_flwr_sim}
     if args.role:
         roles[args.role](args)
         return {}

@@ -7,6 +7,7 @@ parts run only where ``bench/.venv-flwr`` has flwr (CI does not need it).
 from __future__ import annotations
 
 import math
+import os
 import struct
 import sys
 import time
@@ -253,13 +254,15 @@ def test_scale_bench_runs() -> None:
 @pytest.mark.slow
 def test_train_bench_runs(tmp_path: Path) -> None:
     res = train.main(["--clients", "2", "--rounds", "1", "--repeats", "1", "--runs-per-state",
-                      "4", "--train-runs", "2", "--systems", "throughput,seq,kcfed",
+                      "4", "--train-runs", "2", "--systems", "throughput,seq,kcfed,kcfed-mp",
                       "--data", str(tmp_path / "data")])
     rows = {r["system"]: r for r in res["rows"]}
     assert not any(r.get("error") for r in rows.values()), rows
     assert rows["throughput"]["images_per_s"] > 0
     assert rows["seq"]["s_per_round"] > 0 and rows["kcfed"]["s_per_round"] > 0
     assert rows["kcfed"]["ready_s"] is not None and rows["kcfed"]["peak_pss_mb"] > 0
+    assert rows["kcfed-mp"]["max_parallel"] == (os.cpu_count() or 1)
+    assert rows["kcfed-mp"]["s_per_round"] > 0
 
 
 @needs_flwr

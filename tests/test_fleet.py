@@ -61,7 +61,7 @@ def test_stopping_the_fleet_by_its_pid_stops_every_client(fed: Federation,
     assert len(children) == 3
     fleet.signal(signal.SIGTERM)
     assert fleet.wait(timeout=30) == 1  # the parent reports its interrupted clients
-    gone, alive = psutil.wait_procs(children, timeout=30)
+    _, alive = psutil.wait_procs(children, timeout=30)
     assert not alive, [p.pid for p in alive]
     assert not fleet.alive()
 
