@@ -90,8 +90,14 @@ def federation(
         "--client-arg", help="An extra kcfed-client flag, e.g. --client-arg=--augment=5.")]
     = None,
     timeout: Annotated[float, typer.Option(help="Bound on the whole run, seconds.")] = 3600.0,
+    launch: Annotated[str, typer.Option(
+        help="fork: one kcfed-client forks a process per folder; process: one kcfed-client each."
+    )] = "fork",
+    server_arg: Annotated[list[str] | None, typer.Option(
+        "--server-arg", help="An extra kcfed-server flag, e.g. --server-arg=--max-parallel=2.")]
+    = None,
 ) -> None:
-    """Run kcfed-server and one kcfed-client per factory folder on loopback, to the end."""
+    """Run kcfed-server and a client process per factory folder on loopback, to the end."""
     from kcfed.cli_common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
     from kcfed.sim.federation import accuracy_table, plot_rounds, run_federation
 
@@ -107,12 +113,17 @@ def federation(
         from kcfed.cli_common import fail
 
         fail("no factory folders found in --factories")
+    if launch not in ("fork", "process"):
+        from kcfed.cli_common import fail
+
+        fail(f"--launch must be fork or process, got {launch!r}")
     server_args = ["--registry", str(registry.resolve())] if registry else []
+    server_args += list(server_arg or [])
     with user_errors():
         result = run_federation(folders, out=out, strategy=strategy, rounds=rounds,
                                 strategy_args=parse_pairs(strategy_arg, "--strategy-arg"),
                                 client_args=list(client_arg or []), server_args=server_args,
-                                timeout=timeout, on_round=_on_round)
+                                timeout=timeout, on_round=_on_round, launch=launch)
     table = accuracy_table(result)
     (out / "accuracy.json").write_text(json.dumps(table, indent=1))
     plot = plot_rounds(result, out / "plots" / "accuracy.png", title=f"{strategy}")
