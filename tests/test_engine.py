@@ -11,7 +11,7 @@ import pytest
 
 from kcfed.client import NumPyClient, handle_task
 from kcfed.errors import StateError
-from kcfed.protocol import Reply, Task, decode, encode
+from kcfed.protocol import Hello, Reply, Task, decode, encode
 from kcfed.server import FedAvg, MemoryTransport, NotEnoughClientsError, RoundEngine, ServerState
 
 
@@ -134,6 +134,8 @@ def test_bad_messages_are_rejected_and_counted_by_reason() -> None:
         t.inject("a", encode(good.model_copy(update={"client_id": "b"})))  # claims another id
         t.inject("a", encode(good.model_copy(update={"task_id": "nope"})))  # unknown task
         t.inject("a", encode(good.model_copy(update={"server_round": 99})))  # wrong round
+        t.inject("a", encode(good), key=t.keys.hello("a"))               # reply on hello key
+        t.inject("a", encode(Hello(client_id="a")), key=t.keys.reply("a"))  # hello on reply key
         t.inject("a", encode(good))                                       # the real one
         t.inject("a", encode(good))                                       # duplicate
         return None
@@ -146,7 +148,7 @@ def test_bad_messages_are_rejected_and_counted_by_reason() -> None:
     eng.pump(0.05)  # what arrived after the round closed
     np.testing.assert_allclose(models["global"]["w"], 1.0)
     assert eng.rejections == {"not_msgpack": 1, "client_mismatch": 1, "unknown_task": 1,
-                              "wrong_round": 1, "duplicate": 1}
+                              "wrong_round": 1, "wrong_key": 2, "duplicate": 1}
     # a reply to a finished task from a client that was never given it is stale
     t.add_client("z", lambda task: None)
     t.inject("z", encode(handle_task(Adder(1.0), state["task"], "z")))

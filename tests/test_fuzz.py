@@ -141,8 +141,10 @@ def catalogue(keys: Keys, rng: np.random.Generator) -> Iterator[Fuzz]:
                 "client_mismatch")
             yield key, good, "unexpected_kind"
             continue
-        # well-formed messages the server cannot tie to a pending task
+        # well-formed messages the server cannot tie to a pending task; a reply or error on a
+        # hello key, or a hello on a reply key, is on the wrong key whatever it says
         cid = keys.client_of(key)
+        on_hello = key == keys.hello(cid)
         nan = w.copy()
         nan[int(rng.integers(SIZE))] = rng.choice([np.nan, np.inf, -np.inf])
         for arrays in ({"w": w}, {"w": nan}, {"w": w * 1e30}):
@@ -150,13 +152,16 @@ def catalogue(keys: Keys, rng: np.random.Generator) -> Iterator[Fuzz]:
                 "client_id": cid, "task_id": f"fuzz-{rng.integers(1 << 30)}",
                 "results": {"global": ModelResult(num_examples=10, arrays=arrays,
                                                   arrays_kind="delta")}})
-            yield key, bytes(encode(r)), "unknown_task"
+            yield key, bytes(encode(r)), "wrong_key" if on_hello else "unknown_task"
         other = "b" if cid != "b" else "a"
         yield key, bytes(encode(reply.model_copy(update={"client_id": other}))), (
-            "client_mismatch")
-        yield key, bytes(encode(Hello(client_id=other))), "client_mismatch"
+            "wrong_key" if on_hello else "client_mismatch")
+        yield key, bytes(encode(Hello(client_id=other))), (
+            "client_mismatch" if on_hello else "wrong_key")
+        if not on_hello:
+            yield key, bytes(encode(Hello(client_id=cid))), "wrong_key"
         yield key, bytes(encode(ErrorMsg(client_id=cid, task_id="nope", code="oops"))), (
-            "client_reported_oops")
+            "wrong_key" if on_hello else "client_reported_oops")
         yield key, good_task, "unexpected_kind"
         yield keys.reply("-bad"), bytes(encode(reply)), "bad_key"
         if rng.random() < 0.1:  # a few oversized ones (~1 MiB each)

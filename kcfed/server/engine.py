@@ -54,6 +54,10 @@ class BaseModelStore(Protocol):
     def add(self, name: str, arrays: Arrays, meta: dict[str, Any]) -> str: ...
 
 
+_KEY_OF: dict[type, str] = {Hello: "hello", Reply: "reply", ErrorMsg: "reply"}
+"""The key kind (``kcfed/<fed>/<kind>/<id>``) each client message must arrive on."""
+
+
 @dataclass
 class _Pending:
     task_id: str
@@ -231,6 +235,13 @@ class RoundEngine:
         msg, cid = ev.message, ev.client_id
         if cid is None:
             self._reject("bad_key", f"message on key {ev.key!r}", None, ev.key)
+            return
+        want = _KEY_OF.get(type(msg))
+        got = str(ev.key).split("/")[2] if ev.key and str(ev.key).count("/") == 3 else None
+        if want is not None and got is not None and got != want:
+            # under access control a client may put on its own hello and reply keys: the key's
+            # kind must match the message's too
+            self._reject("wrong_key", f"{msg.kind} on a {got} key", cid, ev.key)
             return
         if isinstance(msg, Hello):
             if msg.client_id != cid:

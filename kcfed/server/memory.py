@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable
 
 from kcfed.errors import ProtocolError
-from kcfed.protocol.codec import decode, encode
+from kcfed.protocol.codec import decode, encode, peek_kind
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.messages import Hello, Reply, Task
 from kcfed.protocol.transport import Event
@@ -44,9 +44,12 @@ class MemoryTransport:
         self.handlers.pop(client_id, None)
         self._events.append(Event("left", client_id, key=self.keys.alive(client_id)))
 
-    def inject(self, client_id: str, frame: bytes | bytearray) -> None:
-        """Deliver raw bytes as if published on ``client_id``'s reply key."""
-        key = self.keys.reply(client_id)
+    def inject(self, client_id: str, frame: bytes | bytearray, key: str | None = None) -> None:
+        """Deliver raw bytes as if published on ``key``: by default ``client_id``'s hello key
+        for a hello and its reply key for anything else, as a real client does."""
+        if key is None:
+            key = (self.keys.hello(client_id) if peek_kind(frame) == "hello"
+                   else self.keys.reply(client_id))
         try:
             msg = decode(bytes(frame))
         except ProtocolError as exc:
