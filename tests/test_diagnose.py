@@ -208,7 +208,8 @@ def test_torchscript_export_cli(trained, tmp_path) -> None:
 
 def test_history_confusion_matrix_is_the_kept_models_accuracy(trained, tmp_path) -> None:
     root, client, metrics = trained
-    h = client_history(root, augment=4)  # the client's settings
+    h = client_history(root)  # the split settings are read from the kept model (augment 4)
+    assert h.model_meta["split"]["augment"] == 4
     assert [r.round for r in h.rounds] == [1, 2, 3]
     assert [r.test for r in h.rounds] == [m["test_accuracy"] for m in metrics]
     assert [r.best for r in h.rounds] == [m["best_test_accuracy"] for m in metrics]
@@ -218,7 +219,7 @@ def test_history_confusion_matrix_is_the_kept_models_accuracy(trained, tmp_path)
     assert client_history(root, augment=5).fingerprint_matches is False
     png = plot_history(h, tmp_path / "h.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    res = runner.invoke(app, ["history", "--data", str(root), "--augment", "4", "--plot",
+    res = runner.invoke(app, ["history", "--data", str(root), "--plot",
                               str(tmp_path / "cli.png")])
     assert res.exit_code == 0, res.output
     assert "best (A_max)" in res.output and "true \\ predicted" in res.output

@@ -301,10 +301,14 @@ def history_command(
     data: Path = typer.Option(..., "--data", "-d", help="This factory's data folder."),
     plot: Path = typer.Option(None, "--plot", help="Write accuracy and confusion plots (PNG)."),
     as_json: bool = typer.Option(False, "--json", help="One JSON object instead of tables."),
-    test_fraction: float = typer.Option(0.25, "--test-fraction", help="As the client was run."),
-    train_runs: int = typer.Option(None, "--train-runs", help="As the client was run."),
-    augment: int = typer.Option(10, "--augment", min=1, help="As the client was run."),
-    seed: int = typer.Option(0, "--seed", help="As the client was run."),
+    test_fraction: float = typer.Option(
+        None, "--test-fraction", help="As the client was run [default: kept with its model]."),
+    train_runs: int = typer.Option(
+        None, "--train-runs", help="As the client was run [default: kept with its model]."),
+    augment: int = typer.Option(
+        None, "--augment", min=1, help="As the client was run [default: kept with its model]."),
+    seed: int = typer.Option(
+        None, "--seed", help="As the client was run [default: kept with its model]."),
 ) -> None:
     """This client's accuracy per round and its kept model's confusion matrix on its test runs."""
     import json

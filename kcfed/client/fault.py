@@ -130,6 +130,9 @@ class FaultDiagnosisClient(NumPyClient):
             logger.warning("%s: no training runs of state(s) %s", self.data_dir, absent)
         self.dataset: Dataset = make_dataset(train, test, augment=augment, seed=seed)
         self.fingerprint = self._fingerprint(augment)
+        # kept with the model, so `kcfed-client history` rebuilds the same test set by itself
+        self.split = {"test_fraction": test_fraction, "train_runs": train_runs,
+                      "augment": augment, "seed": seed}
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.model = FaultCNN()
@@ -255,6 +258,7 @@ class FaultDiagnosisClient(NumPyClient):
                 "task": self.factory.manifest.task,
                 "timestamp": time.time(),
                 "fingerprint": self.fingerprint,
+                "split": self.split,
             }
             save_model(self.best_model_path, get_arrays(self.model), ds.stats, meta)
             self._best = test_acc

@@ -107,12 +107,17 @@ def client_history(
     data_dir: str | os.PathLike[str],
     *,
     state_dir: str | os.PathLike[str] | None = None,
-    test_fraction: float = 0.25,
+    test_fraction: float | None = None,
     train_runs: int | None = None,
-    augment: int = 10,
-    seed: int = 0,
+    augment: int | None = None,
+    seed: int | None = None,
 ) -> ClientHistory:
-    """Read a client's history and test its kept model on its test runs (see the module doc)."""
+    """Read a client's history and test its kept model on its test runs (see the module doc).
+
+    The split settings default to those the kept model was trained with (stored in its metadata
+    since kcfed 0.1; older models: the client's defaults, 0.25, all, 10, 0); a value given here
+    wins.
+    """
     from kcfed.client.diagnose import load_diagnosis_model
     from kcfed.client.fault import BEST_MODEL_NAME, HISTORY_NAME
     from kcfed.nn import predict_proba
@@ -129,6 +134,13 @@ def client_history(
         return out
     model, stats, meta = load_diagnosis_model(model_file)
     out.model_meta = meta
+    kept = meta.get("split") if isinstance(meta.get("split"), dict) else {}
+    if test_fraction is None:
+        test_fraction = float(kept.get("test_fraction", 0.25))
+    if train_runs is None and kept.get("train_runs") is not None:
+        train_runs = int(kept["train_runs"])
+    augment = int(kept.get("augment", 10)) if augment is None else augment
+    seed = int(kept.get("seed", 0)) if seed is None else seed
     factory = load_factory(root)
     train, test = split_runs(factory.runs, test_fraction=test_fraction, train_runs=train_runs,
                              seed=seed)
