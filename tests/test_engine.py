@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -268,3 +269,46 @@ def test_max_parallel_counts_clients_whose_turn_never_came() -> None:
     assert [c for c, kind in t.sent if kind == "task"] == ["a"]
     with pytest.raises(ValueError, match="max_parallel"):
         _engine(MemoryTransport(), max_parallel=0)
+
+
+def test_round_records_account_for_every_rejection() -> None:
+    """A rejection handled between rounds (while the engine waits for clients) is counted in the
+    next round's record, so the records' counts add up to the total."""
+    import threading
+
+    t = MemoryTransport()
+    calls: list[int] = []
+    held: dict[str, Reply] = {}
+
+    def a(task: Task):
+        reply = handle_task(Adder(1.0), task, "a")
+        if task.server_round == 1:
+            held["a"] = reply  # delivered by b's handler, after b has left
+            return None
+        return reply
+
+    def b(task: Task):
+        calls.append(task.server_round)
+        reply = handle_task(Adder(1.0), task, "b")
+        if len(calls) == 1:  # round 1: b replies and leaves, then a's reply, then junk
+            t.inject("b", encode(reply))
+            t.remove_client("b")
+            t.inject("a", encode(held["a"]))
+            t.inject("a", b"junk")  # handled while the engine waits for b to come back
+            threading.Timer(0.3, lambda: t.add_client("b", b)).start()
+            return None
+        return reply
+
+    t.add_client("a", a)
+    t.add_client("b", b)
+    records: list[dict] = []
+    eng = _engine(t, num_rounds=2, min_clients=2, join_timeout=5, on_record=records.append,
+                  strategy=FedAvg(initial_parameters={"w": np.zeros(4, np.float32)},
+                                  evaluate_every=0))
+    eng.run()
+    rounds = [r for r in records if r["event"] == "round"]
+    assert [r["rejections"] for r in rounds] == [{}, {"not_msgpack": 1}]
+    per_round = Counter()
+    for r in rounds:
+        per_round.update(r["rejections"])
+    assert per_round == Counter(rounds[-1]["rejections_total"]) == Counter(eng.rejections)

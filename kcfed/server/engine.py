@@ -583,7 +583,6 @@ class RoundEngine:
 
     def _round(self, server_round: int) -> dict[str, Any]:
         t0 = time.monotonic()
-        self._round_rejections = Counter()
         failures_before = Counter(self.failures)
         self._publish_status("running")
         assign_tasks = self.strategy.configure_assign(server_round, self.ready)
@@ -616,6 +615,9 @@ class RoundEngine:
                 },
             )
         round_failures = self.failures - failures_before
+        # rejections since the previous round record: those that arrived between rounds count
+        # in the next round's record (and always in rejections_total)
+        since, self._round_rejections = self._round_rejections, Counter()
         return {
             "event": "round",
             "round": server_round,
@@ -630,7 +632,7 @@ class RoundEngine:
             "evaluate_clients": _per_client(eval_res),
             "new_base_models": added,
             "failures": dict(round_failures),
-            "rejections": dict(self._round_rejections),
+            "rejections": dict(since),
             "rejections_total": dict(self.rejections),
         }
 
