@@ -35,6 +35,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from bench import aggregate as bench_aggregate  # noqa: E402
 from bench import codec as bench_codec  # noqa: E402
 from bench import round_overhead, scale, train  # noqa: E402
 from bench.common import cnn_arrays, flwr_python  # noqa: E402
@@ -225,6 +226,12 @@ def test_codec_bench_runs() -> None:
     res = bench_codec.main(["--sizes", "cnn", "--repeats", "2", "--no-flwr"])
     _ok(res["rows"], "encode")
     assert res["rows"][0]["frame_bytes"] >= res["rows"][0]["nbytes"]
+
+
+def test_aggregate_bench_runs_and_both_ways_agree_bit_for_bit() -> None:
+    res = bench_aggregate.main(["--clients", "3", "--sizes", "cnn", "--repeats", "1"])
+    (row,) = res["rows"]
+    assert row["bit_identical"] is True and row["plain_s"] > 0 and row["blocked_s"] > 0
 
 
 @pytest.mark.slow

@@ -1,0 +1,114 @@
+"""Server-side aggregation of one round: the block-wise loops against the plain numpy expressions.
+
+    python bench/aggregate.py                      # the paper's CNN (2.5 MB) and 22 MB, 16 clients
+    python bench/aggregate.py --clients 2 --sizes cnn --repeats 3    # smoke
+
+One round's work on the server for N float32 deltas: N × ``WeightedMeanAccumulator.add``, one
+``mean`` and one ``apply_delta``. "plain" is the expression the accumulator used before
+(``s += np.multiply(d, w, dtype=float64)``, ``(s / W).astype``, ``(p64 + lr·d64).astype``: a
+model-sized temporary per step); "blocked" is :mod:`kcfed.server.strategy.aggregate` (the same
+float64 operations through a cache-sized scratch buffer; the results are bit for bit the same,
+which this script checks). Medians of ``--repeats`` rounds, both measured alternately in one run,
+one thread; a memcpy of the N deltas is the floor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import cnn_arrays, machine, median, save_json
+from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta
+
+__all__ = ["main", "plain_round"]
+
+SIZES = {"cnn": 256, "big": 2560}
+
+
+def plain_round(params: dict[str, np.ndarray], deltas: list[dict[str, np.ndarray]],
+                weights: list[float], lr: float = 1.0) -> dict[str, np.ndarray]:
+    """The previous implementation, kept here as the reference."""
+    sums: dict[str, np.ndarray] = {}
+    for d, w in zip(deltas, weights, strict=True):
+        for k, a in d.items():
+            if k in sums:
+                sums[k] += np.multiply(a, w, dtype=np.float64)
+            else:
+                sums[k] = np.asarray(a, dtype=np.float64) * w
+    total = float(sum(weights))
+    mean = {k: (s / total).astype(deltas[0][k].dtype, copy=False) for k, s in sums.items()}
+    return {k: (p.astype(np.float64) + lr * mean[k].astype(np.float64)).astype(p.dtype)
+            for k, p in params.items()}
+
+
+def blocked_round(params: dict[str, np.ndarray], deltas: list[dict[str, np.ndarray]],
+                  weights: list[float], lr: float = 1.0) -> dict[str, np.ndarray]:
+    acc = WeightedMeanAccumulator()
+    for d, w in zip(deltas, weights, strict=True):
+        acc.add(d, w)
+    return apply_delta(params, acc.mean(), lr)
+
+
+def run_size(name: str, n: int, repeats: int) -> dict[str, Any]:
+    params = cnn_arrays(SIZES[name])
+    rng = np.random.default_rng(1)
+    deltas = [{k: (rng.standard_normal(v.shape) * 1e-3).astype(np.float32)
+               for k, v in params.items()} for _ in range(n)]
+    weights = [float(100 + 7 * i) for i in range(n)]
+    nbytes = sum(a.nbytes for a in params.values())
+    a, b = plain_round(params, deltas, weights), blocked_round(params, deltas, weights)
+    same = all(np.array_equal(a[k].view(np.uint8), b[k].view(np.uint8)) for k in a)
+    times: dict[str, list[float]] = {"plain": [], "blocked": [], "memcpy": []}
+    for _ in range(repeats):
+        for label, fn in (("plain", plain_round), ("blocked", blocked_round)):
+            t0 = time.perf_counter()
+            fn(params, deltas, weights)
+            times[label].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for d in deltas:
+            for v in d.values():
+                np.copy(v)
+        times["memcpy"].append(time.perf_counter() - t0)
+    med = {k: median(v) for k, v in times.items()}
+    return {"model": name, "model_mb": nbytes / 1e6, "clients": n, "bit_identical": same,
+            "plain_s": med["plain"], "blocked_s": med["blocked"], "memcpy_s": med["memcpy"],
+            "speedup": med["plain"] / med["blocked"], "repeats": repeats}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark; returns ``{"machine", "rows"}``."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--clients", type=int, default=16)
+    ap.add_argument("--sizes", default="cnn,big")
+    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--json", help="write the results here")
+    args = ap.parse_args(argv)
+    try:
+        import threadpoolctl  # type: ignore[import-not-found]
+
+        threadpoolctl.threadpool_limits(1)
+    except ImportError:
+        pass
+    result: dict[str, Any] = {"machine": machine(), "rows": []}
+    print(f"# {result['machine']}")
+    print(f"{'model':<6}{'MB':>7}{'N':>4}{'plain s':>10}{'blocked s':>11}{'speedup':>9}"
+          f"{'memcpy s':>10}  same bits")
+    for name in [s for s in args.sizes.split(",") if s]:
+        row = run_size(name, args.clients, args.repeats)
+        result["rows"].append(row)
+        print(f"{name:<6}{row['model_mb']:>7.2f}{row['clients']:>4}{row['plain_s']:>10.4f}"
+              f"{row['blocked_s']:>11.4f}{row['speedup']:>9.2f}{row['memcpy_s']:>10.4f}"
+              f"  {row['bit_identical']}", flush=True)
+    return save_json(result, args.json)
+
+
+if __name__ == "__main__":
+    main()
