@@ -57,14 +57,16 @@ def _codec(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def _scale(rows: list[dict[str, Any]]) -> list[str]:
-    out = ["| clients | client processes | model MB | start → 1st round done s | s/round |"
+    out = ["| clients | client processes | tasks out at once | model MB |"
+           " start → 1st round done s | s/round |"
            " server peak RSS MB | server peak private (RssAnon) MB | private growth vs 2 clients"
-           " (× model) |", "|" + "---|" * 8]
+           " (× model) |", "|" + "---|" * 9]
     for r in rows:
         if r.get("error"):
             out.append(f"| {r['clients']} | did not run: {r['error'][-200:]!r} |")
             continue
-        out.append(f"| {r['clients']} | {r['hosts']} | {r['model_mb']:.2f} |"
+        out.append(f"| {r['clients']} | {r['hosts']} | {r.get('max_parallel') or 'all'} |"
+                   f" {r['model_mb']:.2f} |"
                    f" {r['first_round_done_s']:.2f} | {r['s_per_round']:.3f} |"
                    f" {r['server_peak_rss_mb']:.0f} | {r['server_peak_anon_mb']:.0f} |"
                    f" {r['growth_mb']:+.1f} MB ({r['growth_models']:+.1f}) |")
@@ -85,12 +87,24 @@ def _train(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def _aggregate(rows: list[dict[str, Any]]) -> list[str]:
+    out = ["| model MB | N | plain s | block-wise s | speed-up | memcpy of the N deltas s |"
+           " same bits |", "|" + "---|" * 7]
+    for r in rows:
+        out.append(f"| {r['model_mb']:.2f} | {r['clients']} | {r['plain_s']:.4f} |"
+                   f" {r['blocked_s']:.4f} | {r['speedup']:.2f} | {r['memcpy_s']:.4f} |"
+                   f" {r['bit_identical']} |")
+    return out
+
+
 def render(doc: dict[str, Any]) -> str:
     """One benchmark's JSON document as a markdown table (with its machine line)."""
     rows = doc["rows"]
     first = rows[0] if rows else {}
     if "system" in first and "size" in first:
         lines = _round_overhead(rows)
+    elif "speedup" in first:
+        lines = _aggregate(rows)
     elif "encode" in first:
         lines = _codec(rows)
     elif "server_peak_rss_mb" in first or "hosts" in first:
