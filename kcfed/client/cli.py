@@ -171,8 +171,10 @@ def main_command(
         if len(folders) > 1:
             from kcfed.client.fleet import run_fleet
 
-            if app_spec is None:
-                import kcfed.client.fault  # noqa: F401  (torch and the model, imported once)
+            if app_spec is None:  # torch, the model and its first-step set-up, done once
+                from kcfed.client.fault import warm_up
+
+                log.info("warm-up in the parent: %.2f s", warm_up())
 
             log.info("forking %d clients (%s); connecting to %s", len(ids), ", ".join(ids), where)
             status = run_fleet(folders, ids, make_client, run_kwargs=run_kwargs)

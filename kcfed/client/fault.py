@@ -55,7 +55,7 @@ from kcfed.nn import (
     train_epochs,
 )
 
-__all__ = ["BEST_MODEL_NAME", "HISTORY_NAME", "FaultDiagnosisClient", "make_client"]
+__all__ = ["BEST_MODEL_NAME", "HISTORY_NAME", "FaultDiagnosisClient", "make_client", "warm_up"]
 
 logger = logging.getLogger(__name__)
 
@@ -300,6 +300,27 @@ class FaultDiagnosisClient(NumPyClient):
         server_round = config.get("server_round")
         self._record("evaluate", server_round if isinstance(server_round, int) else None, metrics)
         return loss, len(y), metrics
+
+
+def warm_up(num_threads: int = 1) -> float:
+    """One small training step and one evaluation of the paper's CNN on random images.
+
+    torch initialises its kernels and allocator lazily, and the first ``fit`` of a fresh process
+    pays for it (about 1 s of CPU here, twice a steady fit). A fleet's parent calls this before
+    forking (:mod:`kcfed.client.fleet`), so its clients inherit the work instead of each doing
+    it. It sets ``num_threads`` first (with 1, no thread pool exists at fork time) and leaves
+    torch's global random state as it found it. Returns the seconds it took.
+    """
+    t0 = time.perf_counter()
+    torch.set_num_threads(num_threads)
+    with torch.random.fork_rng(devices=[]):
+        model = FaultCNN()
+        rng = np.random.default_rng(0)
+        x = rng.standard_normal((64, 1, 36, 36)).astype(np.float32)
+        y = rng.integers(0, 4, 64).astype(np.int64)
+        train_epochs(model, x, y, epochs=1, lr=1e-3, batch_size=32, seed=0)
+        evaluate(model, x, y)
+    return time.perf_counter() - t0
 
 
 def make_client(data_dir: str, **kwargs: Any) -> FaultDiagnosisClient:
