@@ -377,12 +377,14 @@ class RoundEngine:
             groups.append((task_id, t, payload, sent))
         limit = self.max_parallel or max(1, len(waiting))
         send_many = getattr(self.transport, "send_many", None)
+        unsent = Counter(g for g, _ in waiting)
 
         def dispatch() -> None:
             by_group: dict[int, list[str]] = {}
             ready = set(self.ready)
             while waiting and len(self._pending) < limit:
                 g, cid = waiting.popleft()
+                unsent[g] -= 1
                 task_id, t, _, sent = groups[g]
                 if cid not in ready:
                     self.failures["not_connected"] += 1
@@ -398,6 +400,11 @@ class RoundEngine:
                 else:
                     for cid in targets:
                         self.transport.send(cid, groups[g][2])
+            for g in list(unsent):
+                if unsent[g] == 0:  # every client of the group has it: let its frame go
+                    task_id, t, _, sent = groups[g]
+                    groups[g] = (task_id, t, None, sent)
+                    del unsent[g]
 
         dispatch()
         deadline = time.monotonic() + self.round_timeout
