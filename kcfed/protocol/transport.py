@@ -117,11 +117,12 @@ class Inbox:
     message seen)``. A message is always admitted when the queue holds no bytes (so one larger
     than the budget still passes), and a wait is bounded by ``max_wait_s``: past it the message
     is admitted anyway (counted in ``overflows``), so a stalled consumer can never stall zenoh's
-    threads long enough to cost a session its lease. Membership events carry no bytes and never
-    wait. ``close`` releases every waiter.
+    threads long enough to cost a session its lease (a blocked receive thread reads nothing from
+    its link, keep-alives included; 0.5 s is well under the shortest lease kcfed's tests use).
+    Membership events carry no bytes and never wait. ``close`` releases every waiter.
     """
 
-    def __init__(self, max_bytes: int | None = None, *, max_wait_s: float = 2.0) -> None:
+    def __init__(self, max_bytes: int | None = None, *, max_wait_s: float = 0.5) -> None:
         self.max_bytes = max_bytes
         self.max_wait_s = float(max_wait_s)
         self._q: deque[tuple[Event, int]] = deque()
