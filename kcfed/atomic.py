@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import os
 import tempfile
 from collections.abc import Iterator, Mapping
@@ -76,3 +77,22 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     """Read an ``.npz`` without pickle."""
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
+
+
+def json_lines(text: str, source: str | os.PathLike[str]) -> Iterator[dict[str, Any]]:
+    """The JSON objects of a JSON-lines log (``metrics.jsonl``, ``history.jsonl``), in order.
+
+    Blank lines are skipped; a line that is not a JSON object (torn by a crash mid-append) is
+    skipped with a warning naming ``source`` and the line number.
+    """
+    for i, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            rec = None
+        if not isinstance(rec, dict):
+            logging.getLogger(__name__).warning("%s: line %d is torn, skipped", source, i)
+            continue
+        yield rec

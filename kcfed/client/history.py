@@ -10,7 +10,6 @@ matrix's accuracy is the kept model's recorded test accuracy.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from kcfed.atomic import json_lines
 from kcfed.data import CLIENT_DIR_NAME, STATES, load_factory, make_dataset, split_runs
 from kcfed.errors import DataError
 
@@ -77,17 +77,10 @@ def read_history(path: str | os.PathLike[str]) -> tuple[list[RoundRow], int]:
     rows: list[RoundRow] = []
     evaluations = 0
     try:
-        lines = p.read_text(encoding="utf-8").splitlines()
+        text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise DataError(f"{p}: cannot read the client history: {exc}") from exc
-    for i, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            log.warning("%s: line %d is not JSON, skipped", p, i)
-            continue
+    for rec in json_lines(text, p):
         if rec.get("op") == "evaluate":
             evaluations += 1
         elif rec.get("op") == "fit":

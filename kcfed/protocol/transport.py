@@ -314,7 +314,7 @@ class ZenohServerTransport:
         self.keys = keys
         self.shm = shared_payloads() if shm else ShmPayloads(False)
         self._session = session
-        self._q = self.inbox = Inbox(inbox_bytes)
+        self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -333,16 +333,16 @@ class ZenohServerTransport:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         cid = self.keys.client_of(str(sample.key_expr))
         if cid is None:
-            self._q.put(Event("rejected", None, reason="bad_key", key=str(sample.key_expr)))
+            self.inbox.put(Event("rejected", None, reason="bad_key", key=str(sample.key_expr)))
             return
         kind: EventKind = "joined" if sample.kind == zenoh.SampleKind.PUT else "left"
-        self._q.put(Event(kind, cid, key=str(sample.key_expr)))
+        self.inbox.put(Event(kind, cid, key=str(sample.key_expr)))
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        _decode_event(self._q, self.keys, sample, self._max, from_client=True)
+        _decode_event(self.inbox, self.keys, sample, self._max, from_client=True)
 
     def next_event(self, timeout: float) -> Event | None:
-        return self._q.get(timeout)
+        return self.inbox.get(timeout)
 
     def _publisher(self, client_id: str) -> zenoh.Publisher:
         key = self.keys.task(client_id)
@@ -404,7 +404,7 @@ class ZenohClientTransport:
         self.keys = keys
         self.client_id = client_id
         self.shm = shared_payloads() if shm else ShmPayloads(False)
-        self._q = self.inbox = Inbox(inbox_bytes)
+        self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
         self._declared: list[Any] = []
         self._declared.append(session.declare_subscriber(keys.task(client_id), self._on_message))
@@ -419,14 +419,14 @@ class ZenohClientTransport:
         self._declared.append(session.liveliness().declare_token(keys.alive(client_id)))
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        _decode_event(self._q, self.keys, sample, self._max, from_client=False)
+        _decode_event(self.inbox, self.keys, sample, self._max, from_client=False)
 
     def _on_server(self, sample: zenoh.Sample) -> None:
         up = sample.kind == zenoh.SampleKind.PUT
-        self._q.put(Event("server_up" if up else "server_down", key=str(sample.key_expr)))
+        self.inbox.put(Event("server_up" if up else "server_down", key=str(sample.key_expr)))
 
     def next_event(self, timeout: float) -> Event | None:
-        return self._q.get(timeout)
+        return self.inbox.get(timeout)
 
     def send_hello(self, frame: bytes | bytearray) -> None:
         self._hello.put(frame)

@@ -31,7 +31,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from kcfed.atomic import atomic_open
+from kcfed.atomic import atomic_open, json_lines
 from kcfed.errors import StateError
 
 __all__ = [
@@ -86,18 +86,7 @@ def read_records(state_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
         raise StateError(f"{state_dir}: state folder does not exist")
     if not path.exists():
         raise StateError(f"{path}: no metrics log: has a server run with --state {state_dir}?")
-    out = []
-    for i, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            log.warning("%s: line %d is torn, skipped", path, i)
-            continue
-        if isinstance(rec, dict):
-            out.append(rec)
-    return out
+    return list(json_lines(path.read_text(encoding="utf-8"), path))
 
 
 def scm_table(assign: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
