@@ -7,6 +7,7 @@ import socket
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from kcfed import malloc
 from kcfed.client.runtime import ClientLoop
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
 from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
@@ -47,9 +48,11 @@ def run_client(
     server (first to connect, then to be welcomed) and raises
     :class:`~kcfed.errors.TransportError` with a one-line reason if it does not come.
     ``shm=False`` turns off zenoh's shared-memory transport and kcfed's shared-memory payloads
-    (for many sessions on one host: see the README).
+    (for many sessions on one host: see the README). The process keeps freed model-sized
+    buffers for the next round (:func:`kcfed.malloc.tune`).
     """
     check_id(client_id)
+    malloc.tune()
     keys = Keys(federation)
     own = session is None
     if session is None:

@@ -7,6 +7,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from kcfed import malloc
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
 from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
@@ -58,8 +59,10 @@ def run_server(
     ``on_record`` gets every metrics record, ``monitor`` the engine's live snapshots
     (:meth:`RoundEngine.snapshot`; what the dashboard shows). ``max_parallel`` caps the tasks
     out at once (:class:`RoundEngine`); ``shm=False`` turns off zenoh's shared-memory transport
-    and kcfed's shared-memory payloads (many local sessions; see the README).
+    and kcfed's shared-memory payloads (many local sessions; see the README). The process keeps
+    freed model-sized buffers for the next round (:func:`kcfed.malloc.tune`).
     """
+    malloc.tune()
     strat = load_strategy(strategy, strategy_args)
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
     state = ServerState(state_dir, keep_checkpoints=keep_checkpoints) if state_dir else None
