@@ -13,20 +13,26 @@ model, train and test accuracy) and its A_max bookkeeping, the same call in ever
 
 - ``throughput``: images/s of one local epoch (``train_epochs``) and of a whole ``fit``;
 - ``seq``: the 16 fits one after the other in one plain process (the work; ideal on C cores is
-  this divided by C);
+  this divided by C); ``seq-tuned``: the same with kcfed's malloc setting
+  (:func:`kcfed.malloc.tune`, which the kcfed arms run with); the ideal is the faster of the two;
+- ``seq-2``: the same work split between two such (tuned) processes that run at once, each doing
+  half the clients' fits with no framework at all: what two cores give when nothing is shared
+  (the hardware's own scaling, the floor of any federation here);
 - ``kcfed``: ``run_server`` (FedAvg, no federated evaluation) and the 16 clients of one
   ``kcfed-client --data f1 ... --data f16`` (one process per client, forked from one warm parent
-  that imported torch once: ``kcfed.client.fleet``), on loopback over zenoh, every client
-  training at once; ``kcfed-mp``: the same with the server's ``max_parallel`` = the cores
-  (clients take turns, as Flower's simulation runs one actor per core); ``kcfed-cli``: 16 plain
-  ``kcfed-client --data`` processes (each imports torch itself);
+  that imported torch once: ``kcfed.client.fleet``), on loopback over zenoh; as shipped, the
+  fleet's children take turns on the cores (``--slots``, default one per core);
+  ``kcfed-all``: the same fleet with ``--slots 0``, every client training at once;
+  ``kcfed-mp``: ``--slots 0`` with the server's ``max_parallel`` = the cores instead (the server
+  makes the clients take turns); ``kcfed-cli``: 16 plain ``kcfed-client --data`` processes (each
+  imports torch itself, every one training at once);
 - ``flwr-sim`` / ``flwr-sim-2``: Flower's simulation engine (Ray, ``run_simulation``) with the same
   client wrapped in a Flower ``ClientApp``: default resources (2 CPUs per client: one actor here)
   and 1 CPU per client (two actors), in ``bench/.venv-flwr``.
 
 Reported: s/round (median period between round completions after the first round), the ratio to
 the ideal, the time from launch until every client is connected (and until the first round is
-done), and the peak PSS of all processes of the system (sampled every 0.25 s).
+done), and the peak PSS of all processes of the system (sampled every 2 s).
 """
 
 from __future__ import annotations
@@ -59,7 +65,10 @@ from bench.common import (
 )
 from bench.round_overhead import _free_port, _Procs, _wait
 
-SYSTEMS = ("throughput", "seq", "kcfed", "kcfed-mp", "kcfed-cli", "flwr-sim", "flwr-sim-2")
+SYSTEMS = (
+    "throughput", "seq", "seq-tuned", "seq-2", "kcfed", "kcfed-all", "kcfed-mp", "kcfed-cli",
+    "flwr-sim", "flwr-sim-2",
+)
 RUNS_PER_STATE = 13
 TRAIN_RUNS = 10
 
@@ -116,6 +125,10 @@ def _role_throughput(args: argparse.Namespace) -> None:
 
 
 def _role_seq(args: argparse.Namespace) -> None:
+    if args.tune:  # the malloc setting kcfed's server and clients run with (kcfed.malloc)
+        from kcfed import malloc
+
+        malloc.tune()
     t0 = time.perf_counter()
     root = Path(args.out).parent
     clients = [_client(Path(f), root / f"seq-state-{i}", args.train_runs)
@@ -221,9 +234,15 @@ def _role_flwr_sim(args: argparse.Namespace) -> None:
 
 # -- driver ---------------------------------------------------------------------------------------
 class _PssSampler:
-    """Peak of the summed PSS of some processes and all their descendants."""
+    """Peak of the summed PSS of some processes and all their descendants.
 
-    def __init__(self, procs: _Procs, interval: float = 0.25) -> None:
+    Every 2 s: reading ``smaps_rollup`` walks each process's page tables, and at 0.25 s it took
+    about 13 % of the two cores' time from a 17-process federation (perf, session 3), so it
+    slowed the systems with many processes more than the others. The peak is a plateau reached
+    in the first round (every client holds its data, model and optimiser from then on).
+    """
+
+    def __init__(self, procs: _Procs, interval: float = 2.0) -> None:
         self.procs, self.interval, self.peak = procs, interval, 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -267,14 +286,26 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                                          "--repeats", str(args.repeats), *common])
                 _wait(p, 900, procs, system)
                 row.update(json.loads(out.read_text()))
-            elif system == "seq":
+            elif system in ("seq", "seq-tuned"):
+                tune = ["--tune"] if system == "seq-tuned" else []
                 p = procs.start(system, [sys.executable, __file__, "--role", "seq", "--rounds",
-                                         str(args.rounds), *common])
+                                         str(args.rounds), *tune, *common])
                 _wait(p, 3600, procs, system)
                 rec = json.loads(out.read_text())
                 row["load_s"] = rec["load_s"]
                 row["periods"] = periods(rec["stamps"], skip=1)
-            elif system in ("kcfed", "kcfed-mp", "kcfed-cli"):
+            elif system == "seq-2":
+                halves = [folders[: len(folders) // 2], folders[len(folders) // 2:]]
+                ps = [procs.start(f"{system}-{k}", [
+                    sys.executable, __file__, "--role", "seq", "--rounds", str(args.rounds),
+                    "--tune", "--folders", *map(str, half), "--train-runs", str(args.train_runs),
+                    "--out", str(work / f"out-{k}.json")]) for k, half in enumerate(halves)]
+                for k, p in enumerate(ps):
+                    _wait(p, 3600, procs, f"{system}-{k}")
+                each = [periods(json.loads((work / f"out-{k}.json").read_text())["stamps"],
+                                skip=1) for k in range(2)]
+                row["periods"] = [max(a, b) for a, b in zip(*each, strict=True)]
+            elif system in ("kcfed", "kcfed-all", "kcfed-mp", "kcfed-cli"):
                 for f in folders:  # no kept model from an earlier system's run
                     shutil.rmtree(f / "kcfed-client", ignore_errors=True)
                 port = _free_port()
@@ -284,10 +315,12 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                     "--n", str(len(folders)), "--rounds", str(args.rounds + 1),
                     "--max-parallel", str(mp), *common])
                 row["max_parallel"] = mp or None
-                if system in ("kcfed", "kcfed-mp"):
+                if system in ("kcfed", "kcfed-all", "kcfed-mp"):
                     fleet = [sys.executable, "-m", "kcfed.client.cli", "--train-runs",
                              str(args.train_runs), "--connect", f"tcp/127.0.0.1:{port}",
                              "--log-level", "WARNING"]
+                    if system != "kcfed":  # every child trains at once (or as the server says)
+                        fleet += ["--slots", "0"]
                     for i, f in enumerate(folders):
                         fleet += ["--data", str(f), "--id", f"trainer{i:02d}"]
                     procs.start("fleet", fleet)
@@ -340,6 +373,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--cpus-per-client", type=float, default=2.0, help=argparse.SUPPRESS)
     ap.add_argument("--max-parallel", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--tune", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     roles = {"throughput": _role_throughput, "seq": _role_seq, "server": _role_server,
              "flwr-sim": _role_flwr_sim}
@@ -369,8 +403,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 row = _run_system(system, args, folders, work, flwr_py)
             except Exception as exc:
                 row = {"system": system, "error": f"{type(exc).__name__}: {exc}"[:3000]}
-            if system == "seq" and "s_per_round" in row:
-                seq = row["s_per_round"]
+            if system in ("seq", "seq-tuned") and "s_per_round" in row:  # the faster one
+                seq = min(seq or row["s_per_round"], row["s_per_round"])
             if seq and "s_per_round" in row:
                 row["ideal_s"] = seq / (os.cpu_count() or 1)
                 row["x_ideal"] = row["s_per_round"] / row["ideal_s"]

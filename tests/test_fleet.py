@@ -25,6 +25,7 @@ def _factories(root: Path, n: int) -> list[Path]:
 
 
 def test_forked_clients_give_the_same_model_as_separate_processes(tmp_path: Path) -> None:
+    # 3 folders on 2 cores: the fleet's children also take turns (--slots defaults to the cores)
     folders = _factories(tmp_path / "data", 3)
     models = {}
     for launch in ("fork", "process"):

@@ -97,6 +97,11 @@ def main_command(
         help="Zenoh lease, ms: how soon the server sees this client gone if frozen [10000].",
     ),
     stay: bool = typer.Option(False, "--stay", help="Keep serving after the federation ends."),
+    slots: int = typer.Option(
+        None, "--slots", min=0,
+        help="With several --data: at most N of them train or evaluate at once"
+        " [default: the CPU cores; 0: no limit].",
+    ),
     shm: bool = typer.Option(
         True, "--shm/--no-shm", help="Zenoh shared memory with peers on this host."
     ),
@@ -177,7 +182,7 @@ def main_command(
                 log.info("warm-up in the parent: %.2f s", warm_up())
 
             log.info("forking %d clients (%s); connecting to %s", len(ids), ", ".join(ids), where)
-            status = run_fleet(folders, ids, make_client, run_kwargs=run_kwargs)
+            status = run_fleet(folders, ids, make_client, run_kwargs=run_kwargs, slots=slots)
             bad = {cid: code for cid, code in status.items() if code != 0}
             if bad:
                 fail(f"{len(bad)} of {len(ids)} clients failed: "

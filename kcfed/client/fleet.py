@@ -7,6 +7,13 @@ had been started alone; only the start-up is shared (copy-on-write), which is wh
 simulated federation of 16 factories ready in a few seconds instead of half a minute of 16
 interpreters importing torch on 2 cores.
 
+The children **take turns on the host's cores**: at most ``slots`` of them (by default one per
+core) run ``fit`` or ``evaluate`` at a time; the others wait for a slot with their task in hand.
+Sixteen 1-thread trainings time-sliced on 2 cores were 15 % slower per round than two at a time
+(each switch leaves the next process a cold cache; ``bench/RESULTS.md``). A slot is an ``flock``
+on one of ``slots`` files the parent creates, so a child that dies holding one (even by SIGKILL)
+gives it back: the kernel drops its locks.
+
 The parent forwards SIGTERM/SIGINT to its children, and each child asks the kernel to send it
 SIGTERM when the parent dies (``PR_SET_PDEATHSIG``), so stopping the parent by its PID stops the
 fleet. The parent's exit status is 0 when every child's was. Linux only (``fork``).
@@ -15,10 +22,13 @@ fleet. The parent's exit status is 0 when every child's was. Linux only (``fork`
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import logging
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -26,9 +36,91 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-__all__ = ["run_fleet"]
+__all__ = ["Slots", "TakingTurns", "default_slots", "run_fleet"]
 
 _PR_SET_PDEATHSIG = 1
+
+
+def default_slots() -> int:
+    """The cores this process may run on (one 1-thread training each)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+class Slots:
+    """``n`` slots shared by forked processes: ``flock``-ed files in one folder.
+
+    :meth:`hold` is a context manager: it takes a free slot if there is one (trying each without
+    blocking), else waits on the slot ``lane`` (the caller's index modulo ``n``, which spreads the
+    waiters evenly). The kernel releases a dead holder's lock, so no slot can leak.
+    """
+
+    def __init__(self, folder: str | Path, n: int) -> None:
+        if n < 1:
+            raise ValueError(f"slots must be >= 1, got {n}")
+        self.folder, self.n = Path(folder), int(n)
+        self._paths = [self.folder / f"slot-{i}.lock" for i in range(self.n)]
+        for p in self._paths:
+            p.touch()
+        self.waits = 0
+
+    def hold(self, lane: int = 0) -> _Held:
+        return _Held(self, lane)
+
+    def _acquire(self, lane: int) -> int:
+        for i in range(self.n):
+            k = (lane + i) % self.n
+            fd = os.open(self._paths[k], os.O_RDWR)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return fd
+            except BlockingIOError:
+                os.close(fd)
+        self.waits += 1
+        fd = os.open(self._paths[lane % self.n], os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except BaseException:
+            os.close(fd)
+            raise
+        return fd
+
+
+class _Held:
+    def __init__(self, slots: Slots, lane: int) -> None:
+        self.slots, self.lane, self.fd = slots, lane, -1
+
+    def __enter__(self) -> _Held:
+        self.fd = self.slots._acquire(self.lane)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)  # closing the only descriptor drops the lock
+            self.fd = -1
+
+
+class TakingTurns:
+    """A client whose ``fit`` and ``evaluate`` run while holding one of the fleet's slots.
+
+    Everything else (``get_parameters``, attributes) goes straight to the wrapped client.
+    """
+
+    def __init__(self, client: Any, slots: Slots, lane: int) -> None:
+        self._client, self._slots, self._lane = client, slots, lane
+
+    def fit(self, parameters: Any, config: Any) -> Any:
+        with self._slots.hold(self._lane):
+            return self._client.fit(parameters, config)
+
+    def evaluate(self, parameters: Any, config: Any) -> Any:
+        with self._slots.hold(self._lane):
+            return self._client.evaluate(parameters, config)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._client, name)
 
 
 def _die_with_parent(parent: int) -> None:
@@ -47,6 +139,8 @@ def _child(
     make_client: Callable[[Path], Any],
     run_kwargs: Mapping[str, Any],
     parent: int,
+    slots: Slots | None,
+    lane: int,
 ) -> int:
     _die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_DFL)
@@ -60,6 +154,8 @@ def _child(
 
     try:
         client = make_client(folder)
+        if slots is not None:
+            client = TakingTurns(client, slots, lane)
         n = run_client(client, client_id=client_id, **run_kwargs)
         print(f"client {client_id}: federation finished after {n} tasks", flush=True)
         return 0
@@ -79,13 +175,16 @@ def run_fleet(
     make_client: Callable[[Path], Any],
     *,
     run_kwargs: Mapping[str, Any] | None = None,
+    slots: int | None = None,
 ) -> dict[str, int]:
     """Fork one client process per folder; wait for all; return ``{client id: exit status}``.
 
     ``make_client(folder)`` runs in the child (it loads that folder's data there) and returns a
     NumPyClient-shaped object, served with :func:`kcfed.client.app.run_client` and
-    ``run_kwargs`` (connect, federation, join_timeout, ...). Start nothing that owns threads (a
-    zenoh session, a torch thread pool in use) in the parent before calling this.
+    ``run_kwargs`` (connect, federation, join_timeout, ...). At most ``slots`` children run
+    ``fit``/``evaluate`` at once (``None``: :func:`default_slots`, the cores; ``0``: no limit).
+    Start nothing that owns threads (a zenoh session, a torch thread pool in use) in the parent
+    before calling this.
     """
     folders = [Path(f) for f in folders]
     if len(folders) != len(client_ids):
@@ -94,16 +193,35 @@ def run_fleet(
         raise ValueError(f"client ids must be distinct: {list(client_ids)}")
     if not hasattr(os, "fork"):
         raise OSError("several --data folders in one command need os.fork (Linux)")
+    n_slots = default_slots() if slots is None else int(slots)
+    if n_slots < 0:
+        raise ValueError(f"slots must be >= 0, got {slots}")
+    slot_dir = tempfile.mkdtemp(prefix="kcfed-fleet-") if 0 < n_slots < len(folders) else None
+    shared = Slots(slot_dir, n_slots) if slot_dir else None
+    try:
+        return _fork_all(folders, client_ids, make_client, dict(run_kwargs or {}), shared)
+    finally:
+        if slot_dir:
+            shutil.rmtree(slot_dir, ignore_errors=True)
+
+
+def _fork_all(
+    folders: Sequence[Path],
+    client_ids: Sequence[str],
+    make_client: Callable[[Path], Any],
+    run_kwargs: Mapping[str, Any],
+    shared: Slots | None,
+) -> dict[str, int]:
     parent = os.getpid()
     children: dict[int, str] = {}
     sys.stdout.flush()
     sys.stderr.flush()
-    for folder, cid in zip(folders, client_ids, strict=True):
+    for lane, (folder, cid) in enumerate(zip(folders, client_ids, strict=True)):
         pid = os.fork()
         if pid == 0:
             code = 1
             try:
-                code = _child(folder, cid, make_client, dict(run_kwargs or {}), parent)
+                code = _child(folder, cid, make_client, run_kwargs, parent, shared, lane)
             finally:
                 sys.stdout.flush()
                 sys.stderr.flush()

@@ -1,0 +1,132 @@
+"""The fleet's slots: at most n holders at once across forked processes, none leaked by a death."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from kcfed.client.fleet import Slots, TakingTurns, default_slots
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="fork")
+
+
+def _fork(fn) -> int:  # type: ignore[no-untyped-def]
+    pid = os.fork()
+    if pid == 0:
+        code = 1
+        try:
+            fn()
+            code = 0
+        finally:
+            os._exit(code)
+    return pid
+
+
+def _wait_all(pids: list[int], timeout: float = 30) -> list[int]:
+    end, codes = time.monotonic() + timeout, {}
+    while len(codes) < len(pids) and time.monotonic() < end:
+        for pid in pids:
+            if pid not in codes:
+                done, st = os.waitpid(pid, os.WNOHANG)
+                if done:
+                    codes[pid] = os.waitstatus_to_exitcode(st)
+        time.sleep(0.01)
+    for pid in pids:
+        if pid not in codes:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+    return [codes.get(p, -9) for p in pids]
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_at_most_n_hold_at_once(tmp_path: Path, n: int) -> None:
+    slots = Slots(tmp_path, n)
+    log = tmp_path / "log"
+
+    def work(lane: int) -> None:
+        for _ in range(3):
+            with slots.hold(lane):
+                with open(log, "a") as f:
+                    f.write(f"+ {time.monotonic()}\n")
+                time.sleep(0.02)
+                with open(log, "a") as f:
+                    f.write(f"- {time.monotonic()}\n")
+
+    pids = [_fork(lambda i=i: work(i)) for i in range(5)]
+    assert _wait_all(pids) == [0] * 5
+    events = sorted((float(t), kind) for kind, t in (line.split() for line in log.read_text()
+                                                     .splitlines()))
+    inside = peak = 0
+    for _, kind in events:
+        inside += 1 if kind == "+" else -1
+        peak = max(peak, inside)
+    assert len(events) == 5 * 3 * 2
+    assert peak == n  # never more than n; and n at some moment (5 workers compete)
+
+
+def test_a_killed_holder_gives_its_slot_back(tmp_path: Path) -> None:
+    slots = Slots(tmp_path, 1)
+    held = tmp_path / "held"
+
+    def hold_forever() -> None:
+        with slots.hold(0):
+            held.touch()
+            time.sleep(60)
+
+    pid = _fork(hold_forever)
+    end = time.monotonic() + 10
+    while not held.exists() and time.monotonic() < end:
+        time.sleep(0.01)
+    assert held.exists()
+    got = tmp_path / "got"
+    waiter = _fork(lambda: slots.hold(0).__enter__() and got.touch())
+    time.sleep(0.2)
+    assert not got.exists()  # the slot is taken
+    os.kill(pid, signal.SIGKILL)
+    assert _wait_all([waiter], timeout=10) == [0]
+    assert got.exists()
+    os.waitpid(pid, 0)
+
+
+def test_taking_turns_wraps_fit_and_evaluate(tmp_path: Path) -> None:
+    class C:
+        name = "c"
+
+        def get_parameters(self, config):  # type: ignore[no-untyped-def]
+            return {"w": 1}
+
+        def fit(self, parameters, config):  # type: ignore[no-untyped-def]
+            return parameters, 3, {"slot_free": slots_free()}
+
+        def evaluate(self, parameters, config):  # type: ignore[no-untyped-def]
+            return 0.5, 3, {"slot_free": slots_free()}
+
+    slots = Slots(tmp_path, 1)
+
+    def slots_free() -> bool:
+        import fcntl
+
+        fd = os.open(tmp_path / "slot-0.lock", os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            return False
+        finally:
+            os.close(fd)
+
+    c = TakingTurns(C(), slots, 0)
+    assert c.name == "c" and c.get_parameters({}) == {"w": 1}
+    assert c.fit({}, {})[2] == {"slot_free": False}  # held during fit
+    assert c.evaluate({}, {})[2] == {"slot_free": False}
+    assert slots_free()  # and released after
+
+
+def test_default_slots_is_the_cores() -> None:
+    assert default_slots() == len(os.sched_getaffinity(0))
+    with pytest.raises(ValueError):
+        Slots("/tmp", 0)
