@@ -55,7 +55,7 @@ def _server(args: argparse.Namespace) -> None:
     run_server(FedAvg(initial_parameters=init, evaluate_every=0), num_rounds=args.rounds + 1,
                min_clients=args.n, round_timeout=600, join_timeout=args.join_timeout,
                listen=[f"tcp/127.0.0.1:{args.port}"], mode="router", on_record=on_record,
-               max_parallel=args.max_parallel or None)
+               max_parallel=args.max_parallel or None, zenoh_overrides=json.loads(args.zenoh))
     anon.stop()
     Path(args.out).write_text(json.dumps({
         "start": t0, "stamps": stamps, "hwm_mb": rss, "hwm_before_mb": before,
@@ -129,7 +129,8 @@ def _host(args: argparse.Namespace) -> None:
 
 def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
               zenoh: str = "{}", join_timeout: float = 240.0,
-              client_shm: bool = False, max_parallel: int = 0) -> dict[str, Any]:
+              client_shm: bool = False, max_parallel: int = 0,
+              server_zenoh: str = "{}") -> dict[str, Any]:
     """One swarm of ``n`` clients in ``hosts`` processes; timings and the server's memory."""
     port, out = _free_port(), workdir / f"swarm-{n}.json"
     procs = _Procs(workdir)
@@ -138,6 +139,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
             sys.executable, __file__, "--role", "server", "--port", str(port), "--n", str(n),
             "--size", str(size), "--rounds", str(rounds), "--out", str(out),
             "--join-timeout", str(join_timeout), "--max-parallel", str(max_parallel),
+            "--zenoh", server_zenoh,
         ])  # fmt: skip
         hosts = max(1, min(hosts, n))
         per = -(-n // hosts)
@@ -178,6 +180,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--size", type=int, default=100_000, help="model size, float32 values")
     ap.add_argument("--rounds", type=int, default=3, help="timed rounds after the first")
     ap.add_argument("--zenoh", default="{}", help="zenoh config overrides of the clients (JSON)")
+    ap.add_argument("--server-zenoh", default="{}", help="zenoh config overrides of the server")
     ap.add_argument("--max-parallel", type=int, default=0,
                     help="the server's max_parallel: tasks out at once (0: all)")
     ap.add_argument("--client-shm", action="store_true",
@@ -211,7 +214,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             work.mkdir()
             try:
                 row = run_swarm(n, args.hosts, args.size, args.rounds, work, args.zenoh,
-                                args.join_timeout, args.client_shm, args.max_parallel)
+                                args.join_timeout, args.client_shm, args.max_parallel,
+                                args.server_zenoh)
             except RuntimeError as exc:  # e.g. not every client could join: report it
                 row = {"clients": n, "error": str(exc)[-1500:]}
                 result["rows"].append(row)

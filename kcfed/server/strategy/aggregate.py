@@ -96,7 +96,8 @@ class WeightedMeanAccumulator:
                 s, x, tmp = self._sum[name].reshape(-1), _flat(a), self._scratch
                 for i, j in _blocks(s.size):
                     t = tmp[: j - i]
-                    np.multiply(x[i:j], weight, out=t, dtype=np.float64)
+                    t[...] = x[i:j]  # the exact cast first: a plain float64 multiply is faster
+                    np.multiply(t, weight, out=t)  # than one that casts as it goes (same bits)
                     np.add(s[i:j], t, out=s[i:j])
         self.weight_sum += float(weight)
         self.count += 1
