@@ -85,3 +85,44 @@ def test_apply_delta_is_bit_identical_to_the_plain_expression(dtype: type, lr: f
 def test_apply_delta_rejects_a_shape_mismatch() -> None:
     with pytest.raises(ValueError, match="shape"):
         apply_delta({"w": np.zeros((2, 3), np.float32)}, {"w": np.zeros(6, np.float32)})
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.float16])
+@pytest.mark.parametrize("lr", [1.0, 0.3])
+def test_apply_mean_is_apply_delta_of_the_mean_bit_for_bit(dtype: type, lr: float) -> None:
+    rng = np.random.default_rng(11)
+    items = [(_arrays(rng, dtype), float(w)) for w in (2, 9, 0.5)]
+    params = {k: (rng.standard_normal(a.shape) * 5).astype(np.float32)
+              for k, a in items[0][0].items()}
+    params["m"] = params["m"].astype(dtype)[:, :]  # one parameter of the deltas' dtype
+    params["frozen"] = np.arange(5, dtype=np.int64)  # not in the deltas: passed through
+    acc = WeightedMeanAccumulator()
+    for arrays, w in items:
+        acc.add(arrays, w)
+    want = apply_delta(params, acc.mean(), lr)
+    got = acc.apply_mean(params, lr)
+    assert list(got) == list(want)
+    assert got["frozen"] is params["frozen"]
+    for k in want:
+        assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape
+        assert np.array_equal(_bits(got[k]), _bits(want[k])), k
+
+
+def test_apply_mean_with_integer_deltas_and_non_contiguous_params() -> None:
+    acc = WeightedMeanAccumulator()
+    acc.add({"i": np.arange(B + 5, dtype=np.int32)}, 3.0)
+    acc.add({"i": np.arange(B + 5, dtype=np.int32)[::-1].copy()}, 1.0)
+    params = {"i": np.linspace(0, 1, 2 * (B + 5), dtype=np.float32)[::2]}
+    want = apply_delta(params, acc.mean(), 0.5)["i"]
+    assert np.array_equal(_bits(acc.apply_mean(params, 0.5)["i"]), _bits(want))
+
+
+def test_apply_mean_refuses_what_apply_delta_refuses() -> None:
+    with pytest.raises(ValueError, match="no contributions"):
+        WeightedMeanAccumulator().apply_mean({"w": np.zeros(3)})
+    acc = WeightedMeanAccumulator()
+    acc.add({"w": np.zeros(3, np.float32)}, 1.0)
+    with pytest.raises(ValueError, match="lacks"):
+        acc.apply_mean({"v": np.zeros(3, np.float32)})
+    with pytest.raises(ValueError, match="shape"):
+        acc.apply_mean({"w": np.zeros(4, np.float32)})

@@ -123,6 +123,40 @@ class WeightedMeanAccumulator:
         return out
 
 
+    def apply_mean(self, params: Mapping[str, np.ndarray], lr: float = 1.0) -> Arrays:
+        """``apply_delta(params, self.mean(), lr)`` in one pass, without the mean's arrays.
+
+        Block by block: the mean in float64, cast to its dtype as :meth:`mean` does, then the
+        float64 ``params + lr * mean`` cast to each parameter's dtype as :func:`apply_delta`
+        does: the same operations in the same order, so the same bits (tested).
+        """
+        if self.count == 0:
+            raise ValueError("no contributions to average")
+        unknown = set(self._sum) - set(params)
+        if unknown:
+            raise ValueError(f"delta has names the model lacks: {sorted(unknown)}")
+        out = dict(params)
+        t, t2 = self._scratch, np.empty(_BLOCK, dtype=np.float64)
+        for name, s in self._sum.items():
+            p = params[name]
+            if s.shape != p.shape:
+                raise ValueError(f"{name}: delta shape {s.shape} differs from {p.shape}")
+            md = np.empty(_BLOCK, dtype=self._dtypes[name])
+            res = np.empty(p.shape, dtype=p.dtype)
+            rf, pf, sf = res.reshape(-1), _flat(p), s.reshape(-1)
+            for i, j in _blocks(rf.size):
+                a, b, m = t[: j - i], t2[: j - i], md[: j - i]
+                np.divide(sf[i:j], self.weight_sum, out=a)
+                m[...] = a  # the mean in its own dtype (a no-op cast for float64)
+                a[...] = m
+                np.multiply(a, lr, out=a)
+                b[...] = pf[i:j]
+                np.add(b, a, out=a)
+                rf[i:j] = a
+            out[name] = res
+        return out
+
+
 def weighted_mean(items: Iterable[tuple[Mapping[str, np.ndarray], float]]) -> Arrays:
     """``sum(w_i * x_i) / sum(w_i)`` per name over ``(arrays, weight)`` pairs."""
     acc = WeightedMeanAccumulator()

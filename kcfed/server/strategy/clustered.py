@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from kcfed.errors import StrategyError
-from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta, select
+from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, select
 from kcfed.server.strategy.base import (
     Arrays,
     ClientRes,
@@ -226,7 +226,7 @@ class ClusteredFedAvg(Strategy):
             metrics[f"{c}/num_results"] = len(mine)
             metrics[f"{c}/num_contributing"] = acc.count
             if acc.count:  # an empty cluster keeps its model
-                self.models[c] = apply_delta(self.models[c], acc.mean(), self.server_lr)
+                self.models[c] = acc.apply_mean(self.models[c], self.server_lr)
         self._acc = {}
         return metrics
 

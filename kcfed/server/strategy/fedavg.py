@@ -260,18 +260,22 @@ class FedAvg(Strategy):
         metrics = weighted_metrics(results)
         metrics["num_results"] = len(results)
         metrics["num_failures"] = len(failures)
+        new: Arrays | None = None
         if self.streaming:
-            delta = self._acc.mean() if self._acc.count else None
-            self._acc = WeightedMeanAccumulator()
+            acc, self._acc = self._acc, WeightedMeanAccumulator()
+            if acc.count:  # mean and update in one pass: apply_delta(params, acc.mean(), lr)
+                assert self.parameters is not None
+                new = acc.apply_mean(self.parameters, self.server_lr)
         else:
             delta = self._robust_delta(results, metrics)
+            if delta is not None:
+                assert self.parameters is not None
+                new = apply_delta(self.parameters, delta, self.server_lr)
         if self.clip_norm is not None:
             metrics["num_clipped"] = self._clipped
         self._clipped = 0
-        if delta is None:
-            return metrics  # nothing arrived: the global model stays as it was
-        assert self.parameters is not None
-        self.parameters = apply_delta(self.parameters, delta, self.server_lr)
+        if new is not None:  # else nothing arrived: the global model stays as it was
+            self.parameters = new
         return metrics
 
     def configure_evaluate(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
