@@ -212,9 +212,14 @@ def run(fed: Federation, fuzz: list[Fuzz] | None) -> tuple[dict, dict[str, Count
             for key, payload, _ in fuzz:
                 pubs[key].put(payload)
             elapsed = time.monotonic() - t0
+            # A put returns once queued: closing the session now would drop what is still in
+            # its queue (a flake, ~1 % of the messages, once in a few runs). It stays open
+            # until the federation is over.
+            fed.wait_server(timeout=120)
             for p in pubs.values():
                 p.undeclare()
-    fed.wait_server(timeout=120)
+    else:
+        fed.wait_server(timeout=120)
     assert fed.wait_clients(timeout=30) == dict.fromkeys(TARGETS, 0)
     records = read_metrics(state)
     client_rej = {}
