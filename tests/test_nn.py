@@ -155,3 +155,18 @@ def test_load_model_errors(tmp_path: Path) -> None:
     np.savez(other, x=np.zeros(3))
     with pytest.raises(DataError, match=r"other\.npz: not a valid kcfed model file"):
         load_model(other)
+
+
+def test_evaluation_batches_do_not_change_the_result() -> None:
+    # EVAL_BATCH (64) images per forward pass instead of everything at once: the same accuracy
+    # and, up to float rounding, the same loss and probabilities, with a ragged last batch.
+    x, y = _separable(n=200, seed=3)
+    m = _model(2)
+    train_epochs(m, x[:64], y[:64], epochs=1, lr=1e-3, batch_size=16, seed=0)
+    assert knn.training.EVAL_BATCH == 64 and len(x) % 64
+    loss, acc = evaluate(m, x, y)
+    loss_all, acc_all = evaluate(m, x, y, batch_size=len(x))
+    assert acc == acc_all and loss == pytest.approx(loss_all, rel=1e-6)
+    p, p_all = predict_proba(m, x), predict_proba(m, x, batch_size=len(x))
+    np.testing.assert_allclose(p, p_all, rtol=1e-5, atol=1e-7)
+    assert (p.argmax(1) == p_all.argmax(1)).all()

@@ -92,6 +92,12 @@ def train_epochs(
     }
 
 
+EVAL_BATCH = 64
+"""Images per forward pass when evaluating: one such batch's activations stay in the CPU's cache.
+Against 512, evaluation was 1.4-1.7x faster on one thread here, with the same logits, and a client's
+peak memory (kept by the process for the next round) about 150 MB lower (bench/RESULTS.md)."""
+
+
 def _logits(model: nn.Module, xt: torch.Tensor, batch_size: int) -> torch.Tensor:
     was_training = model.training
     model.eval()
@@ -104,7 +110,7 @@ def _logits(model: nn.Module, xt: torch.Tensor, batch_size: int) -> torch.Tensor
 
 
 def evaluate(
-    model: nn.Module, x: np.ndarray, y: np.ndarray, batch_size: int = 512
+    model: nn.Module, x: np.ndarray, y: np.ndarray, batch_size: int = EVAL_BATCH
 ) -> tuple[float, float]:
     """Mean cross-entropy loss and accuracy of ``model`` on ``(x, y)`` (eval mode, no grad)."""
     xt, yt = _tensors(x, y)
@@ -116,7 +122,9 @@ def evaluate(
     return loss, acc
 
 
-def predict_proba(model: nn.Module, x: np.ndarray, batch_size: int = 512) -> np.ndarray:
+def predict_proba(
+    model: nn.Module, x: np.ndarray, batch_size: int = EVAL_BATCH
+) -> np.ndarray:
     """Class probabilities (softmax of the logits), ``(N, num_classes)`` float32."""
     xt, _ = _tensors(x)
     if len(xt) == 0:

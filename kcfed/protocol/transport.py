@@ -216,7 +216,7 @@ def _decode_event(
 
 SHM_MIN_BYTES = 1 << 20
 """Frames at least this large go through shared memory (smaller ones gain nothing from it)."""
-_SHM_POOL_MIN = 64 << 20
+_SHM_POOL_MIN = 16 << 20
 _SHM_DIR = "/dev/shm"
 
 
@@ -225,7 +225,7 @@ class ShmPayloads:
 
     One instance (:func:`shared_payloads`) serves every transport of a process, so a process
     with many sessions (a swarm of light clients) has one pool, not one each. The pool is sized
-    on the first large frame (four of it, at least 64 MiB) and only created if ``/dev/shm`` has
+    on the first large frame (four of it, at least 16 MiB) and only created if ``/dev/shm`` has
     twice that free (a full tmpfs would crash the process when touched, not fail an
     allocation). :meth:`payload` never blocks: a full pool, a frame larger than the pool or any
     zenoh error gives back the frame itself for a plain put.
