@@ -419,6 +419,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   f"{row.get('ready_s') or float('nan'):>9.2f}"
                   f"{row.get('first_round_done_s', float('nan')):>12.2f}"
                   f"{row.get('peak_pss_mb', float('nan')):>12.0f}  {note[:300]}", flush=True)
+    if seq:  # rows printed before the faster sequential arm was known: the final ideal
+        for row in result["rows"]:
+            if "s_per_round" in row:
+                row["ideal_s"] = seq / (os.cpu_count() or 1)
+                row["x_ideal"] = row["s_per_round"] / row["ideal_s"]
     return save_json(result, args.json)
 
 

@@ -37,7 +37,7 @@ if str(REPO) not in sys.path:
 
 from bench import aggregate as bench_aggregate  # noqa: E402
 from bench import codec as bench_codec  # noqa: E402
-from bench import round_overhead, scale, train  # noqa: E402
+from bench import round_overhead, round_timeline, scale, train  # noqa: E402
 from bench.common import cnn_arrays, flwr_python  # noqa: E402
 
 HAVE_FLWR = flwr_python() is not None
@@ -243,6 +243,16 @@ def test_round_overhead_bench_runs(tmp_path: Path) -> None:
     assert all(len(r["periods"]) == 2 for r in res["rows"])
 
 
+@pytest.mark.slow
+def test_round_timeline_bench_runs(tmp_path: Path) -> None:
+    res = round_timeline.main(["--clients", "2", "--hidden", "16", "--rounds", "5",
+                               "--json", str(tmp_path / "t.json")])
+    s = res["summary"]
+    assert len(res["rounds"]) == 3 and (tmp_path / "t.json").exists()
+    assert 0 < s["first_reply_ms"] <= s["last_reply_ms"] < s["period_ms"]
+    assert s["accumulate_busy_ms"] > 0 and s["user_ms"] > 0 and s["system_ms"] >= 0
+
+
 @needs_flwr
 @pytest.mark.slow
 def test_round_overhead_bench_runs_flower() -> None:
@@ -261,7 +271,8 @@ def test_scale_bench_runs() -> None:
 @pytest.mark.slow
 def test_train_bench_runs(tmp_path: Path) -> None:
     res = train.main(["--clients", "2", "--rounds", "1", "--repeats", "1", "--runs-per-state",
-                      "4", "--train-runs", "2", "--systems", "throughput,seq,kcfed,kcfed-mp",
+                      "4", "--train-runs", "2", "--systems",
+                      "throughput,seq,seq-tuned,seq-2,kcfed,kcfed-all,kcfed-mp",
                       "--data", str(tmp_path / "data")])
     rows = {r["system"]: r for r in res["rows"]}
     assert not any(r.get("error") for r in rows.values()), rows
@@ -270,6 +281,11 @@ def test_train_bench_runs(tmp_path: Path) -> None:
     assert rows["kcfed"]["ready_s"] is not None and rows["kcfed"]["peak_pss_mb"] > 0
     assert rows["kcfed-mp"]["max_parallel"] == (os.cpu_count() or 1)
     assert rows["kcfed-mp"]["s_per_round"] > 0
+    for arm in ("seq-tuned", "seq-2", "kcfed-all"):
+        assert rows[arm]["s_per_round"] > 0, arm
+    seq = min(rows["seq"]["s_per_round"], rows["seq-tuned"]["s_per_round"])
+    ideal = seq / (os.cpu_count() or 1)
+    assert all(r["ideal_s"] == ideal for r in rows.values() if "s_per_round" in r)
 
 
 @needs_flwr

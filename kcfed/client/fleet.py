@@ -64,7 +64,6 @@ class Slots:
         self._paths = [self.folder / f"slot-{i}.lock" for i in range(self.n)]
         for p in self._paths:
             p.touch()
-        self.waits = 0
 
     def hold(self, lane: int = 0) -> _Held:
         return _Held(self, lane)
@@ -78,7 +77,6 @@ class Slots:
                 return fd
             except BlockingIOError:
                 os.close(fd)
-        self.waits += 1
         fd = os.open(self._paths[lane % self.n], os.O_RDWR)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
