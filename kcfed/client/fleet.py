@@ -118,6 +118,8 @@ class TakingTurns:
             return self._client.evaluate(parameters, config)
 
     def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):  # never recurse through a half-built instance (copy, pickle)
+            raise AttributeError(name)
         return getattr(self._client, name)
 
 
