@@ -122,7 +122,6 @@ class WeightedMeanAccumulator:
             out[name] = res
         return out
 
-
     def apply_mean(self, params: Mapping[str, np.ndarray], lr: float = 1.0) -> Arrays:
         """``apply_delta(params, self.mean(), lr)`` in one pass, without the mean's arrays.
 
