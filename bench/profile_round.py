@@ -24,7 +24,7 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.round_overhead import _free_port, _Procs, _wait
+from bench.round_overhead import _free_port, _Procs, _wait, echo_client_argv
 
 __all__ = ["main", "summarise"]
 
@@ -81,10 +81,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 "--rounds", str(args.rounds), "--out", str(work / "stamps.json"),
             ])  # fmt: skip
             for i in range(args.clients):
-                cmd = [sys.executable, "-m", "kcfed.client.cli", "--app",
-                       "bench.echo_app:make_client", "--app-arg", f"hidden={args.hidden}",
-                       "--id", f"echo{i}", "--connect", f"tcp/127.0.0.1:{port}",
-                       "--log-level", "WARNING"]
+                cmd = echo_client_argv(i, args.hidden, port)
                 if i == 0:
                     cmd = [*record, str(work / "client.txt"), "--", *cmd]
                 procs.start(f"client-{i}", cmd)

@@ -55,7 +55,7 @@ from bench.common import (
 
 SYSTEMS = ("kcfed", "tcp", "flwr-grpc", "flwr-deploy")
 
-__all__ = ["main", "run_kcfed", "run_tcp"]
+__all__ = ["echo_client_argv", "main", "run_kcfed", "run_tcp"]
 
 
 def _free_port() -> int:
@@ -144,6 +144,13 @@ def _wait(p: subprocess.Popen[bytes], timeout: float, procs: _Procs, name: str) 
 
 
 # -- kcfed ------------------------------------------------------------------------------------
+def echo_client_argv(i: int, hidden: int, port: int) -> list[str]:
+    """The command of echo client ``i`` (``bench.echo_app``) for a kcfed server on ``port``."""
+    return [sys.executable, "-m", "kcfed.client.cli", "--app", "bench.echo_app:make_client",
+            "--app-arg", f"hidden={hidden}", "--id", f"echo{i}",
+            "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"]
+
+
 def _kcfed_server(args: argparse.Namespace) -> None:
     from kcfed.server.app import run_server
     from kcfed.server.strategy import FedAvg
@@ -173,11 +180,7 @@ def run_kcfed(n: int, hidden: int, rounds: int, workdir: Path,
             "--out", str(out), "--zenoh", json.dumps(zenoh or {}),
         ])  # fmt: skip
         for i in range(n):
-            procs.start(f"kcfed-client-{i}", [
-                sys.executable, "-m", "kcfed.client.cli", "--app", "bench.echo_app:make_client",
-                "--app-arg", f"hidden={hidden}", "--id", f"echo{i}",
-                "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING",
-            ])  # fmt: skip
+            procs.start(f"kcfed-client-{i}", echo_client_argv(i, hidden, port))
         _wait(server, 600, procs, "kcfed-server")
     finally:
         procs.stop()

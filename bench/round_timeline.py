@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -32,7 +32,8 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import child_env, cnn_arrays, machine, median, save_json
+from bench.common import cnn_arrays, machine, median, save_json
+from bench.round_overhead import _free_port, _Procs, _wait, echo_client_argv
 
 __all__ = ["main"]
 
@@ -97,27 +98,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 mark_cpu("end")
             return out
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    try:
-        for i in range(args.clients):
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "kcfed.client.cli", "--app", "bench.echo_app:make_client",
-                 "--app-arg", f"hidden={args.hidden}", "--id", f"echo{i}",
-                 "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"],
-                env=child_env(), stdout=subprocess.DEVNULL, stdin=subprocess.DEVNULL))
-        run_server(Timed(initial_parameters=cnn_arrays(args.hidden), evaluate_every=0),
-                   num_rounds=args.rounds, min_clients=args.clients, round_timeout=300,
-                   join_timeout=120, listen=[f"tcp/127.0.0.1:{port}"], mode="router",
-                   max_parallel=args.max_parallel or None)
-    finally:
-        for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
+    port = _free_port()
+    with tempfile.TemporaryDirectory(prefix="kcfed-timeline-") as tmp:
+        clients = _Procs(Path(tmp))
+        try:
+            for i in range(args.clients):
+                procs.append(clients.start(f"echo-{i}", echo_client_argv(i, args.hidden, port)))
+            run_server(Timed(initial_parameters=cnn_arrays(args.hidden), evaluate_every=0),
+                       num_rounds=args.rounds, min_clients=args.clients, round_timeout=300,
+                       join_timeout=120, listen=[f"tcp/127.0.0.1:{port}"], mode="router",
+                       max_parallel=args.max_parallel or None)
+            for i, p in enumerate(procs):  # they exit by themselves once the server finishes
+                _wait(p, 30, clients, f"echo-{i}")
+        finally:
+            clients.stop()
 
     by: dict[int, dict[str, list[float]]] = {}
     for kind, r, t in events:

@@ -274,8 +274,15 @@ class _PssSampler:
 def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work: Path,
                 flwr_py: str | None) -> dict[str, Any]:
     out = work / "out.json"
-    common = ["--folders", *map(str, folders), "--train-runs", str(args.train_runs),
-              "--out", str(out)]
+    def args_for(some: list[Path], to: Path) -> list[str]:
+        return ["--folders", *map(str, some), "--train-runs", str(args.train_runs),
+                "--out", str(to)]
+
+    def seq_argv(some: list[Path], to: Path, tune: bool) -> list[str]:
+        return [sys.executable, __file__, "--role", "seq", "--rounds", str(args.rounds),
+                *(["--tune"] if tune else []), *args_for(some, to)]
+
+    common = args_for(folders, out)
     procs = _Procs(work)
     t0 = time.monotonic()
     row: dict[str, Any] = {"system": system, "clients": len(folders)}
@@ -287,19 +294,15 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                 _wait(p, 900, procs, system)
                 row.update(json.loads(out.read_text()))
             elif system in ("seq", "seq-tuned"):
-                tune = ["--tune"] if system == "seq-tuned" else []
-                p = procs.start(system, [sys.executable, __file__, "--role", "seq", "--rounds",
-                                         str(args.rounds), *tune, *common])
+                p = procs.start(system, seq_argv(folders, out, system == "seq-tuned"))
                 _wait(p, 3600, procs, system)
                 rec = json.loads(out.read_text())
                 row["load_s"] = rec["load_s"]
                 row["periods"] = periods(rec["stamps"], skip=1)
             elif system == "seq-2":
                 halves = [folders[: len(folders) // 2], folders[len(folders) // 2:]]
-                ps = [procs.start(f"{system}-{k}", [
-                    sys.executable, __file__, "--role", "seq", "--rounds", str(args.rounds),
-                    "--tune", "--folders", *map(str, half), "--train-runs", str(args.train_runs),
-                    "--out", str(work / f"out-{k}.json")]) for k, half in enumerate(halves)]
+                ps = [procs.start(f"{system}-{k}", seq_argv(half, work / f"out-{k}.json", True))
+                      for k, half in enumerate(halves)]
                 for k, p in enumerate(ps):
                     _wait(p, 3600, procs, f"{system}-{k}")
                 each = [periods(json.loads((work / f"out-{k}.json").read_text())["stamps"],

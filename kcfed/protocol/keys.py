@@ -22,7 +22,7 @@ from kcfed.protocol.messages import check_id
 ROOT = "kcfed"
 DEFAULT_FEDERATION = "default"
 
-__all__ = ["DEFAULT_FEDERATION", "Keys"]
+__all__ = ["DEFAULT_FEDERATION", "Keys", "kind_of"]
 
 
 @dataclass(frozen=True)
@@ -67,3 +67,10 @@ class Keys:
             return check_id(parts[3])
         except ValueError:
             return None
+
+
+def kind_of(key: str) -> str | None:
+    """The ``<kind>`` of a ``kcfed/<federation>/<kind>/<client>`` key (``hello``, ``reply``, ...);
+    ``None`` for any other key."""
+    parts = str(key).split("/")
+    return parts[2] if len(parts) == 4 and parts[0] == ROOT else None

@@ -31,6 +31,7 @@ import numpy as np
 
 from kcfed.errors import KcfedError
 from kcfed.protocol.codec import encode
+from kcfed.protocol.keys import kind_of
 from kcfed.protocol.messages import ErrorMsg, Hello, Reply, Status, Task, Welcome
 from kcfed.protocol.transport import Event, ServerTransport
 from kcfed.ratelog import RateLimitedWarnings
@@ -237,7 +238,7 @@ class RoundEngine:
             self._reject("bad_key", f"message on key {ev.key!r}", None, ev.key)
             return
         want = _KEY_OF.get(type(msg))
-        got = str(ev.key).split("/")[2] if ev.key and str(ev.key).count("/") == 3 else None
+        got = kind_of(ev.key) if ev.key else None
         if want is not None and got is not None and got != want:
             # under access control a client may put on its own hello and reply keys: the key's
             # kind must match the message's too

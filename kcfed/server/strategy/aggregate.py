@@ -58,6 +58,16 @@ def _blocks(n: int) -> Iterable[tuple[int, int]]:
         yield i, min(n, i + _BLOCK)
 
 
+def _update_block(out: np.ndarray, p: np.ndarray, d: np.ndarray, lr: float,
+                  tmp: np.ndarray) -> None:
+    """``out = p + lr * d`` for one block, in float64 (``d`` float64, overwritten; ``tmp`` a
+    float64 scratch of the block's size), cast to ``out``'s dtype."""
+    np.multiply(d, lr, out=d)
+    tmp[...] = p
+    np.add(tmp, d, out=d)
+    out[...] = d
+
+
 class WeightedMeanAccumulator:
     """Running ``sum(w_i * x_i)`` and ``sum(w_i)`` over named arrays of one fixed layout.
 
@@ -144,14 +154,11 @@ class WeightedMeanAccumulator:
             res = np.empty(p.shape, dtype=p.dtype)
             rf, pf, sf = res.reshape(-1), _flat(p), s.reshape(-1)
             for i, j in _blocks(rf.size):
-                a, b, m = t[: j - i], t2[: j - i], md[: j - i]
+                a, m = t[: j - i], md[: j - i]
                 np.divide(sf[i:j], self.weight_sum, out=a)
                 m[...] = a  # the mean in its own dtype (a no-op cast for float64)
                 a[...] = m
-                np.multiply(a, lr, out=a)
-                b[...] = pf[i:j]
-                np.add(b, a, out=a)
-                rf[i:j] = a
+                _update_block(rf[i:j], pf[i:j], a, lr, t2[: j - i])
             out[name] = res
         return out
 
@@ -186,11 +193,9 @@ def apply_delta(
         res = np.empty(p.shape, dtype=p.dtype)
         rf, pf, df = res.reshape(-1), _flat(p), _flat(np.asarray(d))
         for i, j in _blocks(rf.size):
-            t, t2 = tmp[: j - i], tmp2[: j - i]
-            np.multiply(df[i:j], lr, out=t, dtype=np.float64)
-            t2[...] = pf[i:j]
-            np.add(t2, t, out=t)
-            rf[i:j] = t
+            t = tmp[: j - i]
+            t[...] = df[i:j]
+            _update_block(rf[i:j], pf[i:j], t, lr, tmp2[: j - i])
         out[name] = res
     return out
 
