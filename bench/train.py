@@ -22,6 +22,9 @@ model, train and test accuracy) and its A_max bookkeeping, the same call in ever
   ``kcfed-client --data f1 ... --data f16`` (one process per client, forked from one warm parent
   that imported torch once: ``kcfed.client.fleet``), on loopback over zenoh; as shipped, the
   fleet's children take turns on the cores (``--slots``, default one per core);
+  it starts cold (no client state, no image cache: the fleet builds the caches while it warms
+  up); ``kcfed-warm``: the same fleet restarted, each client's image cache already there
+  (``kcfed.data.cache``) and no kept model;
   ``kcfed-all``: the same fleet with ``--slots 0``, every client training at once;
   ``kcfed-mp``: ``--slots 0`` with the server's ``max_parallel`` = the cores instead (the server
   makes the clients take turns); ``kcfed-cli``: 16 plain ``kcfed-client --data`` processes (each
@@ -66,7 +69,8 @@ from bench.common import (
 from bench.round_overhead import _free_port, _Procs, _wait
 
 SYSTEMS = (
-    "throughput", "seq", "seq-tuned", "seq-2", "kcfed", "kcfed-all", "kcfed-mp", "kcfed-cli",
+    "throughput", "seq", "seq-tuned", "seq-2", "kcfed", "kcfed-warm", "kcfed-all", "kcfed-mp",
+    "kcfed-cli",
     "flwr-sim", "flwr-sim-2",
 )
 RUNS_PER_STATE = 13
@@ -308,9 +312,15 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                 each = [periods(json.loads((work / f"out-{k}.json").read_text())["stamps"],
                                 skip=1) for k in range(2)]
                 row["periods"] = [max(a, b) for a, b in zip(*each, strict=True)]
-            elif system in ("kcfed", "kcfed-all", "kcfed-mp", "kcfed-cli"):
+            elif system.startswith("kcfed"):
                 for f in folders:  # no kept model from an earlier system's run
                     shutil.rmtree(f / "kcfed-client", ignore_errors=True)
+                if system == "kcfed-warm":  # a restart: the clients' image caches are there
+                    from kcfed.data.cache import prepare_cache
+
+                    for f in folders:
+                        prepare_cache(f, train_runs=args.train_runs)
+                    t0 = time.monotonic()
                 port = _free_port()
                 mp = (os.cpu_count() or 1) if system == "kcfed-mp" else 0
                 server = procs.start("server", [
@@ -318,7 +328,7 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                     "--n", str(len(folders)), "--rounds", str(args.rounds + 1),
                     "--max-parallel", str(mp), *common])
                 row["max_parallel"] = mp or None
-                if system in ("kcfed", "kcfed-all", "kcfed-mp"):
+                if system != "kcfed-cli":
                     fleet = [sys.executable, "-m", "kcfed.client.cli", "--train-runs",
                              str(args.train_runs), "--connect", f"tcp/127.0.0.1:{port}",
                              "--log-level", "WARNING"]

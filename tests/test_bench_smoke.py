@@ -272,7 +272,7 @@ def test_scale_bench_runs() -> None:
 def test_train_bench_runs(tmp_path: Path) -> None:
     res = train.main(["--clients", "2", "--rounds", "1", "--repeats", "1", "--runs-per-state",
                       "4", "--train-runs", "2", "--systems",
-                      "throughput,seq,seq-tuned,seq-2,kcfed,kcfed-all,kcfed-mp",
+                      "throughput,seq,seq-tuned,seq-2,kcfed,kcfed-warm,kcfed-all,kcfed-mp",
                       "--data", str(tmp_path / "data")])
     rows = {r["system"]: r for r in res["rows"]}
     assert not any(r.get("error") for r in rows.values()), rows
@@ -281,8 +281,9 @@ def test_train_bench_runs(tmp_path: Path) -> None:
     assert rows["kcfed"]["ready_s"] is not None and rows["kcfed"]["peak_pss_mb"] > 0
     assert rows["kcfed-mp"]["max_parallel"] == (os.cpu_count() or 1)
     assert rows["kcfed-mp"]["s_per_round"] > 0
-    for arm in ("seq-tuned", "seq-2", "kcfed-all"):
+    for arm in ("seq-tuned", "seq-2", "kcfed-warm", "kcfed-all"):
         assert rows[arm]["s_per_round"] > 0, arm
+    assert rows["kcfed-warm"]["ready_s"] is not None
     seq = min(rows["seq"]["s_per_round"], rows["seq-tuned"]["s_per_round"])
     ideal = seq / (os.cpu_count() or 1)
     assert all(r["ideal_s"] == ideal for r in rows.values() if "s_per_round" in r)

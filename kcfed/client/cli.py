@@ -112,6 +112,10 @@ def main_command(
     lr: float = typer.Option(1e-3, "--lr", help="Local learning rate (Adam)."),
     batch_size: int = typer.Option(32, "--batch-size", min=1, help="Local batch size."),
     seed: int = typer.Option(0, "--seed", help="Seed of the split, augmentation and training."),
+    cache: bool = typer.Option(
+        True, "--cache/--no-cache",
+        help="Keep the built images in <state>/cache/ and reuse them while the data is unchanged.",
+    ),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
 ) -> None:
     """Serve this factory's model in the federation until the server finishes."""
@@ -153,6 +157,7 @@ def main_command(
             lr=lr,
             batch_size=batch_size,
             local_epochs=local_epochs,
+            cache=cache,
         )
 
     with user_errors():
@@ -177,9 +182,18 @@ def main_command(
             from kcfed.client.fleet import run_fleet
 
             if app_spec is None:  # torch, the model and its first-step set-up, done once
-                from kcfed.client.fault import warm_up
+                from kcfed.client.fleet import Prefetch
+                from kcfed.data.cache import prepare_cache
 
-                log.info("warm-up in the parent: %.2f s", warm_up())
+                def prefetch(folder: Path) -> None:  # the same arguments as make_client's
+                    prepare_cache(folder, test_fraction=test_fraction, train_runs=train_runs,
+                                  augment=augment, seed=seed)
+
+                # the other core builds the folders' image caches meanwhile
+                with Prefetch(folders if cache else [], prefetch):
+                    from kcfed.client.fault import warm_up
+
+                    log.info("warm-up in the parent: %.2f s", warm_up())
 
             log.info("forking %d clients (%s); connecting to %s", len(ids), ", ".join(ids), where)
             status = run_fleet(folders, ids, make_client, run_kwargs=run_kwargs, slots=slots)

@@ -35,15 +35,8 @@ import numpy as np
 import torch
 
 from kcfed.client.api import Arrays, Config, Metrics, NumPyClient
-from kcfed.data import (
-    CLIENT_DIR_NAME,
-    STATES,
-    Dataset,
-    FactoryData,
-    load_factory,
-    make_dataset,
-    split_runs,
-)
+from kcfed.data import CLIENT_DIR_NAME, FactoryData, load_factory
+from kcfed.data.cache import CACHE_DIR_NAME, cached_dataset
 from kcfed.errors import DataError
 from kcfed.nn import (
     FaultCNN,
@@ -80,12 +73,16 @@ class FaultDiagnosisClient(NumPyClient):
     """Fault-diagnosis client on the factory folder ``data_dir``.
 
     Args:
-        data_dir: the factory data folder (validated on construction; :class:`DataError` if bad).
+        data_dir: the factory data folder (validated when its images are built; :class:`DataError`
+            if bad).
         test_fraction, train_runs, seed: the split (:func:`kcfed.data.split_runs`).
         augment: augmented draws per run, train and test (:func:`kcfed.data.make_dataset`).
         lr, batch_size, local_epochs: local training defaults; the fit config may override them.
         state_dir: where the kept model and history go (default ``<data_dir>/kcfed-client``).
         num_threads: ``torch.set_num_threads`` value (``None``: leave torch's setting alone).
+        cache: keep the built images in ``<state_dir>/cache/`` and reuse them while the folder's
+            files and these arguments are the same (:mod:`kcfed.data.cache`); ``False`` builds
+            them every time.
     """
 
     def __init__(
@@ -101,6 +98,7 @@ class FaultDiagnosisClient(NumPyClient):
         local_epochs: int = 1,
         state_dir: str | os.PathLike[str] | None = None,
         num_threads: int | None = 1,
+        cache: bool = True,
     ) -> None:
         if num_threads is not None:
             torch.set_num_threads(num_threads)
@@ -116,19 +114,14 @@ class FaultDiagnosisClient(NumPyClient):
         }
         for key, kind in (("lr", float), ("batch_size", int), ("local_epochs", int)):
             _config_number(self.defaults, key, 0, kind)  # same checks as a fit config
-        self.factory: FactoryData = load_factory(self.data_dir)
-        train, test = split_runs(
-            self.factory.runs, test_fraction=test_fraction, train_runs=train_runs, seed=seed
+        self.manifest, self.dataset, hit = cached_dataset(
+            self.data_dir,
+            self.state_dir / CACHE_DIR_NAME if cache else None,
+            test_fraction=test_fraction,
+            train_runs=train_runs,
+            augment=augment,
+            seed=seed,
         )
-        if not train or not test:
-            raise DataError(
-                f"{self.data_dir}: need at least one training and one test run "
-                f"(got {len(train)} and {len(test)}); add runs or use train/ and test/ folders"
-            )
-        absent = [st for st in STATES if not any(r.state == st for r in train)]
-        if absent:
-            logger.warning("%s: no training runs of state(s) %s", self.data_dir, absent)
-        self.dataset: Dataset = make_dataset(train, test, augment=augment, seed=seed)
         self.fingerprint = self._fingerprint(augment)
         # kept with the model, so `kcfed-client history` rebuilds the same test set by itself
         self.split = {"test_fraction": test_fraction, "train_runs": train_runs,
@@ -140,16 +133,22 @@ class FaultDiagnosisClient(NumPyClient):
         self._fits = 0
         self._load_best()
         logger.info(
-            "%s: %d train runs (%d images), %d test runs (%d images), best so far %s",
+            "%s: %d train runs (%d images), %d test runs (%d images)%s, best so far %s",
             self.data_dir,
-            len(train),
+            len(self.dataset.train_keys),
             len(self.dataset.y_train),
-            len(test),
+            len(self.dataset.test_keys),
             len(self.dataset.y_test),
+            " (cached)" if hit else "",
             self._best,
         )
 
     # ------------------------------------------------------------------ state
+
+    @property
+    def factory(self) -> FactoryData:
+        """The folder's runs, loaded and validated now (the images come from the cache)."""
+        return load_factory(self.data_dir)
 
     @property
     def best_accuracy(self) -> float | None:
@@ -255,7 +254,7 @@ class FaultDiagnosisClient(NumPyClient):
                 "round": round_,
                 "accuracy": test_acc,
                 "test_loss": test_loss,
-                "task": self.factory.manifest.task,
+                "task": self.manifest.task,
                 "timestamp": time.time(),
                 "fingerprint": self.fingerprint,
                 "split": self.split,

@@ -36,7 +36,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Slots", "TakingTurns", "default_slots", "run_fleet"]
+__all__ = ["Prefetch", "Slots", "TakingTurns", "default_slots", "run_fleet"]
 
 _PR_SET_PDEATHSIG = 1
 
@@ -131,6 +131,79 @@ def _die_with_parent(parent: int) -> None:
         pass
     if os.getppid() != parent:  # the parent died before prctl took effect
         os._exit(1)
+
+
+class Prefetch:
+    """Run ``prepare(folder)`` for each folder in a forked, lowest-priority process, meanwhile.
+
+    A fleet's parent spends about a second warming torch up (:func:`kcfed.client.fault.warm_up`)
+    on one core. ``with Prefetch(folders, prepare_cache_of):`` uses the other core to build the
+    folders' image caches in that time (:func:`kcfed.data.cache.prepare_cache`), so the
+    children forked afterwards find most of them ready. The process runs at ``nice`` 19: it
+    only takes CPU that nothing else wants. Leaving the block stops it (SIGTERM by its PID, then
+    SIGKILL after ``grace`` seconds): a child whose cache is not built yet builds it itself. An
+    error in ``prepare`` is logged at DEBUG and the next folder goes on; the child meets the
+    same error and reports it. Fork it before anything owns threads (before importing torch is
+    best: the fork is cheaper). Not for ``--app`` clients: it knows only the default client's
+    cache.
+    """
+
+    def __init__(
+        self, folders: Sequence[str | Path], prepare: Callable[[Path], Any], grace: float = 5.0
+    ) -> None:
+        self.folders = [Path(f) for f in folders]
+        self.prepare, self.grace = prepare, grace
+        self.pid: int | None = None
+
+    def __enter__(self) -> Prefetch:
+        if self.folders and hasattr(os, "fork"):
+            parent = os.getpid()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            pid = os.fork()
+            if pid == 0:
+                try:
+                    self._run(parent)
+                finally:
+                    os._exit(0)
+            self.pid = pid
+        return self
+
+    def _run(self, parent: int) -> None:
+        def stop(signum: int, frame: Any) -> None:
+            raise SystemExit(0)  # unwinds, so a half-written cache file is removed
+
+        signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops us
+        _die_with_parent(parent)
+        try:
+            os.nice(19)
+        except OSError:
+            pass
+        try:
+            for folder in self.folders:
+                try:
+                    self.prepare(folder)
+                except Exception:  # the child reports it properly
+                    log.debug("prefetch of %s failed", folder, exc_info=True)
+        except SystemExit:
+            pass
+
+    def __exit__(self, *exc: object) -> None:
+        pid, self.pid = self.pid, None
+        if pid is None:
+            return
+        try:
+            os.kill(pid, signal.SIGTERM)
+            deadline = time.monotonic() + self.grace
+            while os.waitpid(pid, os.WNOHANG) == (0, 0):
+                if time.monotonic() > deadline:
+                    os.kill(pid, signal.SIGKILL)
+                    os.waitpid(pid, 0)
+                    break
+                time.sleep(0.005)
+        except (ProcessLookupError, ChildProcessError):
+            pass
 
 
 def _child(
