@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import signal
 import time
 from pathlib import Path
@@ -27,23 +28,28 @@ def _factories(root: Path, n: int) -> list[Path]:
 def test_forked_clients_give_the_same_model_as_separate_processes(tmp_path: Path) -> None:
     # 3 folders on 2 cores: the fleet's children also take turns (--slots defaults to the cores)
     folders = _factories(tmp_path / "data", 3)
+    # and with the server's budget of replies in flight at 1 kB: every client but one holds its
+    # answer until the server pulls it (protocol 2's held replies), one upload at a time
     models = {}
-    for launch in ("fork", "process"):
+    for run, launch, server_args in (("fork", "fork", []), ("process", "process", []),
+                                     ("held", "fork", ["--max-inflight-mb", "0.001"])):
         for f in folders:  # each run starts from the clients' empty kept state
-            for p in (f / "kcfed-client").glob("*"):
-                p.unlink()
-        res = run_federation(folders, out=tmp_path / launch, strategy="fedavg", rounds=2,
-                             client_args=["--augment", "3"], timeout=300, launch=launch)
+            shutil.rmtree(f / "kcfed-client", ignore_errors=True)
+        res = run_federation(folders, out=tmp_path / run, strategy="fedavg", rounds=2,
+                             client_args=["--augment", "3"], timeout=300, launch=launch,
+                             server_args=server_args)
         rounds = res.rounds
         assert [r["round"] for r in rounds] == [1, 2]
         assert all(set(r["fit_clients"]) == {"f0", "f1", "f2"} for r in rounds)
-        models[launch] = read_npz(res.state_dir / "global_model.npz")
+        assert [r["held_replies"] for r in rounds] == ([2, 2] if run == "held" else [0, 0])
+        models[run] = read_npz(res.state_dir / "global_model.npz")
         logs = sorted(p.name for p in res.logs_dir.iterdir())
         assert logs == (["fleet.log", "server.log"] if launch == "fork"
                         else ["f0.log", "f1.log", "f2.log", "server.log"])
-    assert models["fork"].keys() == models["process"].keys()
-    for k in models["fork"]:
-        assert np.array_equal(models["fork"][k], models["process"][k]), k
+    for run in ("process", "held"):
+        assert models["fork"].keys() == models[run].keys()
+        for k in models["fork"]:
+            assert np.array_equal(models["fork"][k], models[run][k]), (run, k)
 
 
 def test_stopping_the_fleet_by_its_pid_stops_every_client(fed: Federation,

@@ -111,7 +111,7 @@ def catalogue(keys: Keys, rng: np.random.Generator) -> Iterator[Fuzz]:
         yield key, frame({"kind": "bogus", "protocol": 1}), "unknown_kind"
         yield key, frame({"protocol": 1}), "unknown_kind"
         yield key, frame({**base_head, "kind": 7}), "unknown_kind"
-        yield key, frame({**base_head, "protocol": 2}), "version"
+        yield key, frame({**base_head, "protocol": 1}), "version"  # an older peer's
         yield key, frame({**{k2: v for k2, v in base_head.items() if k2 != "protocol"}}), "version"
         yield key, frame({**base_head, "evil": True}), "invalid_fields"  # extra field
         yield key, frame({k2: v for k2, v in base_head.items() if k2 != "task_id"}), (

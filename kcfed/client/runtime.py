@@ -9,7 +9,9 @@ KCFed paper does; the client's own data never leaves it.
 :class:`ClientLoop` runs over a :class:`~kcfed.protocol.transport.ClientTransport`: it says hello
 until the server welcomes it (again after every server restart: the server's liveliness token
 tells it), handles tasks one at a time on its own thread, drops stale and duplicate tasks, and
-exits when the server reports the federation finished (unless told to stay). Every message it
+exits when the server reports the federation finished (unless told to stay). A task with
+``hold_reply`` is answered by :class:`HeldReplies`: the encoded answer is kept and a short
+``held`` reply says it is ready; the server's ``upload`` task for it sends it. Every message it
 refuses is counted by reason in :attr:`ClientLoop.rejections` (logged one by one for the first few
 of each reason, then as a periodic summary, and in full when the loop ends).
 """
@@ -34,7 +36,10 @@ from kcfed.ratelog import RateLimitedWarnings
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ClientLoop", "handle_task"]
+__all__ = ["HOLD_MIN_BYTES", "ClientLoop", "HeldReplies", "handle_task"]
+
+HOLD_MIN_BYTES = 64 * 1024
+"""An answer smaller than this is sent at once even when the server asked to hold it."""
 
 
 def _writable(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -96,6 +101,47 @@ def handle_task(client: Any, task: Task, client_id: str) -> Reply:
     )
 
 
+class HeldReplies:
+    """The answers this client keeps until the server pulls them (protocol 2's held replies).
+
+    :meth:`answer` runs a task and returns the frame to send now: the encoded reply; or, for a
+    task with ``hold_reply`` whose reply is at least :data:`HOLD_MIN_BYTES`, a short ``held``
+    reply (the encoded answer is kept); or, for an ``upload`` task, the kept answer (an error
+    reply if none is kept for that task id). A kept answer is dropped once it is sent, when its
+    task's ``timeout_s`` has passed, or when a task of a later round arrives.
+    """
+
+    def __init__(self) -> None:
+        self._held: dict[str, tuple[bytes, int, float]] = {}  # task id -> frame, round, expiry
+
+    def __len__(self) -> int:
+        return len(self._held)
+
+    def answer(self, client: Any, task: Task, client_id: str) -> bytes:
+        now = time.monotonic()
+        for tid, (_, rnd, expires) in list(self._held.items()):
+            if expires < now or rnd < task.server_round:
+                del self._held[tid]
+        if task.upload:
+            kept = self._held.pop(task.task_id, None)
+            if kept is not None:
+                return kept[0]
+            return encode(Reply(
+                task_id=task.task_id, server_round=task.server_round, client_id=client_id,
+                op=task.op, status="error",
+                error="no answer is held for this task (it expired or was never computed)",
+            ))  # fmt: skip
+        reply = handle_task(client, task, client_id)
+        frame = encode(reply)
+        if not task.hold_reply or reply.status != "ok" or len(frame) < HOLD_MIN_BYTES:
+            return frame
+        self._held[task.task_id] = (frame, task.server_round, now + task.timeout_s)
+        return encode(Reply(
+            task_id=task.task_id, server_round=task.server_round, client_id=client_id,
+            op=task.op, status="held", duration_s=reply.duration_s, held_bytes=len(frame),
+        ))  # fmt: skip
+
+
 class ClientLoop:
     """Serve tasks from the server until the federation finishes.
 
@@ -129,6 +175,7 @@ class ClientLoop:
         self._recent: deque[str] = deque(maxlen=256)
         self._server: str | None = None
         self._warn = RateLimitedWarnings(log)
+        self.held = HeldReplies()
 
     def _reject(self, reason: str, msg: str, *args: Any) -> None:
         self.rejections[reason] += 1
@@ -205,18 +252,20 @@ class ClientLoop:
                 self._reject("client_mismatch", "a welcome for %r", msg.client_id)
         elif isinstance(msg, Task):
             self.welcomed = True
-            if msg.task_id in self._recent:
-                self._reject("duplicate", "dropping duplicate task %s", msg.task_id)
-                return False
-            self._recent.append(msg.task_id)
+            if not msg.upload:  # an upload names the task whose answer it asks for
+                if msg.task_id in self._recent:
+                    self._reject("duplicate", "dropping duplicate task %s", msg.task_id)
+                    return False
+                self._recent.append(msg.task_id)
             if time.monotonic() - received > msg.timeout_s:
                 self._reject("stale", "dropping task %s: its deadline passed while queued",
                              msg.task_id)
                 return False
-            log.info("round %d: %s", msg.server_round, msg.op)
-            reply = handle_task(self.client, msg, self.client_id)
-            self.transport.send_reply(encode(reply))
-            self.tasks_done += 1
+            log.info("round %d: %s%s", msg.server_round, msg.op,
+                     " (upload)" if msg.upload else " (hold)" if msg.hold_reply else "")
+            self.transport.send_reply(self.held.answer(self.client, msg, self.client_id))
+            if not msg.upload:
+                self.tasks_done += 1
         elif isinstance(msg, Status):
             if msg.state == "finished" and self.exit_on_finish and self.welcomed:
                 log.info("the server finished the federation after round %d", msg.server_round)

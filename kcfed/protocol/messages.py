@@ -8,9 +8,11 @@ kind     direction        purpose
 hello    client → server  "I am ``client_id`` and ready for tasks" (sent again until welcomed)
 welcome  server → client  the server has registered the client
 task     server → client  an instruction: ``fit``, ``evaluate`` or ``get_parameters`` on one or
-                          several named models, a config dict of scalars, round, task id, timeout
+                          several named models, a config dict of scalars, round, task id, timeout;
+                          or ``upload``: send the reply held for ``task_id`` now
 reply    client → server  the answer to a task: status, and per model the metrics, named
-                          arrays (a delta or parameters) and ``num_examples``
+                          arrays (a delta or parameters) and ``num_examples``; or ``held``: the
+                          answer is ready, ``held_bytes`` long, and waits for an ``upload``
 error    either way       a peer could not accept a message (its reason code and text)
 status   server → all     the server's state: waiting, running (round n), finished
 ======== ================ =================================================================
@@ -18,6 +20,13 @@ status   server → all     the server's state: waiting, running (round n), fini
 No field carries raw recordings: arrays travel only as model parameters or deltas inside a
 ``task`` or ``reply``, and the rest are ids, scalars and short strings. ``tests/test_protocol.py``
 checks that this list is the whole wire.
+
+**Held replies** (protocol 2) bound the server's memory for replies in flight: when too many
+model-sized replies could arrive at once, the server sends a task with ``hold_reply=True``. The
+client runs it as usual, keeps the encoded answer and sends a short ``reply`` with
+``status="held"``; the server pulls the answer with a ``task`` of the same ``task_id`` and
+``upload=True`` once earlier replies are folded in. The clients still compute in parallel; only
+their uploads take turns.
 """
 
 from __future__ import annotations
@@ -29,8 +38,10 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
-PROTOCOL_VERSION = 1
-"""The protocol version this build speaks; a message with another one is refused."""
+PROTOCOL_VERSION = 2
+"""The protocol version this build speaks; a message with another one is refused. 2 added
+held replies (``Task.hold_reply``, ``Task.upload``, ``Reply.status="held"``,
+``Reply.held_bytes``)."""
 
 ALLOWED_DTYPES = frozenset(
     {"<f2", "<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"}
@@ -96,7 +107,7 @@ class _Msg(BaseModel):
     model_config = ConfigDict(
         frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
     )
-    protocol: Literal[1] = PROTOCOL_VERSION
+    protocol: Literal[2] = PROTOCOL_VERSION
 
 
 class Hello(_Msg):
@@ -121,6 +132,8 @@ class Task(_Msg):
     """An instruction to one client: run ``op`` on each of ``models`` with ``config``.
 
     ``timeout_s`` is the time the server waits for the reply, counted from when it sent it.
+    With ``hold_reply``, the client keeps its answer and says so with a ``held`` reply; a
+    later task with the same ``task_id`` and ``upload=True`` (no models) asks for it.
     """
 
     kind: Literal["task"] = "task"
@@ -130,6 +143,8 @@ class Task(_Msg):
     models: dict[str, ArrayDict] = Field(default_factory=dict)
     config: ScalarDict = Field(default_factory=dict)
     timeout_s: float = Field(gt=0, le=7 * 24 * 3600)
+    hold_reply: bool = False
+    upload: bool = False
 
 
 class ModelResult(BaseModel):
@@ -144,17 +159,19 @@ class ModelResult(BaseModel):
 
 
 class Reply(_Msg):
-    """A client's answer to a task. On ``status="error"``, ``error`` says why."""
+    """A client's answer to a task. On ``status="error"``, ``error`` says why; on
+    ``status="held"`` (no results), the answer of ``held_bytes`` waits for an upload task."""
 
     kind: Literal["reply"] = "reply"
     task_id: str = Field(min_length=1, max_length=128)
     server_round: int = Field(ge=0)
     client_id: Id
     op: OpName
-    status: Literal["ok", "error"] = "ok"
+    status: Literal["ok", "error", "held"] = "ok"
     results: dict[str, ModelResult] = Field(default_factory=dict)
     error: str = Field(default="", max_length=4096)
     duration_s: float = Field(default=0.0, ge=0)
+    held_bytes: int = Field(default=0, ge=0)
 
 
 class ErrorMsg(_Msg):

@@ -46,6 +46,7 @@ def run_server(
     monitor: Callable[[dict[str, Any]], None] | None = None,
     session: Session | None = None,
     max_parallel: int | None = None,
+    max_inflight_bytes: int | str | None = "auto",
     shm: bool = True,
 ) -> dict[str, Arrays]:
     """Run a federation and return the final global model(s) by name.
@@ -58,8 +59,10 @@ def run_server(
     gone (a frozen client is seen gone after the lease the client announces: its ``--lease-ms``).
     ``on_record`` gets every metrics record, ``monitor`` the engine's live snapshots
     (:meth:`RoundEngine.snapshot`; what the dashboard shows). ``max_parallel`` caps the tasks
-    out at once (:class:`RoundEngine`); ``shm=False`` turns off zenoh's shared-memory transport
-    and kcfed's shared-memory payloads (many local sessions; see the README). The process keeps
+    out at once and ``max_inflight_bytes`` the replies in flight (:class:`RoundEngine`: past
+    it, clients hold their answers until pulled); ``shm=False`` turns off zenoh's shared-memory
+    transport and kcfed's shared-memory payloads (many local sessions; see the README). The
+    process keeps
     freed model-sized buffers for the next round (:func:`kcfed.malloc.tune`).
     """
     malloc.tune()
@@ -97,6 +100,7 @@ def run_server(
             registry=registry,
             monitor=monitor,
             max_parallel=max_parallel,
+            max_inflight_bytes=max_inflight_bytes,
         )
         return engine.run()
     finally:

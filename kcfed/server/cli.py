@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from kcfed.cli_common import (
+    fail,
     parse_pairs,
     run_app,
     setup_logging,
@@ -44,6 +45,20 @@ app = typer.Typer(
 )
 
 _FMT_KEYS = ("train_accuracy", "test_accuracy", "received_test_accuracy", "accuracy", "loss")
+
+
+def _inflight_bytes(text: str) -> int | str | None:
+    """``--max-inflight-mb``: ``auto``, ``0`` (no limit) or a number of MiB, as the engine's
+    ``max_inflight_bytes``."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        mib = float(text)
+    except ValueError:
+        mib = -1.0
+    if not mib >= 0 or mib == float("inf"):
+        fail(f"--max-inflight-mb: expected auto, 0 or a number of MiB, got {text!r}")
+    return None if mib == 0 else max(1, int(mib * 1024 * 1024))
 
 
 def _fmt(metrics: dict[str, Any]) -> str:
@@ -155,6 +170,11 @@ def main_command(
         0, "--max-parallel", min=0,
         help="At most N tasks out at once (clients take turns; 0: all at once).",
     ),
+    max_inflight: str = typer.Option(
+        "auto", "--max-inflight-mb",
+        help="Replies in flight at once, MiB; past it clients hold their answers until pulled"
+        " (auto: 4 models, at least 64; 0: no limit).",
+    ),
     shm: bool = typer.Option(
         True, "--shm/--no-shm", help="Zenoh shared memory with peers on this host."
     ),
@@ -177,6 +197,7 @@ def main_command(
         return
     setup_logging(log_level)
     terminate_as_interrupt()
+    inflight = _inflight_bytes(max_inflight)
     args: dict[str, Any] = dict(parse_pairs(strategy_arg, "--strategy-arg"))
     if share is not None:
         args["share"] = share
@@ -232,6 +253,7 @@ def main_command(
                 on_record=on_record,
                 monitor=monitor,
                 max_parallel=max_parallel or None,
+                max_inflight_bytes=inflight,
                 shm=shm,
             )
         if dash is not None and dashboard_linger > 0:

@@ -14,6 +14,15 @@ finished task, another round, a client id that does not match the key it came on
 flood cannot stall the loop), and otherwise ignored. The first reply tied to a pending task
 settles it: a second answer is a ``duplicate``; a reply to a task that already failed (its
 deadline passed, its client's liveliness token went away) or closed is ``stale``.
+
+**Replies in flight are bounded in bytes** (``max_inflight_bytes``): when the model-sized
+replies a fit could bring at once would exceed the budget, the tasks past it go out with
+``hold_reply``. Those clients train at the same time as the others but keep their answer and send
+a short ``held`` reply; the engine pulls each answer (a task with ``upload=True``) as soon as the
+replies in flight leave room. Without this, every client's reply arrives at once and the
+transport holds them all while the strategy folds them in one by one: the server's memory grew by
+one model per client (bench/RESULTS.md, session 4). A held reply's client that leaves, or whose
+answer is not pulled in before the deadline, fails as any other.
 """
 
 from __future__ import annotations
@@ -40,7 +49,18 @@ from kcfed.server.strategy.base import Arrays, ClientRes, Failure, Strategy, Tas
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BaseModelStore", "NotEnoughClientsError", "RoundEngine"]
+__all__ = [
+    "INFLIGHT_MIN_BYTES",
+    "INFLIGHT_MODELS",
+    "BaseModelStore",
+    "NotEnoughClientsError",
+    "RoundEngine",
+]
+
+INFLIGHT_MIN_BYTES = 64 << 20
+"""The smallest automatic budget of replies in flight (64 MiB)."""
+INFLIGHT_MODELS = 4
+"""The automatic budget is this many of the exchange's largest model (or the minimum above)."""
 
 
 class NotEnoughClientsError(KcfedError):
@@ -67,6 +87,22 @@ class _Pending:
     server_round: int
     sent: dict[str, dict[str, tuple[tuple[int, ...], str]]]  # model -> name -> (shape, dtype)
     sent_at: float
+    reserved: int = 0  # bytes of the in-flight budget this task's reply may use
+    held_bytes: int | None = None  # set when the client said its answer is held
+    pulled: bool = False  # its upload was asked for
+
+
+@dataclass
+class _Group:
+    """One task sent to several clients: its frame (and the held variant, made on demand)."""
+
+    task_id: str
+    ins: TaskIns
+    payload: Any
+    sent: dict[str, dict[str, tuple[tuple[int, ...], str]]]
+    msg: Task
+    reply_bytes: int
+    held_payload: Any = None
 
 
 class RoundEngine:
@@ -90,6 +126,11 @@ class RoundEngine:
             of the cores, without the time slicing of more busy processes than cores (Flower's
             simulation limits its actors the same way). The next task goes out as soon as one
             is settled; a client that left before its turn counts as ``not_connected``.
+        max_inflight_bytes: the budget of model-sized replies in flight at once (see the
+            module's docstring): ``"auto"`` (default) is :data:`INFLIGHT_MODELS` of the
+            exchange's largest task model, at least :data:`INFLIGHT_MIN_BYTES`; an int is that
+            many bytes; ``None`` lets every reply come at once. One reply always may, however
+            large.
     """
 
     def __init__(
@@ -109,10 +150,21 @@ class RoundEngine:
         registry: BaseModelStore | None = None,
         monitor: Callable[[dict[str, Any]], None] | None = None,
         max_parallel: int | None = None,
+        max_inflight_bytes: int | str | None = "auto",
     ) -> None:
         if max_parallel is not None and max_parallel < 1:
             raise ValueError(f"max_parallel must be >= 1, got {max_parallel}")
+        if not (max_inflight_bytes in (None, "auto") or (
+            isinstance(max_inflight_bytes, int) and not isinstance(max_inflight_bytes, bool)
+            and max_inflight_bytes >= 1
+        )):
+            raise ValueError(
+                "max_inflight_bytes must be 'auto', None or an int >= 1,"
+                f" got {max_inflight_bytes!r}"
+            )
         self.max_parallel = max_parallel
+        self.max_inflight_bytes = max_inflight_bytes
+        self.holds = 0  # tasks sent with hold_reply, over the run
         if num_rounds < 1:
             raise ValueError(f"num_rounds must be >= 1, got {num_rounds}")
         if min_clients < 1:
@@ -137,6 +189,9 @@ class RoundEngine:
         self.failures: Counter[str] = Counter()
         self.current_round = 0
         self._pending: dict[tuple[str, str], _Pending] = {}
+        self._inflight = 0  # bytes reserved by the pending tasks' replies
+        self._budget: int | None = None  # the current exchange's in-flight budget
+        self._holding: deque[tuple[str, str]] = deque()  # held answers, in the order announced
         self._done: set[tuple[str, str]] = set()  # answered
         self._failed: set[tuple[str, str]] = set()  # timed out, disconnected, rejected
         self._warn = RateLimitedWarnings(log)
@@ -272,6 +327,7 @@ class RoundEngine:
         self, key: tuple[str, str], reason: str, detail: str, failures: list[Failure]
     ) -> None:
         p = self._pending.pop(key)
+        self._inflight -= p.reserved
         self._failed.add(key)
         self.failures[reason] += 1
         failures.append(Failure(p.client_id, p.op, reason, detail))  # type: ignore[arg-type]
@@ -301,12 +357,25 @@ class RoundEngine:
         if msg.status == "error":
             self._fail(key, "client_error", msg.error or "client reported an error", failures)
             return
+        if msg.status == "held":
+            if p.held_bytes is not None:
+                self._reject("duplicate", f"second held reply to task {msg.task_id!r}", cid)
+                return
+            if msg.results:
+                self._fail(key, "models", "a held reply carries results", failures)
+                return
+            p.held_bytes = msg.held_bytes
+            self._inflight -= p.reserved  # its answer waits at the client until pulled
+            p.reserved = 0
+            self._holding.append(key)
+            return
         problem = _check_results(msg, p)
         if problem is not None:
             reason, detail = problem
             self._fail(key, reason, detail, failures)
             return
         self._pending.pop(key)
+        self._inflight -= p.reserved
         self._done.add(key)
         for model, r in msg.results.items():
             res = ClientRes(
@@ -352,7 +421,7 @@ class RoundEngine:
         results: list[ClientRes] = []
         failures: list[Failure] = []
         task_ids: list[str] = []
-        groups: list[tuple[str, TaskIns, Any, dict[str, Any]]] = []
+        groups: list[_Group] = []
         waiting: deque[tuple[int, str]] = deque()  # (group, client) not sent yet
         prepare = getattr(self.transport, "prepare", None)
         for t in tasks:
@@ -375,40 +444,73 @@ class RoundEngine:
                 for m, arrays in msg.models.items()
             }
             waiting.extend((len(groups), cid) for cid in t.client_ids)
-            groups.append((task_id, t, payload, sent))
+            # a fit's reply is a delta of the arrays sent: about as large as the task's models
+            size = sum(a.nbytes for m in msg.models.values() for a in m.values())
+            groups.append(_Group(task_id, t, payload, sent, msg, size if t.op == "fit" else 0))
         limit = self.max_parallel or max(1, len(waiting))
         send_many = getattr(self.transport, "send_many", None)
         unsent = Counter(g for g, _ in waiting)
+        self._budget = self._inflight_budget(max((g.reply_bytes for g in groups), default=0))
+        self._inflight = 0
+        self._holding.clear()
+
+        def send(targets: list[str], payload: Any) -> None:
+            if callable(send_many):
+                send_many(targets, payload)
+            else:
+                for cid in targets:
+                    self.transport.send(cid, payload)
 
         def dispatch() -> None:
-            by_group: dict[int, list[str]] = {}
+            by_group: dict[tuple[int, bool], list[str]] = {}
             ready = set(self.ready)
             while waiting and len(self._pending) < limit:
                 g, cid = waiting.popleft()
                 unsent[g] -= 1
-                task_id, t, _, sent = groups[g]
+                group = groups[g]
                 if cid not in ready:
                     self.failures["not_connected"] += 1
-                    failures.append(Failure(cid, t.op, "not_connected", "not connected"))
+                    failures.append(Failure(cid, group.ins.op, "not_connected", "not connected"))
                     continue
-                self._pending[(task_id, cid)] = _Pending(
-                    task_id, cid, t.op, server_round, sent, time.monotonic()
+                hold = not self._room(group.reply_bytes)
+                self._pending[(group.task_id, cid)] = _Pending(
+                    group.task_id, cid, group.ins.op, server_round, group.sent, time.monotonic(),
+                    reserved=0 if hold else group.reply_bytes,
                 )
-                by_group.setdefault(g, []).append(cid)
-            for g, targets in by_group.items():
-                if callable(send_many):
-                    send_many(targets, groups[g][2])
-                else:
-                    for cid in targets:
-                        self.transport.send(cid, groups[g][2])
+                self._inflight += 0 if hold else group.reply_bytes
+                by_group.setdefault((g, hold), []).append(cid)
+            for (g, hold), targets in by_group.items():
+                group = groups[g]
+                if hold:
+                    self.holds += len(targets)
+                    if group.held_payload is None:  # the same task, asking to hold the answer
+                        held = encode(group.msg.model_copy(update={"hold_reply": True}))
+                        group.held_payload = prepare(held) if callable(prepare) else held
+                send(targets, group.held_payload if hold else group.payload)
             for g in list(unsent):
-                if unsent[g] == 0:  # every client of the group has it: let its frame go
-                    task_id, t, _, sent = groups[g]
-                    groups[g] = (task_id, t, None, sent)
+                if unsent[g] == 0:  # every client of the group has it: let its frames go
+                    groups[g].payload = groups[g].held_payload = None
                     del unsent[g]
 
-        dispatch()
+        def pull() -> None:
+            while self._holding:
+                p = self._pending.get(self._holding[0])
+                if p is None:  # failed meanwhile
+                    self._holding.popleft()
+                    continue
+                size = p.held_bytes or 0
+                if not self._room(size):
+                    return
+                self._holding.popleft()
+                p.pulled, p.reserved = True, size
+                self._inflight += size
+                left = max(1.0, deadline - time.monotonic())
+                up = Task(task_id=p.task_id, server_round=p.server_round, op=p.op,  # type: ignore[arg-type]
+                          timeout_s=left, upload=True)
+                self.transport.send(p.client_id, encode(up))
+
         deadline = time.monotonic() + self.round_timeout
+        dispatch()
         self._phase = tasks[0].op if tasks else self._phase
         self._deadline = time.time() + self.round_timeout
         self._notify()
@@ -419,21 +521,35 @@ class RoundEngine:
             ev = self._next_event(min(left, self.poll_interval))
             if ev is not None:
                 self._handle(ev, results, failures)
+            if self._holding:
+                pull()
             if waiting:
                 dispatch()
         for g, cid in waiting:  # never sent: the round's time ran out before their turn
             self.failures["timeout"] += 1
-            failures.append(Failure(cid, groups[g][1].op, "timeout",
+            failures.append(Failure(cid, groups[g].ins.op, "timeout",
                                     f"not sent within {self.round_timeout:g} s (max_parallel)"))
         waiting.clear()
         groups.clear()
         for key in list(self._pending):
             self._fail(key, "timeout", f"no reply within {self.round_timeout:g} s", failures)
+        self._holding.clear()
+        self._inflight = 0
         self._closed_tasks.update(task_ids)
         self._deadline = None
         self._phase = "aggregating"
         self._notify()
         return results, failures
+
+    def _inflight_budget(self, largest: int) -> int | None:
+        if self.max_inflight_bytes == "auto":
+            return max(INFLIGHT_MIN_BYTES, INFLIGHT_MODELS * largest)
+        return self.max_inflight_bytes  # type: ignore[return-value]
+
+    def _room(self, size: int) -> bool:
+        """Whether a reply of ``size`` bytes may come now (one always may)."""
+        return (self._budget is None or size == 0 or self._inflight == 0
+                or self._inflight + size <= self._budget)
 
     def wait_for_clients(self, n: int, timeout: float) -> list[str]:
         """Wait until ``n`` clients are ready; raise :class:`NotEnoughClientsError` on timeout."""
@@ -592,6 +708,7 @@ class RoundEngine:
     def _round(self, server_round: int) -> dict[str, Any]:
         t0 = time.monotonic()
         failures_before = Counter(self.failures)
+        holds_before = self.holds
         self._publish_status("running")
         assign_tasks = self.strategy.configure_assign(server_round, self.ready)
         assign_metrics: dict[str, Any] = {}
@@ -640,6 +757,7 @@ class RoundEngine:
             "evaluate_clients": _per_client(eval_res),
             "new_base_models": added,
             "failures": dict(round_failures),
+            "held_replies": self.holds - holds_before,
             "rejections": dict(since),
             "rejections_total": dict(self.rejections),
         }
