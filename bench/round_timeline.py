@@ -61,12 +61,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--hidden", type=int, default=2560, help="256: 2.5 MB, 2560: 22 MB")
     ap.add_argument("--rounds", type=int, default=12)
     ap.add_argument("--max-parallel", type=int, default=0, help="the server's (0: all)")
+    ap.add_argument("--max-inflight-mb", default="auto",
+                    help="the server's budget of replies in flight (auto, 0: none, or MiB)")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     if args.rounds <= WARMUP + 1:
         ap.error(f"--rounds must be more than {WARMUP + 1}")
 
     from kcfed.server.app import run_server
+    from kcfed.server.engine import parse_inflight_mb
     from kcfed.server.strategy import FedAvg
 
     events: list[tuple[str, int, float]] = []
@@ -107,7 +110,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             run_server(Timed(initial_parameters=cnn_arrays(args.hidden), evaluate_every=0),
                        num_rounds=args.rounds, min_clients=args.clients, round_timeout=300,
                        join_timeout=120, listen=[f"tcp/127.0.0.1:{port}"], mode="router",
-                       max_parallel=args.max_parallel or None)
+                       max_parallel=args.max_parallel or None,
+                       max_inflight_bytes=parse_inflight_mb(args.max_inflight_mb))
             for i, p in enumerate(procs):  # they exit by themselves once the server finishes
                 _wait(p, 30, clients, f"echo-{i}")
         finally:
@@ -142,6 +146,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               "rounds": rounds}
     print(f"# {result['machine']}")
     print(f"# {args.clients} clients, hidden {args.hidden}, max_parallel {args.max_parallel},"
+          f" max_inflight_mb {args.max_inflight_mb},"
           f" {n} timed rounds (medians)")
     for k, v in summary.items():
         print(f"{k:<20}{v:10.1f}")

@@ -11,13 +11,17 @@ the time from the server's start to the end of the first round (all joined), s/r
 ``--rounds`` after the first), the server's peak RSS (``VmHWM``; it also counts the pages of the
 clients' zenoh shared-memory pools that the server maps) and its peak private memory
 (``RssAnon``, sampled every 20 ms) against the 2-client case: with streaming aggregation that
-should grow by a few model sizes, not by one model per client.
+should grow by a few model sizes, not by one model per client. ``joined MB`` is the server's
+``RssAnon`` when the last client has connected, before the first round: what the sessions
+cost by themselves. ``--max-inflight-mb`` is the server's budget of replies in flight (default
+``auto``; ``0``: none, every reply at once, as before protocol 2's held replies).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import tempfile
 import threading
@@ -38,28 +42,45 @@ def _server(args: argparse.Namespace) -> None:
     import numpy as np
 
     from kcfed.server.app import run_server
+    from kcfed.server.engine import parse_inflight_mb
     from kcfed.server.strategy import FedAvg
 
     t0 = time.perf_counter()
     stamps: list[float] = []
     rss: list[float] = []
 
+    held: list[int] = []
+
     def on_record(rec: dict[str, Any]) -> None:
         if rec.get("event") == "round":
             stamps.append(time.perf_counter())
             rss.append(_self_hwm())
+            held.append(int(rec.get("held_replies", 0)))
 
     init = {"w": np.zeros(args.size, np.float32)}
     before = _self_hwm()
     anon = _AnonPeak()
+    joined: list[float] = []  # RssAnon when the last client connected (before round 1)
+
+    class Joined(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            if not joined and "connected (%d ready)" in str(record.msg) and record.args:
+                if record.args[-1] >= args.n:  # type: ignore[index,operator]
+                    joined.append(_self_anon())
+
+    eng_log = logging.getLogger("kcfed.server.engine")
+    eng_log.addHandler(Joined())
+    eng_log.setLevel(logging.INFO)
     run_server(FedAvg(initial_parameters=init, evaluate_every=0), num_rounds=args.rounds + 1,
                min_clients=args.n, round_timeout=600, join_timeout=args.join_timeout,
                listen=[f"tcp/127.0.0.1:{args.port}"], mode="router", on_record=on_record,
-               max_parallel=args.max_parallel or None, zenoh_overrides=json.loads(args.zenoh))
+               max_parallel=args.max_parallel or None, zenoh_overrides=json.loads(args.zenoh),
+               max_inflight_bytes=parse_inflight_mb(args.max_inflight_mb))
     anon.stop()
     Path(args.out).write_text(json.dumps({
         "start": t0, "stamps": stamps, "hwm_mb": rss, "hwm_before_mb": before,
         "hwm_end_mb": _self_hwm(), "anon_peak_mb": anon.peak,
+        "anon_joined_mb": joined[0] if joined else None, "held_replies": held,
     }))
 
 
@@ -75,14 +96,19 @@ class _AnonPeak:
 
     def _run(self) -> None:
         while not self._done.is_set():
-            for line in Path("/proc/self/status").read_text().splitlines():
-                if line.startswith("RssAnon:"):
-                    self.peak = max(self.peak, float(line.split()[1]) / 1024)
+            self.peak = max(self.peak, _self_anon())
             self._done.wait(0.02)
 
     def stop(self) -> None:
         self._done.set()
         self._thread.join()
+
+
+def _self_anon() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("RssAnon:"):
+            return float(line.split()[1]) / 1024
+    return float("nan")
 
 
 def _self_hwm() -> float:
@@ -130,7 +156,7 @@ def _host(args: argparse.Namespace) -> None:
 def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
               zenoh: str = "{}", join_timeout: float = 240.0,
               client_shm: bool = False, max_parallel: int = 0,
-              server_zenoh: str = "{}") -> dict[str, Any]:
+              server_zenoh: str = "{}", max_inflight_mb: str = "auto") -> dict[str, Any]:
     """One swarm of ``n`` clients in ``hosts`` processes; timings and the server's memory."""
     port, out = _free_port(), workdir / f"swarm-{n}.json"
     procs = _Procs(workdir)
@@ -139,6 +165,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
             sys.executable, __file__, "--role", "server", "--port", str(port), "--n", str(n),
             "--size", str(size), "--rounds", str(rounds), "--out", str(out),
             "--join-timeout", str(join_timeout), "--max-parallel", str(max_parallel),
+            "--max-inflight-mb", str(max_inflight_mb),
             "--zenoh", server_zenoh,
         ])  # fmt: skip
         hosts = max(1, min(hosts, n))
@@ -162,6 +189,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
         "hosts": hosts,
         "client_shm": client_shm,
         "max_parallel": max_parallel,
+        "max_inflight_mb": max_inflight_mb,
         "model_mb": size * 4 / 1e6,
         "first_round_done_s": stamps[0] - rec["start"],
         "s_per_round": median(periods(stamps, skip=0)),
@@ -169,6 +197,8 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
         "server_peak_rss_mb": rec["hwm_end_mb"],
         "server_rss_before_mb": rec["hwm_before_mb"],
         "server_peak_anon_mb": rec["anon_peak_mb"],
+        "server_joined_anon_mb": rec["anon_joined_mb"],
+        "held_replies_per_round": rec["held_replies"],
     }
 
 
@@ -181,6 +211,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--rounds", type=int, default=3, help="timed rounds after the first")
     ap.add_argument("--zenoh", default="{}", help="zenoh config overrides of the clients (JSON)")
     ap.add_argument("--server-zenoh", default="{}", help="zenoh config overrides of the server")
+    ap.add_argument("--max-inflight-mb", default="auto",
+                    help="the server's budget of replies in flight (auto, 0: no limit, or MiB)")
     ap.add_argument("--max-parallel", type=int, default=0,
                     help="the server's max_parallel: tasks out at once (0: all)")
     ap.add_argument("--client-shm", action="store_true",
@@ -205,8 +237,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     exit_on_sigterm()
     result: dict[str, Any] = {"machine": machine(), "rows": []}
     print(f"# {result['machine']}")
+    print(f"# server's budget of replies in flight: {args.max_inflight_mb} MiB;"
+          f" max_parallel {args.max_parallel or 'all'}")
     print(f"{'clients':>8}{'hosts':>6}{'model MB':>9}{'1st round s':>12}{'s/round':>9}"
-          f"{'peak RSS MB':>12}{'anon MB':>9}{'anon vs 2':>10}{'x model':>8}")
+          f"{'peak RSS MB':>12}{'joined MB':>10}{'anon MB':>9}{'anon vs 2':>10}{'x model':>8}")
     base = None
     with tempfile.TemporaryDirectory(prefix="kcfed-scale-") as tmp:
         for n in (int(x) for x in args.clients.split(",")):
@@ -215,7 +249,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             try:
                 row = run_swarm(n, args.hosts, args.size, args.rounds, work, args.zenoh,
                                 args.join_timeout, args.client_shm, args.max_parallel,
-                                args.server_zenoh)
+                                args.server_zenoh, args.max_inflight_mb)
             except RuntimeError as exc:  # e.g. not every client could join: report it
                 row = {"clients": n, "error": str(exc)[-1500:]}
                 result["rows"].append(row)
@@ -227,7 +261,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             result["rows"].append(row)
             print(f"{n:>8}{row['hosts']:>6}{row['model_mb']:>9.2f}"
                   f"{row['first_round_done_s']:>12.2f}{row['s_per_round']:>9.3f}"
-                  f"{row['server_peak_rss_mb']:>12.1f}{row['server_peak_anon_mb']:>9.1f}"
+                  f"{row['server_peak_rss_mb']:>12.1f}"
+                  f"{row['server_joined_anon_mb'] or float('nan'):>10.1f}"
+                  f"{row['server_peak_anon_mb']:>9.1f}"
                   f"{row['growth_mb']:>10.1f}{row['growth_models']:>8.1f}", flush=True)
     return save_json(result, args.json)
 

@@ -37,7 +37,7 @@ if str(REPO) not in sys.path:
 
 from bench import aggregate as bench_aggregate  # noqa: E402
 from bench import codec as bench_codec  # noqa: E402
-from bench import round_overhead, round_timeline, scale, train  # noqa: E402
+from bench import round_overhead, round_timeline, scale, train, zenoh_sessions  # noqa: E402
 from bench.common import cnn_arrays, flwr_python  # noqa: E402
 
 HAVE_FLWR = flwr_python() is not None
@@ -263,9 +263,22 @@ def test_round_overhead_bench_runs_flower() -> None:
 
 @pytest.mark.slow
 def test_scale_bench_runs() -> None:
-    res = scale.main(["--clients", "2,12", "--hosts", "2", "--rounds", "1", "--size", "1000"])
+    # an 80 kB model and a 10 kB budget of replies in flight: one upload at a time
+    res = scale.main(["--clients", "2,12", "--hosts", "2", "--rounds", "1", "--size", "20000",
+                      "--max-inflight-mb", "0.01"])
     _ok(res["rows"], "s_per_round")
     assert [r["clients"] for r in res["rows"]] == [2, 12]
+    assert [r["held_replies_per_round"] for r in res["rows"]] == [[1, 1], [11, 11]]
+    assert all(r["server_joined_anon_mb"] > 0 for r in res["rows"])
+
+
+@pytest.mark.slow
+def test_zenoh_sessions_bench_runs(tmp_path: Path) -> None:
+    res = zenoh_sessions.main(["--clients", "3", "--size", "70000", "--par", "2",
+                               "--json", str(tmp_path / "z.json")])
+    (row,) = res["rows"]
+    assert row["sessions"] == 3 and (tmp_path / "z.json").exists()
+    assert row["anon_after_mb"] >= row["anon_before_mb"] > 0
 
 
 @pytest.mark.slow

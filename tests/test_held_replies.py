@@ -240,3 +240,18 @@ def test_held_replies_expire_with_their_task_and_with_a_later_round() -> None:
     later = Task(task_id="n", server_round=2, op="evaluate", timeout_s=60, models=w)
     held.answer(Stepper(1.0), later, "me")
     assert len(held) == 0  # round 2 began: round 1's answer can no longer be wanted
+
+
+def test_parse_inflight_mb_and_the_engines_check() -> None:
+    from kcfed.server.engine import parse_inflight_mb
+
+    assert parse_inflight_mb("auto") == "auto" and parse_inflight_mb(" AUTO ") == "auto"
+    assert parse_inflight_mb("0") is None
+    assert parse_inflight_mb("1.5") == 3 << 19
+    assert parse_inflight_mb("0.0000001") == 1
+    for bad in ("-1", "x", "inf", "nan", ""):
+        with pytest.raises(ValueError, match="expected auto"):
+            parse_inflight_mb(bad)
+    for bad in (0, -5, True, 1.5, "big"):
+        with pytest.raises(ValueError, match="max_inflight_bytes"):
+            RoundEngine(FedAvg(), MemoryTransport(), num_rounds=1, max_inflight_bytes=bad)

@@ -47,20 +47,6 @@ app = typer.Typer(
 _FMT_KEYS = ("train_accuracy", "test_accuracy", "received_test_accuracy", "accuracy", "loss")
 
 
-def _inflight_bytes(text: str) -> int | str | None:
-    """``--max-inflight-mb``: ``auto``, ``0`` (no limit) or a number of MiB, as the engine's
-    ``max_inflight_bytes``."""
-    if text.strip().lower() == "auto":
-        return "auto"
-    try:
-        mib = float(text)
-    except ValueError:
-        mib = -1.0
-    if not mib >= 0 or mib == float("inf"):
-        fail(f"--max-inflight-mb: expected auto, 0 or a number of MiB, got {text!r}")
-    return None if mib == 0 else max(1, int(mib * 1024 * 1024))
-
-
 def _fmt(metrics: dict[str, Any]) -> str:
     parts = []
     for k in _FMT_KEYS:
@@ -197,7 +183,12 @@ def main_command(
         return
     setup_logging(log_level)
     terminate_as_interrupt()
-    inflight = _inflight_bytes(max_inflight)
+    from kcfed.server.engine import parse_inflight_mb
+
+    try:
+        inflight = parse_inflight_mb(max_inflight)
+    except ValueError as exc:
+        fail(f"--max-inflight-mb: {exc}")
     args: dict[str, Any] = dict(parse_pairs(strategy_arg, "--strategy-arg"))
     if share is not None:
         args["share"] = share
@@ -215,7 +206,6 @@ def main_command(
     on_record: Any = display
     monitor = dash = None
     if dashboard is not None:
-        from kcfed.cli_common import fail
         from kcfed.server.dashboard import LiveStatus, start_dashboard
 
         live = LiveStatus(federation=federation)
@@ -296,7 +286,6 @@ app.add_typer(base_app, name="base")
 
 
 def _registry(state: Path | None, registry: Path | None) -> Any:
-    from kcfed.cli_common import fail
     from kcfed.server.registry import BaseModelRegistry
 
     if registry is None and state is None:

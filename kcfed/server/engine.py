@@ -55,12 +55,27 @@ __all__ = [
     "BaseModelStore",
     "NotEnoughClientsError",
     "RoundEngine",
+    "parse_inflight_mb",
 ]
 
 INFLIGHT_MIN_BYTES = 64 << 20
 """The smallest automatic budget of replies in flight (64 MiB)."""
 INFLIGHT_MODELS = 4
 """The automatic budget is this many of the exchange's largest model (or the minimum above)."""
+
+
+def parse_inflight_mb(text: str) -> int | str | None:
+    """A ``--max-inflight-mb`` value as ``max_inflight_bytes``: ``auto``, ``0`` (no limit: every
+    reply may come at once) or a number of MiB. ``ValueError`` otherwise."""
+    if str(text).strip().lower() == "auto":
+        return "auto"
+    try:
+        mib = float(text)
+    except ValueError:
+        mib = -1.0
+    if not 0 <= mib < math.inf:
+        raise ValueError(f"expected auto, 0 or a number of MiB, got {text!r}")
+    return None if mib == 0 else max(1, int(mib * 1024 * 1024))
 
 
 class NotEnoughClientsError(KcfedError):
