@@ -109,3 +109,50 @@ def test_fit_delta_is_in_the_received_dtype_with_the_bits_of_the_plain_expressio
         assert got.dtype == old.dtype and got.shape == old.shape
         assert np.array_equal(np.ascontiguousarray(got).view(np.uint8).reshape(-1),
                               np.ascontiguousarray(want).view(np.uint8).reshape(-1))
+
+
+def test_answer_task_is_handle_task_encoded_with_the_deltas_written_into_the_frame() -> None:
+    from kcfed.client.runtime import answer_task
+    from kcfed.protocol import decode, encode
+
+    rng = np.random.default_rng(1)
+
+    def sent() -> dict[str, np.ndarray]:
+        return {"a": rng.standard_normal((70, 33)).astype(np.float32),
+                "b": rng.standard_normal(5).astype(np.float64),
+                "c": np.asarray(1.5, np.float32), "empty": np.zeros((0, 4), np.float32),
+                "i": np.arange(7, dtype=np.int64)}
+
+    class Mixed(NumPyClient):  # float64 results, and an in-place change of what it was given
+        def fit(self, parameters, config):
+            out = {k: np.asarray(v.astype(np.float64) * 1.1 + 0.3) for k, v in parameters.items()}
+            parameters["i"] += 3
+            out["i"] = parameters["i"]
+            return out, 4, {"m": 1.0}
+
+    task = _task("fit", {"global": sent(), "other": sent()})
+    want = decode(encode(handle_task(Mixed(), task, "me")))
+    frame = answer_task(Mixed(), task, "me")
+    got = decode(frame)
+    assert len(frame) == len(encode(handle_task(Mixed(), task, "me")))
+    assert got.model_copy(update={"duration_s": 0, "results": {}}) == want.model_copy(
+        update={"duration_s": 0, "results": {}})
+    for model in ("global", "other"):
+        g, w = got.results[model], want.results[model]
+        assert (g.num_examples, g.metrics, g.arrays_kind) == (w.num_examples, w.metrics, "delta")
+        for k, a in w.arrays.items():
+            b = g.arrays[k]
+            assert b.dtype == a.dtype and b.shape == a.shape and b.tobytes() == a.tobytes(), k
+        np.testing.assert_array_equal(g.arrays["i"], 3)
+    # non-fit tasks and errors are the plain encoding
+    t = _task("evaluate", {"global": W})
+    assert decode(answer_task(Client(), t, "me")).model_copy(update={"duration_s": 0}) == \
+        handle_task(Client(), t, "me").model_copy(update={"duration_s": 0})
+    params = decode(answer_task(Client(), _task("get_parameters"), "me")).results["global"]
+    assert params.arrays_kind == "parameters" and set(params.arrays) == {"w", "private"}
+
+    class Bad(Client):
+        def fit(self, parameters, config):
+            return {"w": np.ones(4, np.float32)}, 1, {}  # wrong shape
+
+    assert decode(answer_task(Bad(), _task("fit", {"global": W}), "me")).status == "error"

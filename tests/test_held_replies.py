@@ -255,3 +255,30 @@ def test_parse_inflight_mb_and_the_engines_check() -> None:
     for bad in (0, -5, True, 1.5, "big"):
         with pytest.raises(ValueError, match="max_inflight_bytes"):
             RoundEngine(FedAvg(), MemoryTransport(), num_rounds=1, max_inflight_bytes=bad)
+
+
+def test_clients_whose_replies_come_in_shared_memory_are_not_held() -> None:
+    """After its first large reply through shared memory a client is out of the budget."""
+    import dataclasses
+
+    from kcfed.protocol.transport import SHM_MIN_BYTES
+
+    class Near(Watching):  # "c0" is on the server's host: its replies arrive in shared memory
+        def next_event(self, timeout):
+            ev = super().next_event(timeout)
+            if ev is not None and ev.kind == "message" and isinstance(ev.message, Reply):
+                ev = dataclasses.replace(ev, nbytes=SHM_MIN_BYTES,
+                                         shm=ev.client_id == "c0")
+            return ev
+
+    t = Near()
+    for i in range(3):
+        t.add_client(f"c{i}", _holding(Stepper(1.0), f"c{i}"))
+    eng, out = _run(t, 3, num_rounds=3, max_inflight_bytes=1)
+    np.testing.assert_allclose(out["global"]["w"], 3.0)
+    held = [(cid, h) for cid, h, u in t.tasks if not u]
+    # round 1: c0 goes first, c1 and c2 hold; from round 2 c0 is exempt and c1 goes first
+    assert [h for _, h in held[:3]] == [False, True, True]
+    assert dict(held[3:6]) == {"c0": False, "c1": False, "c2": True}
+    assert dict(held[6:9]) == {"c0": False, "c1": False, "c2": True}
+    assert eng.holds == 4 and sum(eng.failures.values()) == 0

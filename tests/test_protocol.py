@@ -283,3 +283,22 @@ def test_protocol_imports_no_torch_and_only_protocol_imports_zenoh() -> None:
             continue
         text = path.read_text()
         assert "import zenoh" not in text and "from zenoh" not in text, path
+
+
+def test_encode_reserved_gives_the_bytes_of_encode_once_its_views_are_filled() -> None:
+    from kcfed.protocol.codec import encode_reserved
+
+    rng = np.random.default_rng(3)
+    arrays = {"a": rng.standard_normal((13, 7)).astype(np.float32), "z": np.zeros(0, np.int8),
+              "b": rng.integers(0, 9, 65).astype(np.uint8), "s": np.asarray(2.5, np.float64),
+              "t": np.zeros((0,), np.float32)}
+    msg = Task(task_id="t", server_round=3, op="fit", models={"m": arrays}, timeout_s=9)
+    stand_ins = {k: np.full(v.shape, 7, v.dtype) for k, v in arrays.items()}  # values unused
+    frame, views = encode_reserved(msg.model_copy(update={"models": {"m": stand_ins}}))
+    assert isinstance(frame, bytearray) and set(views) == {id(v) for v in stand_ins.values()}
+    for k, v in stand_ins.items():
+        views[id(v)][...] = arrays[k]
+    assert bytes(frame) == encode(msg)
+    same = np.ones(3, np.float32)
+    with pytest.raises(ValueError, match="its own object"):
+        encode_reserved(msg.model_copy(update={"models": {"m": {"x": same, "y": same}}}))

@@ -29,14 +29,14 @@ import numpy as np
 from kcfed import __version__
 from kcfed.client.api import check_evaluate_return, check_fit_return, check_parameters
 from kcfed.errors import TransportError
-from kcfed.protocol.codec import encode
+from kcfed.protocol.codec import encode, encode_reserved
 from kcfed.protocol.messages import Hello, ModelResult, Reply, Status, Task, Welcome
 from kcfed.protocol.transport import ClientTransport
 from kcfed.ratelog import RateLimitedWarnings
 
 log = logging.getLogger(__name__)
 
-__all__ = ["HOLD_MIN_BYTES", "ClientLoop", "HeldReplies", "handle_task"]
+__all__ = ["HOLD_MIN_BYTES", "ClientLoop", "HeldReplies", "answer_task", "handle_task"]
 
 HOLD_MIN_BYTES = 64 * 1024
 """An answer smaller than this is sent at once even when the server asked to hold it."""
@@ -47,11 +47,18 @@ def _writable(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: np.array(v) for k, v in arrays.items()}
 
 
-def handle_task(client: Any, task: Task, client_id: str) -> Reply:
-    """Run ``task`` on ``client`` and build the reply (an error reply if the client raised)."""
+def _run(client: Any, task: Task, client_id: str) -> tuple[Reply, dict[int, np.ndarray]]:
+    """Run ``task`` on ``client``: the reply, and for a fit the arrays its deltas come from.
+
+    A fit's reply holds the *received* arrays as stand-ins for its deltas; the second value maps
+    each stand-in's ``id`` to the array ``fit()`` returned for it (the delta is that minus the
+    stand-in), so the caller computes the deltas where it wants them (:func:`handle_task`: new
+    arrays; :func:`answer_task`: straight into the encoded frame).
+    """
     t0 = time.monotonic()
     config = dict(task.config)
     results: dict[str, ModelResult] = {}
+    pending: dict[int, np.ndarray] = {}
     try:
         if task.op == "get_parameters":
             params = check_parameters(client.get_parameters(config))
@@ -64,18 +71,15 @@ def handle_task(client: Any, task: Task, client_id: str) -> Reply:
                     raise TypeError(
                         f"fit() did not return the arrays it was given: missing {missing[:5]}"
                     )
-                delta = {}
                 for name, old in sent.items():
                     value = new[name]
                     if value.shape != old.shape:
                         raise TypeError(
                             f"fit() returned {name} with shape {value.shape}, received {old.shape}"
                         )
-                    # one pass, one allocation: value is cast to old's dtype on the fly
-                    delta[name] = np.subtract(value, old, dtype=old.dtype, casting="unsafe",
-                                              out=np.empty(old.shape, old.dtype))
+                    pending[id(old)] = value
                 results[model] = ModelResult(
-                    num_examples=n, metrics=metrics, arrays=delta, arrays_kind="delta"
+                    num_examples=n, metrics=metrics, arrays=dict(sent), arrays_kind="delta"
                 )
             elif task.op == "evaluate":
                 loss, n, metrics = check_evaluate_return(client.evaluate(_writable(sent), config))
@@ -90,7 +94,7 @@ def handle_task(client: Any, task: Task, client_id: str) -> Reply:
             status="error",
             error=f"{type(exc).__name__}: {exc}"[:4096],
             duration_s=time.monotonic() - t0,
-        )
+        ), {}
     return Reply(
         task_id=task.task_id,
         server_round=task.server_round,
@@ -98,7 +102,39 @@ def handle_task(client: Any, task: Task, client_id: str) -> Reply:
         op=task.op,
         results=results,
         duration_s=time.monotonic() - t0,
-    )
+    ), pending
+
+
+def _delta(value: np.ndarray, old: np.ndarray, out: np.ndarray) -> np.ndarray:
+    # one pass: value is cast to old's dtype on the fly
+    return np.subtract(value, old, dtype=old.dtype, casting="unsafe", out=out)
+
+
+def handle_task(client: Any, task: Task, client_id: str) -> Reply:
+    """Run ``task`` on ``client`` and build the reply (an error reply if the client raised)."""
+    reply, pending = _run(client, task, client_id)
+    if not pending:
+        return reply
+    results = {}
+    for model, r in reply.results.items():
+        deltas = {name: _delta(pending[id(old)], old, np.empty(old.shape, old.dtype))
+                  for name, old in r.arrays.items()}
+        results[model] = r.model_copy(update={"arrays": deltas})
+    return reply.model_copy(update={"results": results})
+
+
+def answer_task(client: Any, task: Task, client_id: str) -> bytes | bytearray:
+    """:func:`handle_task`, encoded: the frame to send. A fit's deltas are computed straight
+    into the frame (:func:`kcfed.protocol.codec.encode_reserved`), not into arrays that are then
+    copied in: the same bytes, two model-sized memory passes fewer."""
+    reply, pending = _run(client, task, client_id)
+    if not pending:
+        return encode(reply)
+    frame, views = encode_reserved(reply)
+    for r in reply.results.values():
+        for old in r.arrays.values():
+            _delta(pending[id(old)], old, views[id(old)])
+    return frame
 
 
 class HeldReplies:
@@ -112,12 +148,13 @@ class HeldReplies:
     """
 
     def __init__(self) -> None:
-        self._held: dict[str, tuple[bytes, int, float]] = {}  # task id -> frame, round, expiry
+        # task id -> (frame, round, expiry)
+        self._held: dict[str, tuple[bytes | bytearray, int, float]] = {}
 
     def __len__(self) -> int:
         return len(self._held)
 
-    def answer(self, client: Any, task: Task, client_id: str) -> bytes:
+    def answer(self, client: Any, task: Task, client_id: str) -> bytes | bytearray:
         now = time.monotonic()
         for tid, (_, rnd, expires) in list(self._held.items()):
             if expires < now or rnd < task.server_round:
@@ -131,14 +168,14 @@ class HeldReplies:
                 op=task.op, status="error",
                 error="no answer is held for this task (it expired or was never computed)",
             ))  # fmt: skip
-        reply = handle_task(client, task, client_id)
-        frame = encode(reply)
-        if not task.hold_reply or reply.status != "ok" or len(frame) < HOLD_MIN_BYTES:
+        t0 = time.monotonic()
+        frame = answer_task(client, task, client_id)
+        if not task.hold_reply or len(frame) < HOLD_MIN_BYTES:
             return frame
         self._held[task.task_id] = (frame, task.server_round, now + task.timeout_s)
         return encode(Reply(
             task_id=task.task_id, server_round=task.server_round, client_id=client_id,
-            op=task.op, status="held", duration_s=reply.duration_s, held_bytes=len(frame),
+            op=task.op, status="held", duration_s=time.monotonic() - t0, held_bytes=len(frame),
         ))  # fmt: skip
 
 

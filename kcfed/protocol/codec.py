@@ -26,6 +26,7 @@ code (``too_large``, ``not_msgpack``, ``bad_array``, ``dtype``, ``length_mismatc
 
 from __future__ import annotations
 
+import ctypes
 import struct
 from typing import Any
 
@@ -49,21 +50,17 @@ DEFAULT_MAX_MESSAGE_BYTES = 512 * 1024 * 1024
 MAX_HEAD_BYTES = 16 * 1024 * 1024
 _HEADER = struct.Struct("<4sI")
 
-__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "MAGIC", "decode", "encode", "peek_kind"]
+__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "MAGIC", "decode", "encode", "encode_reserved", "peek_kind"]
 
 
 def _align(n: int) -> int:
     return (n + ALIGN - 1) // ALIGN * ALIGN
 
 
-def encode(msg: pydantic.BaseModel) -> bytes:
-    """Encode a message to one frame; each array is copied once into the result.
-
-    The frame is assembled by one ``bytes.join`` over the header, the head, the padding and the
-    arrays' own buffers: one allocation, one copy of each array, no zero-filling first (a
-    ``bytearray`` of the frame's size, then copies into it, wrote every byte twice).
-    """
-    arrays: list[tuple[np.ndarray, int]] = []
+def _head(msg: pydantic.BaseModel) -> tuple[bytes, list[tuple[Any, np.ndarray, int]], int]:
+    """The frame's header and msgpack head; each array as (the message's object, its C-ordered
+    data, its offset in the tensor section); and the section's end (before alignment)."""
+    arrays: list[tuple[Any, np.ndarray, int]] = []
     cursor = 0
     end = 0
 
@@ -76,7 +73,7 @@ def encode(msg: pydantic.BaseModel) -> bytes:
             off = cursor
             end = cursor + a.nbytes
             cursor = _align(end)
-            arrays.append((a, off))
+            arrays.append((obj, a, off))
             meta = msgpack.packb([a.dtype.str, list(a.shape), off, a.nbytes], use_bin_type=True)
             return msgpack.ExtType(ARRAY_EXT, meta)
         if isinstance(obj, np.generic):
@@ -84,11 +81,22 @@ def encode(msg: pydantic.BaseModel) -> bytes:
         raise TypeError(f"cannot encode {type(obj).__name__}")
 
     head = msgpack.packb(_plain(msg), use_bin_type=True, default=default)
-    parts: list[Any] = [_HEADER.pack(MAGIC, len(head)), head]
+    return _HEADER.pack(MAGIC, len(head)) + head, arrays, end
+
+
+def encode(msg: pydantic.BaseModel) -> bytes:
+    """Encode a message to one frame; each array is copied once into the result.
+
+    The frame is assembled by one ``bytes.join`` over the header, the head, the padding and the
+    arrays' own buffers: one allocation, one copy of each array, no zero-filling first (a
+    ``bytearray`` of the frame's size, then copies into it, wrote every byte twice).
+    """
+    head, arrays, end = _head(msg)
+    parts: list[Any] = [head]
     if arrays:
-        base = _align(_HEADER.size + len(head))
-        pos = _HEADER.size + len(head)
-        for a, off in arrays:
+        base = _align(len(head))
+        pos = len(head)
+        for _, a, off in arrays:
             if a.nbytes:
                 if base + off > pos:
                     parts.append(bytes(base + off - pos))
@@ -97,6 +105,44 @@ def encode(msg: pydantic.BaseModel) -> bytes:
         if base + end > pos:  # only zero-size arrays after the last bytes
             parts.append(bytes(base + end - pos))
     return b"".join(parts)
+
+
+_new_bytearray = ctypes.pythonapi.PyByteArray_FromStringAndSize
+_new_bytearray.restype = ctypes.py_object
+_new_bytearray.argtypes = [ctypes.c_void_p, ctypes.c_ssize_t]
+
+
+def encode_reserved(msg: pydantic.BaseModel) -> tuple[bytearray, dict[int, np.ndarray]]:
+    """Encode ``msg`` with its arrays' bytes left for the caller to write.
+
+    Returns the frame and, for each array object of ``msg`` (by ``id``), a writable view of
+    its place in the frame, of its dtype and shape. The arrays of ``msg`` only give their dtype
+    and shape (their values are not read, so any array of the right kind, e.g. the one received,
+    stands in); the caller must then write every view, e.g. ``np.subtract(new, old, out=view)``:
+    computing a result straight into the frame saves an intermediate array and the copy of it
+    into the frame. Everything else (header, head, padding) is written here; the frame is
+    allocated without zero-filling it first (``PyByteArray_FromStringAndSize(NULL, n)``), so an
+    unwritten view leaves the previous contents of that memory in the frame: fill them all.
+    """
+    head, arrays, end = _head(msg)
+    base = _align(len(head))
+    total = base + end if arrays else len(head)
+    frame: bytearray = _new_bytearray(None, total)
+    frame[: len(head)] = head
+    views: dict[int, np.ndarray] = {}
+    pos = len(head)
+    for obj, a, off in arrays:
+        if id(obj) in views:
+            raise ValueError("encode_reserved needs each array of the message to be its own object")
+        start = base + off
+        if start > pos:
+            frame[pos:start] = bytes(start - pos)  # the padding is zeros, as encode writes it
+        views[id(obj)] = np.frombuffer(frame, dtype=a.dtype, count=a.size,
+                                       offset=start).reshape(a.shape)
+        pos = start + a.nbytes
+    if total > pos:  # zero-size arrays after the last bytes
+        frame[pos:total] = bytes(total - pos)
+    return frame, views
 
 
 def _plain(msg: pydantic.BaseModel) -> dict[str, Any]:

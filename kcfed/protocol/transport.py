@@ -69,6 +69,8 @@ class Event:
     detail: str = ""
     key: str = ""
     received: float = field(default_factory=time.monotonic)
+    nbytes: int = 0  # the payload's size
+    shm: bool = False  # the payload came in zenoh shared memory (a peer on this host)
 
 
 class ServerTransport(Protocol):
@@ -202,6 +204,7 @@ def _decode_event(
     key = str(sample.key_expr)
     cid = keys.client_of(key) if from_client else None
     size = len(sample.payload)
+    shm = size >= SHM_MIN_BYTES and sample.payload.as_shm() is not None
     q.reserve(size)
     try:
         msg = decode(_payload(sample), max_bytes=max_bytes)
@@ -211,7 +214,7 @@ def _decode_event(
     except Exception as exc:  # never let a hostile payload kill zenoh's callback thread
         q.put(Event("rejected", cid, reason="internal", detail=repr(exc), key=key), size)
         return
-    q.put(Event("message", cid, message=msg, key=key), size)
+    q.put(Event("message", cid, message=msg, key=key, nbytes=size, shm=shm), size)
 
 
 SHM_MIN_BYTES = 1 << 20

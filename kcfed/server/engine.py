@@ -22,7 +22,10 @@ a short ``held`` reply; the engine pulls each answer (a task with ``upload=True`
 replies in flight leave room. Without this, every client's reply arrives at once and the
 transport holds them all while the strategy folds them in one by one: the server's memory grew by
 one model per client (bench/RESULTS.md, session 4). A held reply's client that leaves, or whose
-answer is not pulled in before the deadline, fails as any other.
+answer is not pulled in before the deadline, fails as any other. A client whose last large reply
+came through zenoh's shared memory (it runs on the server's host) is left out of the budget:
+until the server reads such a reply it lies in the client's memory, not the server's, and
+pulling it would only add a round trip.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ from kcfed.errors import KcfedError
 from kcfed.protocol.codec import encode
 from kcfed.protocol.keys import kind_of
 from kcfed.protocol.messages import ErrorMsg, Hello, Reply, Status, Task, Welcome
-from kcfed.protocol.transport import Event, ServerTransport
+from kcfed.protocol.transport import SHM_MIN_BYTES, Event, ServerTransport
 from kcfed.ratelog import RateLimitedWarnings
 from kcfed.server.state import ServerState
 from kcfed.server.strategy.base import Arrays, ClientRes, Failure, Strategy, TaskIns
@@ -207,6 +210,7 @@ class RoundEngine:
         self._inflight = 0  # bytes reserved by the pending tasks' replies
         self._budget: int | None = None  # the current exchange's in-flight budget
         self._holding: deque[tuple[str, str]] = deque()  # held answers, in the order announced
+        self._local: set[str] = set()  # clients whose last large reply came in shared memory
         self._done: set[tuple[str, str]] = set()  # answered
         self._failed: set[tuple[str, str]] = set()  # timed out, disconnected, rejected
         self._warn = RateLimitedWarnings(log)
@@ -289,6 +293,7 @@ class RoundEngine:
         elif ev.kind == "left" and cid:
             self.alive.discard(cid)
             self.greeted.discard(cid)
+            self._local.discard(cid)
             forget = getattr(self.transport, "forget", None)
             if callable(forget):
                 forget(cid)
@@ -325,6 +330,8 @@ class RoundEngine:
             if new:
                 self._notify()
         elif isinstance(msg, Reply):
+            if ev.nbytes >= SHM_MIN_BYTES:  # only frames this large may use shared memory
+                (self._local.add if ev.shm else self._local.discard)(cid)
             self._handle_reply(msg, cid, results, failures)
         elif isinstance(msg, ErrorMsg):
             key = (msg.task_id or "", cid)
@@ -487,12 +494,13 @@ class RoundEngine:
                     self.failures["not_connected"] += 1
                     failures.append(Failure(cid, group.ins.op, "not_connected", "not connected"))
                     continue
-                hold = not self._room(group.reply_bytes)
+                size = 0 if cid in self._local else group.reply_bytes
+                hold = not self._room(size)
                 self._pending[(group.task_id, cid)] = _Pending(
                     group.task_id, cid, group.ins.op, server_round, group.sent, time.monotonic(),
-                    reserved=0 if hold else group.reply_bytes,
+                    reserved=0 if hold else size,
                 )
-                self._inflight += 0 if hold else group.reply_bytes
+                self._inflight += 0 if hold else size
                 by_group.setdefault((g, hold), []).append(cid)
             for (g, hold), targets in by_group.items():
                 group = groups[g]
