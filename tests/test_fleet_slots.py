@@ -47,16 +47,16 @@ def test_at_most_n_hold_at_once(tmp_path: Path, n: int) -> None:
     slots = Slots(tmp_path, n)
     log = tmp_path / "log"
 
-    def work(lane: int) -> None:
+    def work() -> None:
         for _ in range(3):
-            with slots.hold(lane):
+            with slots.hold():
                 with open(log, "a") as f:
                     f.write(f"+ {time.monotonic()}\n")
                 time.sleep(0.02)
                 with open(log, "a") as f:
                     f.write(f"- {time.monotonic()}\n")
 
-    pids = [_fork(lambda i=i: work(i)) for i in range(5)]
+    pids = [_fork(work) for _ in range(5)]
     assert _wait_all(pids) == [0] * 5
     events = sorted((float(t), kind) for kind, t in (line.split() for line in log.read_text()
                                                      .splitlines()))
@@ -73,7 +73,7 @@ def test_a_killed_holder_gives_its_slot_back(tmp_path: Path) -> None:
     held = tmp_path / "held"
 
     def hold_forever() -> None:
-        with slots.hold(0):
+        with slots.hold():
             held.touch()
             time.sleep(60)
 
@@ -83,13 +83,43 @@ def test_a_killed_holder_gives_its_slot_back(tmp_path: Path) -> None:
         time.sleep(0.01)
     assert held.exists()
     got = tmp_path / "got"
-    waiter = _fork(lambda: slots.hold(0).__enter__() and got.touch())
+    waiter = _fork(lambda: slots.hold().__enter__() and got.touch())
     time.sleep(0.2)
     assert not got.exists()  # the slot is taken
     os.kill(pid, signal.SIGKILL)
     assert _wait_all([waiter], timeout=10) == [0]
     assert got.exists()
     os.waitpid(pid, 0)
+
+
+def test_waiters_take_whichever_slot_frees(tmp_path: Path) -> None:
+    """One slot is held for 3 s; four waiters of 0.2 s each all go through the other one."""
+    slots = Slots(tmp_path, 2)
+    held, done = tmp_path / "held", tmp_path / "done"
+
+    def long_holder() -> None:
+        with slots.hold():
+            held.touch()
+            time.sleep(3)
+
+    def short() -> None:
+        with slots.hold():
+            time.sleep(0.2)
+        with open(done, "a") as f:
+            f.write(f"{time.monotonic()}\n")
+
+    holder = _fork(long_holder)
+    end = time.monotonic() + 10
+    while not held.exists() and time.monotonic() < end:
+        time.sleep(0.01)
+    t0 = time.monotonic()
+    pids = [_fork(short) for _ in range(4)]
+    assert _wait_all(pids) == [0] * 4
+    finished = sorted(float(x) for x in done.read_text().split())
+    assert len(finished) == 4
+    assert finished[-1] - t0 < 2.5  # never waited for the held slot
+    assert finished[-1] - t0 >= 0.8 - 0.05  # and one at a time through the free one
+    assert _wait_all([holder]) == [0]
 
 
 def test_taking_turns_wraps_fit_and_evaluate(tmp_path: Path) -> None:
@@ -119,7 +149,7 @@ def test_taking_turns_wraps_fit_and_evaluate(tmp_path: Path) -> None:
         finally:
             os.close(fd)
 
-    c = TakingTurns(C(), slots, 0)
+    c = TakingTurns(C(), slots)
     assert c.name == "c" and c.get_parameters({}) == {"w": 1}
     assert c.fit({}, {})[2] == {"slot_free": False}  # held during fit
     assert c.evaluate({}, {})[2] == {"slot_free": False}

@@ -52,9 +52,13 @@ def default_slots() -> int:
 class Slots:
     """``n`` slots shared by forked processes: ``flock``-ed files in one folder.
 
-    :meth:`hold` is a context manager: it takes a free slot if there is one (trying each without
-    blocking), else waits on the slot ``lane`` (the caller's index modulo ``n``, which spreads the
-    waiters evenly). The kernel releases a dead holder's lock, so no slot can leak.
+    :meth:`hold` is a context manager that takes whichever slot is free first. A caller tries
+    each slot without blocking; if none is free it queues on one more lock file, and the one
+    waiter at the head of that queue watches all ``n`` slots (trying them every 0.5–2 ms) until
+    one frees, then passes the head on. So a slot never stays idle while anyone waits for
+    another (session 3 tied each waiter to one slot, and a round ended with one core idle
+    behind an uneven queue), and only one process polls. The kernel releases a dead holder's or
+    waiter's lock, so no slot can leak.
     """
 
     def __init__(self, folder: str | Path, n: int) -> None:
@@ -62,36 +66,55 @@ class Slots:
             raise ValueError(f"slots must be >= 1, got {n}")
         self.folder, self.n = Path(folder), int(n)
         self._paths = [self.folder / f"slot-{i}.lock" for i in range(self.n)]
-        for p in self._paths:
+        self._queue = self.folder / "queue.lock"
+        for p in [*self._paths, self._queue]:
             p.touch()
 
-    def hold(self, lane: int = 0) -> _Held:
-        return _Held(self, lane)
+    def hold(self) -> _Held:
+        return _Held(self)
 
-    def _acquire(self, lane: int) -> int:
-        for i in range(self.n):
-            k = (lane + i) % self.n
-            fd = os.open(self._paths[k], os.O_RDWR)
+    def _try(self, fds: list[int]) -> int | None:
+        """The first of ``fds`` (one per slot) that could be locked, or ``None``."""
+        for fd in fds:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 return fd
             except BlockingIOError:
-                os.close(fd)
-        fd = os.open(self._paths[lane % self.n], os.O_RDWR)
+                continue
+        return None
+
+    def _acquire(self) -> int:
+        fds = [os.open(p, os.O_RDWR) for p in self._paths]
+        got: int | None = None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
-        except BaseException:
-            os.close(fd)
-            raise
-        return fd
+            got = self._try(fds)
+            if got is None:
+                queue = os.open(self._queue, os.O_RDWR)
+                try:
+                    fcntl.flock(queue, fcntl.LOCK_EX)  # wait to be the head of the queue
+                    delay = _POLL_MIN
+                    while (got := self._try(fds)) is None:
+                        time.sleep(delay)
+                        delay = min(2 * delay, _POLL_MAX)
+                finally:
+                    os.close(queue)  # the next waiter becomes the head
+            return got
+        finally:
+            for fd in fds:
+                if fd != got:
+                    os.close(fd)
+
+
+_POLL_MIN = 0.0005
+_POLL_MAX = 0.002
 
 
 class _Held:
-    def __init__(self, slots: Slots, lane: int) -> None:
-        self.slots, self.lane, self.fd = slots, lane, -1
+    def __init__(self, slots: Slots) -> None:
+        self.slots, self.fd = slots, -1
 
     def __enter__(self) -> _Held:
-        self.fd = self.slots._acquire(self.lane)
+        self.fd = self.slots._acquire()
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -106,15 +129,15 @@ class TakingTurns:
     Everything else (``get_parameters``, attributes) goes straight to the wrapped client.
     """
 
-    def __init__(self, client: Any, slots: Slots, lane: int) -> None:
-        self._client, self._slots, self._lane = client, slots, lane
+    def __init__(self, client: Any, slots: Slots) -> None:
+        self._client, self._slots = client, slots
 
     def fit(self, parameters: Any, config: Any) -> Any:
-        with self._slots.hold(self._lane):
+        with self._slots.hold():
             return self._client.fit(parameters, config)
 
     def evaluate(self, parameters: Any, config: Any) -> Any:
-        with self._slots.hold(self._lane):
+        with self._slots.hold():
             return self._client.evaluate(parameters, config)
 
     def __getattr__(self, name: str) -> Any:
@@ -213,7 +236,6 @@ def _child(
     run_kwargs: Mapping[str, Any],
     parent: int,
     slots: Slots | None,
-    lane: int,
 ) -> int:
     _die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_DFL)
@@ -228,7 +250,7 @@ def _child(
     try:
         client = make_client(folder)
         if slots is not None:
-            client = TakingTurns(client, slots, lane)
+            client = TakingTurns(client, slots)
         n = run_client(client, client_id=client_id, **run_kwargs)
         print(f"client {client_id}: federation finished after {n} tasks", flush=True)
         return 0
@@ -289,12 +311,12 @@ def _fork_all(
     children: dict[int, str] = {}
     sys.stdout.flush()
     sys.stderr.flush()
-    for lane, (folder, cid) in enumerate(zip(folders, client_ids, strict=True)):
+    for folder, cid in zip(folders, client_ids, strict=True):
         pid = os.fork()
         if pid == 0:
             code = 1
             try:
-                code = _child(folder, cid, make_client, run_kwargs, parent, shared, lane)
+                code = _child(folder, cid, make_client, run_kwargs, parent, shared)
             finally:
                 sys.stdout.flush()
                 sys.stderr.flush()
