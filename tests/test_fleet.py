@@ -29,10 +29,12 @@ def test_forked_clients_give_the_same_model_as_separate_processes(tmp_path: Path
     # 3 folders on 2 cores: the fleet's children also take turns (--slots defaults to the cores)
     folders = _factories(tmp_path / "data", 3)
     # and with the server's budget of replies in flight at 1 kB: every client but one holds its
-    # answer until the server pulls it (protocol 2's held replies), one upload at a time
+    # answer until the server pulls it (protocol 2's held replies), one upload at a time. Without
+    # shared memory at the server, so its clients count as remote (local ones are exempt)
     models = {}
+    held = ["--max-inflight-mb", "0.001", "--no-shm"]
     for run, launch, server_args in (("fork", "fork", []), ("process", "process", []),
-                                     ("held", "fork", ["--max-inflight-mb", "0.001"])):
+                                     ("held", "fork", held)):
         for f in folders:  # each run starts from the clients' empty kept state
             shutil.rmtree(f / "kcfed-client", ignore_errors=True)
         res = run_federation(folders, out=tmp_path / run, strategy="fedavg", rounds=2,
