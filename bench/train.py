@@ -332,7 +332,7 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                     fleet = [sys.executable, "-m", "kcfed.client.cli", "--train-runs",
                              str(args.train_runs), "--connect", f"tcp/127.0.0.1:{port}",
                              "--log-level", "WARNING"]
-                    if system != "kcfed":  # every child trains at once (or as the server says)
+                    if system in ("kcfed-all", "kcfed-mp"):  # all at once (or as the server says)
                         fleet += ["--slots", "0"]
                     for i, f in enumerate(folders):
                         fleet += ["--data", str(f), "--id", f"trainer{i:02d}"]
