@@ -282,3 +282,24 @@ def test_clients_whose_replies_come_in_shared_memory_are_not_held() -> None:
     assert dict(held[3:6]) == {"c0": False, "c1": False, "c2": True}
     assert dict(held[6:9]) == {"c0": False, "c1": False, "c2": True}
     assert eng.holds == 4 and sum(eng.failures.values()) == 0
+
+
+def test_a_client_that_lies_about_its_held_answer_cannot_stall_the_others() -> None:
+    """The budget counts what an answer must hold, not what its client announces."""
+    t = Watching()
+    steps = {"c0": 1.0, "c1": 2.0, "c3": 3.0, "c4": 4.0}
+    for cid, step in steps.items():
+        t.add_client(cid, _holding(Stepper(step), cid))
+
+    def liar(task: Task):
+        if task.upload:
+            return None  # pulled, and never uploads
+        return encode(Reply(task_id=task.task_id, server_round=task.server_round,
+                            client_id="c2", op=task.op, status="held", held_bytes=10**12))
+
+    t.add_client("c2", liar)
+    eng, out = _run(t, 5, num_rounds=1, round_timeout=0.5,
+                    max_inflight_bytes=int(2.5 * MODEL_BYTES))
+    np.testing.assert_allclose(out["global"]["w"], np.mean(list(steps.values())), rtol=1e-6)
+    assert eng.failures == {"timeout": 1}  # only the liar
+    assert [c for c, _, u in t.tasks if u] == ["c2", "c3", "c4"]  # all pulled

@@ -106,6 +106,7 @@ class _Pending:
     sent: dict[str, dict[str, tuple[tuple[int, ...], str]]]  # model -> name -> (shape, dtype)
     sent_at: float
     reserved: int = 0  # bytes of the in-flight budget this task's reply may use
+    expect: int = 0  # the size its reply should have (a fit's: the task's arrays)
     held_bytes: int | None = None  # set when the client said its answer is held
     pulled: bool = False  # its upload was asked for
 
@@ -498,7 +499,7 @@ class RoundEngine:
                 hold = not self._room(size)
                 self._pending[(group.task_id, cid)] = _Pending(
                     group.task_id, cid, group.ins.op, server_round, group.sent, time.monotonic(),
-                    reserved=0 if hold else size,
+                    reserved=0 if hold else size, expect=group.reply_bytes,
                 )
                 self._inflight += 0 if hold else size
                 by_group.setdefault((g, hold), []).append(cid)
@@ -521,7 +522,10 @@ class RoundEngine:
                 if p is None:  # failed meanwhile
                     self._holding.popleft()
                     continue
-                size = p.held_bytes or 0
+                # what the answer must hold (the deltas of the arrays sent), not what the client
+                # says: a client cannot stall the others' uploads by announcing a huge answer,
+                # nor slip past the budget with a tiny one
+                size = p.expect
                 if not self._room(size):
                     return
                 self._holding.popleft()
