@@ -18,7 +18,13 @@ __all__ = ["EchoClient", "make_client"]
 
 
 class EchoClient(NumPyClient):
-    """``fit`` returns the received parameters unchanged; ``evaluate`` returns a fixed loss."""
+    """``fit`` returns the received parameters unchanged; ``evaluate`` returns a fixed loss.
+
+    It only reads them, so it takes them without the runtime's copy (``copy_parameters``), as
+    kcfed's default client does.
+    """
+
+    copy_parameters = False
 
     def __init__(self, hidden: int = 256, seed: int = 0, size: int = 0) -> None:
         self.hidden = int(hidden)

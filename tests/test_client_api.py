@@ -156,3 +156,35 @@ def test_answer_task_is_handle_task_encoded_with_the_deltas_written_into_the_fra
             return {"w": np.ones(4, np.float32)}, 1, {}  # wrong shape
 
     assert decode(answer_task(Bad(), _task("fit", {"global": W}), "me")).status == "error"
+
+
+def test_a_client_that_only_reads_gets_the_received_arrays_without_a_copy() -> None:
+    from kcfed.client.runtime import answer_task
+    from kcfed.protocol import decode, encode
+
+    task = decode(encode(_task("fit", {"global": {"w": np.full(3, 2.0, np.float32)}})))
+    sent = task.models["global"]["w"]
+    assert not sent.flags.writeable  # a view of the received frame
+
+    class Reader(NumPyClient):
+        copy_parameters = False
+
+        def fit(self, parameters, config):
+            self.got = parameters["w"]
+            return {"w": parameters["w"] + 1.0}, 2, {}
+
+    class Writer(Reader):
+        def fit(self, parameters, config):
+            parameters["w"] += 1.0  # not allowed: it said it only reads
+            return parameters, 2, {}
+
+    r = Reader()
+    reply = decode(answer_task(r, task, "me"))
+    assert r.got is sent  # no copy
+    np.testing.assert_array_equal(reply.results["global"].arrays["w"], 1.0)
+    bad = decode(answer_task(Writer(), task, "me"))
+    assert bad.status == "error" and "read-only" in bad.error
+    np.testing.assert_array_equal(sent, 2.0)  # the received values are untouched
+    c = Client()  # the default: a writable copy, whatever fit does with it
+    handle_task(c, task, "me")
+    assert c.seen["w"] is not sent and c.seen["w"].flags.writeable

@@ -67,7 +67,15 @@ class NumPyClient:
 
     Override :meth:`get_parameters`, :meth:`fit` and :meth:`evaluate`. The runtime calls them on
     one thread, one at a time.
+
+    ``fit`` and ``evaluate`` get writable copies of the received arrays. A client that only
+    *reads* them (most do: they load them into a torch model, which copies) can set
+    ``copy_parameters = False``: it then gets the received arrays themselves, read-only views
+    of the message, and the runtime saves one model-sized copy per task. Writing into one raises
+    numpy's ``ValueError: assignment destination is read-only``, never corrupts the delta.
     """
+
+    copy_parameters: bool = True
 
     def get_parameters(self, config: Config) -> Arrays:
         """Return the client's current model as named arrays."""

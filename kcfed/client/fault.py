@@ -85,6 +85,8 @@ class FaultDiagnosisClient(NumPyClient):
             them every time.
     """
 
+    copy_parameters = False  # fit and evaluate only read them (set_arrays copies into torch)
+
     def __init__(
         self,
         data_dir: str | os.PathLike[str],

@@ -42,8 +42,11 @@ HOLD_MIN_BYTES = 64 * 1024
 """An answer smaller than this is sent at once even when the server asked to hold it."""
 
 
-def _writable(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    # Decoded arrays are read-only views of the received bytes; the user's code gets copies.
+def _for_client(client: Any, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    # Decoded arrays are read-only views of the received bytes; the user's code gets copies,
+    # unless it said it only reads them (NumPyClient.copy_parameters)
+    if getattr(client, "copy_parameters", True) is False:
+        return dict(arrays)
     return {k: np.array(v) for k, v in arrays.items()}
 
 
@@ -65,7 +68,7 @@ def _run(client: Any, task: Task, client_id: str) -> tuple[Reply, dict[int, np.n
             results["global"] = ModelResult(num_examples=0, arrays=params, arrays_kind="parameters")
         for model, sent in task.models.items():
             if task.op == "fit":
-                new, n, metrics = check_fit_return(client.fit(_writable(sent), config))
+                new, n, metrics = check_fit_return(client.fit(_for_client(client, sent), config))
                 missing = sorted(set(sent) - set(new))
                 if missing:
                     raise TypeError(
@@ -82,7 +85,8 @@ def _run(client: Any, task: Task, client_id: str) -> tuple[Reply, dict[int, np.n
                     num_examples=n, metrics=metrics, arrays=dict(sent), arrays_kind="delta"
                 )
             elif task.op == "evaluate":
-                loss, n, metrics = check_evaluate_return(client.evaluate(_writable(sent), config))
+                ret = client.evaluate(_for_client(client, sent), config)
+                loss, n, metrics = check_evaluate_return(ret)
                 results[model] = ModelResult(num_examples=n, loss=loss, metrics=metrics)
     except Exception as exc:
         log.exception("task %s (%s) failed", task.task_id, task.op)
