@@ -23,13 +23,13 @@ from kcfed.protocol import codec
 from kcfed.protocol.codec import decode, encode
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.messages import ModelResult, Reply, Status, Task
+from kcfed.protocol.messages import all_finite as _all_finite
 from kcfed.protocol.transport import (
     SHM_MIN_BYTES,
     ShmPayloads,
     ZenohClientTransport,
     ZenohServerTransport,
 )
-from kcfed.server.engine import _all_finite
 
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:

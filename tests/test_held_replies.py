@@ -303,3 +303,74 @@ def test_a_client_that_lies_about_its_held_answer_cannot_stall_the_others() -> N
     np.testing.assert_allclose(out["global"]["w"], np.mean(list(steps.values())), rtol=1e-6)
     assert eng.failures == {"timeout": 1}  # only the liar
     assert [c for c, _, u in t.tasks if u] == ["c2", "c3", "c4"]  # all pulled
+
+
+def test_the_transport_checks_reply_arrays_for_nan_as_it_decodes() -> None:
+    """Off the engine's thread: the decode step names the first bad array; the engine trusts
+    it (and checks by itself when an event comes unchecked, as from the in-memory transport)."""
+    from kcfed.protocol import Keys
+    from kcfed.protocol.messages import first_nonfinite
+    from kcfed.protocol.transport import Inbox, _decode_event
+
+    keys = Keys("f")
+    task = Task(task_id="t", server_round=1, op="fit", timeout_s=9,
+                models={"global": {"w": np.zeros(SIZE, np.float32)}})
+    good = handle_task(Stepper(1.0), task, "c0")
+    w = np.ones(SIZE, np.float32)
+    w[123] = np.nan
+    bad = good.model_copy(update={"results": {"global": good.results["global"].model_copy(
+        update={"arrays": {"w": w}})}})
+    assert first_nonfinite(good) is None and first_nonfinite(bad) == "global/w"
+
+    class Payload:
+        def __init__(self, frame: bytes) -> None:
+            self.frame = frame
+
+        def __len__(self) -> int:
+            return len(self.frame)
+
+        def as_shm(self):
+            return None
+
+        def to_bytes(self) -> bytes:
+            return self.frame
+
+    class Sample:
+        def __init__(self, frame: bytes) -> None:
+            self.key_expr, self.payload = keys.reply("c0"), Payload(frame)
+
+    q = Inbox()
+    for reply in (good, bad):
+        _decode_event(q, keys, Sample(encode(reply)), 1 << 30, from_client=True)
+    ev_good, ev_bad = q.get(1), q.get(1)
+    assert (ev_good.finite_checked, ev_good.nonfinite) == (True, None)
+    assert (ev_bad.finite_checked, ev_bad.nonfinite) == (True, "global/w")
+    assert ev_good.nbytes == len(encode(good)) and not ev_good.shm
+
+
+def test_the_engine_fails_a_reply_the_transport_found_nonfinite() -> None:
+    import dataclasses
+
+    class Checking(MemoryTransport):  # events as the zenoh transport makes them
+        def next_event(self, timeout):
+            ev = super().next_event(timeout)
+            if ev is not None and ev.kind == "message" and isinstance(ev.message, Reply):
+                from kcfed.protocol.messages import first_nonfinite
+
+                if ev.message.results:
+                    ev = dataclasses.replace(ev, finite_checked=True,
+                                             nonfinite=first_nonfinite(ev.message))
+            return ev
+
+    class NaNs(Stepper):
+        def fit(self, parameters, config):
+            new, n, m = super().fit(parameters, config)
+            new["w"][7] = np.inf
+            return new, n, m
+
+    t = Checking()
+    t.add_client("good", _holding(Stepper(1.0), "good"))
+    t.add_client("nan", _holding(NaNs(1.0), "nan"))
+    eng, out = _run(t, 2, num_rounds=1)
+    assert eng.failures == {"nonfinite": 1}
+    np.testing.assert_allclose(out["global"]["w"], 1.0)

@@ -195,6 +195,31 @@ class Status(_Msg):
     num_clients: int = Field(ge=0)
 
 
+def all_finite(a: np.ndarray) -> bool:
+    """Whether every value of ``a`` is finite.
+
+    Fast path for float32/float64: ``dot(a, a)`` is a sum of squares, so it is NaN or Inf if any
+    value is (no cancellation) and one BLAS pass tells; only when it is not finite (a bad value,
+    or squares too large for the dtype) is the exact element-wise check run.
+    """
+    if a.dtype in (np.float32, np.float64) and a.size:
+        flat = a.reshape(-1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            square_sum = float(np.dot(flat, flat))
+        if math.isfinite(square_sum):
+            return True
+    return bool(np.isfinite(a).all())
+
+
+def first_nonfinite(reply: Reply) -> str | None:
+    """``model/array`` of the first float array of ``reply`` with a NaN or Inf, or ``None``."""
+    for model, r in reply.results.items():
+        for name, a in r.arrays.items():
+            if a.dtype.kind in "fc" and not all_finite(a):
+                return f"{model}/{name}"
+    return None
+
+
 Message = Annotated[Hello | Welcome | Task | Reply | ErrorMsg | Status, Field(discriminator="kind")]
 MESSAGE_TYPES: dict[str, type[_Msg]] = {
     "hello": Hello,
@@ -219,5 +244,7 @@ __all__ = [
     "Status",
     "Task",
     "Welcome",
+    "all_finite",
     "check_id",
+    "first_nonfinite",
 ]

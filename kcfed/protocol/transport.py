@@ -34,6 +34,7 @@ import zenoh
 from kcfed.errors import ProtocolError
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode
 from kcfed.protocol.keys import Keys
+from kcfed.protocol.messages import Reply, first_nonfinite
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +72,8 @@ class Event:
     received: float = field(default_factory=time.monotonic)
     nbytes: int = 0  # the payload's size
     shm: bool = False  # the payload came in zenoh shared memory (a peer on this host)
+    finite_checked: bool = False  # a reply's float arrays were checked for NaN/Inf on decode
+    nonfinite: str | None = None  # then: ``model/array`` of the first bad one
 
 
 class ServerTransport(Protocol):
@@ -214,7 +217,11 @@ def _decode_event(
     except Exception as exc:  # never let a hostile payload kill zenoh's callback thread
         q.put(Event("rejected", cid, reason="internal", detail=repr(exc), key=key), size)
         return
-    q.put(Event("message", cid, message=msg, key=key, nbytes=size, shm=shm), size)
+    checked, bad = False, None
+    if isinstance(msg, Reply) and msg.results:  # on this (zenoh's) thread, not the engine's
+        checked, bad = True, first_nonfinite(msg)
+    q.put(Event("message", cid, message=msg, key=key, nbytes=size, shm=shm,
+                finite_checked=checked, nonfinite=bad), size)
 
 
 SHM_MIN_BYTES = 1 << 20

@@ -44,7 +44,7 @@ import numpy as np
 from kcfed.errors import KcfedError
 from kcfed.protocol.codec import encode
 from kcfed.protocol.keys import kind_of
-from kcfed.protocol.messages import ErrorMsg, Hello, Reply, Status, Task, Welcome
+from kcfed.protocol.messages import ErrorMsg, Hello, Reply, Status, Task, Welcome, all_finite
 from kcfed.protocol.transport import SHM_MIN_BYTES, Event, ServerTransport
 from kcfed.ratelog import RateLimitedWarnings
 from kcfed.server.state import ServerState
@@ -333,7 +333,7 @@ class RoundEngine:
         elif isinstance(msg, Reply):
             if ev.nbytes >= SHM_MIN_BYTES:  # only frames this large may use shared memory
                 (self._local.add if ev.shm else self._local.discard)(cid)
-            self._handle_reply(msg, cid, results, failures)
+            self._handle_reply(msg, cid, results, failures, ev)
         elif isinstance(msg, ErrorMsg):
             key = (msg.task_id or "", cid)
             if msg.client_id not in (None, cid):
@@ -358,7 +358,8 @@ class RoundEngine:
         log.warning("client %s failed %s: %s (%s)", p.client_id, p.op, reason, detail)
 
     def _handle_reply(
-        self, msg: Reply, cid: str, results: list[ClientRes], failures: list[Failure]
+        self, msg: Reply, cid: str, results: list[ClientRes], failures: list[Failure],
+        ev: Event | None = None,
     ) -> None:
         if msg.client_id != cid:
             self._reject("client_mismatch", f"reply on {cid}'s key claims {msg.client_id!r}", cid)
@@ -392,7 +393,8 @@ class RoundEngine:
             p.reserved = 0
             self._holding.append(key)
             return
-        problem = _check_results(msg, p)
+        problem = _check_results(msg, p, checked=ev is not None and ev.finite_checked,
+                                 nonfinite=ev.nonfinite if ev is not None else None)
         if problem is not None:
             reason, detail = problem
             self._fail(key, reason, detail, failures)
@@ -812,8 +814,14 @@ def _clean(metrics: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _check_results(msg: Reply, p: _Pending) -> tuple[str, str] | None:
-    """The first problem of a reply against its task, as (reason, detail), or None."""
+def _check_results(
+    msg: Reply, p: _Pending, checked: bool = False, nonfinite: str | None = None
+) -> tuple[str, str] | None:
+    """The first problem of a reply against its task, as (reason, detail), or None.
+
+    With ``checked``, the transport already looked for NaN/Inf in every float array while it
+    decoded the reply (on its own thread), and ``nonfinite`` names the first bad one.
+    """
     if msg.op != p.op:
         return "wrong_op", f"reply is for {msg.op}, task was {p.op}"
     if p.op in ("fit", "evaluate") and set(msg.results) != set(p.sent):
@@ -843,23 +851,11 @@ def _check_results(msg: Reply, p: _Pending) -> tuple[str, str] | None:
                     return "dtype", f"{model}/{name}: dtype {a.dtype.str}, expected {dtype}"
         elif not r.arrays:
             return "models", f"{model}: no parameters returned"
+        if checked:  # the transport checked every array as it decoded the reply
+            continue
         for name, a in r.arrays.items():
-            if a.dtype.kind in "fc" and not _all_finite(a):
+            if a.dtype.kind in "fc" and not all_finite(a):
                 return "nonfinite", f"{model}/{name} has NaN or Inf values"
+    if checked and nonfinite is not None:
+        return "nonfinite", f"{nonfinite} has NaN or Inf values"
     return None
-
-
-def _all_finite(a: np.ndarray) -> bool:
-    """Whether every value of ``a`` is finite.
-
-    Fast path for float32/float64: ``dot(a, a)`` is a sum of squares, so it is NaN or Inf if any
-    value is (no cancellation) and one BLAS pass tells; only when it is not finite (a bad value,
-    or squares too large for the dtype) is the exact element-wise check run.
-    """
-    if a.dtype in (np.float32, np.float64) and a.size:
-        flat = a.reshape(-1)
-        with np.errstate(over="ignore", invalid="ignore"):
-            square_sum = float(np.dot(flat, flat))
-        if math.isfinite(square_sum):
-            return True
-    return bool(np.isfinite(a).all())
