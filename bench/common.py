@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import os
 import platform
 import signal
@@ -37,6 +38,7 @@ __all__ = [
     "FLWR_VENV",
     "HIDDEN",
     "REPO",
+    "ReadyLog",
     "child_env",
     "cnn_arrays",
     "cnn_shapes",
@@ -198,3 +200,27 @@ def wait_until(pred: Callable[[], bool], timeout: float, interval: float = 0.05)
         if time.monotonic() >= end:
             return False
         time.sleep(interval)
+
+
+class ReadyLog(logging.Handler):
+    """Takes ``measure()`` once, when the round engine logs that ``n`` clients are ready.
+
+    :meth:`attach` hooks it to ``kcfed.server.engine`` (at INFO). ``value`` is ``None`` until
+    then: ``ReadyLog(n)`` stamps ``time.monotonic()``; ``bench/scale.py`` measures memory.
+    """
+
+    def __init__(self, n: int, measure: Callable[[], float] = time.monotonic) -> None:
+        super().__init__()
+        self.n, self.measure = n, measure
+        self.value: float | None = None
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if self.value is None and "connected (%d ready)" in str(record.msg) and record.args:
+            if record.args[-1] >= self.n:  # type: ignore[index,operator]
+                self.value = self.measure()
+
+    def attach(self) -> ReadyLog:
+        eng = logging.getLogger("kcfed.server.engine")
+        eng.addHandler(self)
+        eng.setLevel(logging.INFO)
+        return self

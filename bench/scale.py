@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import tempfile
 import threading
@@ -32,7 +31,7 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import exit_on_sigterm, machine, median, periods, save_json
+from bench.common import ReadyLog, exit_on_sigterm, machine, median, periods, save_json
 from bench.round_overhead import _free_port, _Procs, _wait
 
 __all__ = ["main", "run_swarm"]
@@ -60,17 +59,7 @@ def _server(args: argparse.Namespace) -> None:
     init = {"w": np.zeros(args.size, np.float32)}
     before = _self_hwm()
     anon = _AnonPeak()
-    joined: list[float] = []  # RssAnon when the last client connected (before round 1)
-
-    class Joined(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            if not joined and "connected (%d ready)" in str(record.msg) and record.args:
-                if record.args[-1] >= args.n:  # type: ignore[index,operator]
-                    joined.append(_self_anon())
-
-    eng_log = logging.getLogger("kcfed.server.engine")
-    eng_log.addHandler(Joined())
-    eng_log.setLevel(logging.INFO)
+    joined = ReadyLog(args.n, _self_anon).attach()  # RssAnon once all clients are connected
     run_server(FedAvg(initial_parameters=init, evaluate_every=0), num_rounds=args.rounds + 1,
                min_clients=args.n, round_timeout=600, join_timeout=args.join_timeout,
                listen=[f"tcp/127.0.0.1:{args.port}"], mode="router", on_record=on_record,
@@ -80,7 +69,7 @@ def _server(args: argparse.Namespace) -> None:
     Path(args.out).write_text(json.dumps({
         "start": t0, "stamps": stamps, "hwm_mb": rss, "hwm_before_mb": before,
         "hwm_end_mb": _self_hwm(), "anon_peak_mb": anon.peak,
-        "anon_joined_mb": joined[0] if joined else None, "held_replies": held,
+        "anon_joined_mb": joined.value, "held_replies": held,
     }))
 
 

@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import shutil
 import sys
@@ -56,6 +55,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import (
+    ReadyLog,
     child_env,
     cnn_arrays,
     exit_on_sigterm,
@@ -147,28 +147,11 @@ def _role_seq(args: argparse.Namespace) -> None:
     Path(args.out).write_text(json.dumps({"load_s": load, "stamps": stamps}))
 
 
-class _ReadyLog(logging.Handler):
-    """Stamps the moment the engine logs that ``n`` clients are ready."""
-
-    def __init__(self, n: int) -> None:
-        super().__init__()
-        self.n = n
-        self.stamp: float | None = None
-
-    def emit(self, record: logging.LogRecord) -> None:
-        if self.stamp is None and "connected (%d ready)" in str(record.msg):
-            if record.args and record.args[-1] >= self.n:  # type: ignore[index,operator]
-                self.stamp = time.monotonic()
-
-
 def _role_server(args: argparse.Namespace) -> None:
     from kcfed.server.app import run_server
     from kcfed.server.strategy import FedAvg
 
-    ready = _ReadyLog(args.n)
-    eng = logging.getLogger("kcfed.server.engine")
-    eng.addHandler(ready)
-    eng.setLevel(logging.INFO)
+    ready = ReadyLog(args.n).attach()
     stamps: list[float] = []
 
     def on_record(rec: dict[str, Any]) -> None:
@@ -179,7 +162,7 @@ def _role_server(args: argparse.Namespace) -> None:
     run_server(strategy, num_rounds=args.rounds, min_clients=args.n, round_timeout=900,
                join_timeout=600, listen=[f"tcp/127.0.0.1:{args.port}"], mode="router",
                on_record=on_record, max_parallel=args.max_parallel or None)
-    Path(args.out).write_text(json.dumps({"ready": ready.stamp, "stamps": stamps}))
+    Path(args.out).write_text(json.dumps({"ready": ready.value, "stamps": stamps}))
 
 
 # -- Flower simulation (runs in bench/.venv-flwr) ---------------------------------------------

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from kcfed.data import write_synthetic_factory
 from kcfed.sim.launcher import Federation
 
 TESTS = Path(__file__).resolve().parent
@@ -25,6 +27,18 @@ def fed(tmp_path: Path) -> Iterator[Federation]:
         f.stop()
         for p in f.procs.values():
             assert not p.alive(), f"{p.name} (pid {p.pid}) still running"
+
+
+@pytest.fixture(scope="module")
+def factory(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """4 states × 6 runs of ~300 samples, separable by torque offset / motion / load."""
+    return write_synthetic_factory(tmp_path_factory.mktemp("f") / "factory", runs_per_state=6)
+
+
+@pytest.fixture
+def folder(factory: Path, tmp_path: Path) -> Path:
+    """A private copy of ``factory``, so each test has its own kcfed-client/ state."""
+    return Path(shutil.copytree(factory, tmp_path / "factory"))
 
 
 def read_metrics(state: Path) -> list[dict]:

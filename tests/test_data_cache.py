@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from kcfed.client.fleet import Prefetch
-from kcfed.data import write_synthetic_factory
 from kcfed.data.cache import (
     build_dataset,
     cached_dataset,
@@ -24,16 +23,6 @@ from kcfed.data.pipeline import Dataset
 from kcfed.errors import DataError
 
 ARGS = dict(test_fraction=0.25, train_runs=None, augment=3, seed=5)
-
-
-@pytest.fixture(scope="module")
-def factory(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_synthetic_factory(tmp_path_factory.mktemp("f") / "factory", runs_per_state=4)
-
-
-@pytest.fixture
-def folder(factory: Path, tmp_path: Path) -> Path:
-    return Path(shutil.copytree(factory, tmp_path / "factory"))
 
 
 def _same(a: Dataset, b: Dataset) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -12,23 +11,11 @@ import torch
 
 from kcfed.client.api import check_evaluate_return, check_fit_return
 from kcfed.client.fault import FaultDiagnosisClient, make_client
-from kcfed.data import STATES, write_run_npz, write_synthetic_factory
+from kcfed.data import STATES, write_run_npz
 from kcfed.errors import DataError
 from kcfed.nn import load_model
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def factory(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """4 states × 6 runs of ~300 samples, separable by torque offset / motion / load."""
-    return write_synthetic_factory(tmp_path_factory.mktemp("f") / "factory", runs_per_state=6)
-
-
-@pytest.fixture
-def folder(factory: Path, tmp_path: Path) -> Path:
-    """A private copy, so each test has its own kcfed-client/ state."""
-    return Path(shutil.copytree(factory, tmp_path / "factory"))
 
 
 def _client(folder: Path, **kw: object) -> FaultDiagnosisClient:

@@ -21,17 +21,16 @@ nothing of it goes on the wire.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from kcfed.atomic import atomic_open
 from kcfed.data.format import (
     CLIENT_DIR_NAME,
     MANIFEST_NAME,
@@ -187,18 +186,15 @@ def _from_file(path: Path, key: str) -> Dataset:
     return ds
 
 
-def _write(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Temporary file + rename (no fsync: a torn cache file is detected and rebuilt)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+def _cache_file(
+    root: str | os.PathLike[str], cache_dir: str | os.PathLike[str], params: dict[str, Any]
+) -> tuple[str, Path]:
+    """The key of the folder's images under ``params`` and the cache file that would hold them."""
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+        key = dataset_key(root, **params)
+    except OSError as exc:
+        raise DataError(f"{root}: cannot read the data folder: {exc}") from exc
+    return key, Path(cache_dir) / f"{_PREFIX}{key}.npz"
 
 
 def cached_dataset(
@@ -224,12 +220,8 @@ def cached_dataset(
         factory, ds = build_dataset(root, **params)
         return factory.manifest, ds, False
     manifest = read_manifest(root)  # checks the folder exists and its manifest is good
-    try:
-        key = dataset_key(root, **params)
-    except OSError as exc:
-        raise DataError(f"{root}: cannot read the data folder: {exc}") from exc
-    folder = Path(cache_dir)
-    path = folder / f"{_PREFIX}{key}.npz"
+    key, path = _cache_file(root, cache_dir, params)
+    folder = path.parent
     if path.is_file():
         try:
             return manifest, _from_file(path, key), True
@@ -237,7 +229,8 @@ def cached_dataset(
             logger.warning("%s: unusable dataset cache (%s); rebuilding it", path, exc)
     factory, ds = build_dataset(root, **params)
     try:
-        _write(path, _to_arrays(ds, key))
+        with atomic_open(path, "wb", durable=False) as f:  # a torn file is rebuilt when read
+            np.savez(f, **_to_arrays(ds, key))
         for old in folder.glob(f"{_PREFIX}*.npz"):
             if old != path:
                 old.unlink(missing_ok=True)
@@ -258,11 +251,14 @@ def prepare_cache(
     """Build ``data_dir``'s images into the cache the default client with these arguments reads
     (``<state_dir>/cache/``, ``state_dir`` defaulting to ``<data_dir>/kcfed-client``), as
     :class:`~kcfed.client.fault.FaultDiagnosisClient` would; torch is not needed. Returns
-    whether they were cached already. A fleet runs this in a background process while it warms
-    up (:class:`kcfed.client.fleet.Prefetch`)."""
+    whether a cache file for them was there already (it is not read here: the client checks it
+    when it loads it, and rebuilds a bad one). A fleet runs this in a background process while
+    it warms up (:class:`kcfed.client.fleet.Prefetch`)."""
     sdir = Path(state_dir) if state_dir is not None else Path(data_dir) / CLIENT_DIR_NAME
-    _, _, hit = cached_dataset(
-        data_dir, sdir / CACHE_DIR_NAME,
-        test_fraction=test_fraction, train_runs=train_runs, augment=augment, seed=seed,
-    )  # fmt: skip
-    return hit
+    params: dict[str, Any] = dict(
+        test_fraction=test_fraction, train_runs=train_runs, augment=augment, seed=seed
+    )
+    if _cache_file(data_dir, sdir / CACHE_DIR_NAME, params)[1].is_file():
+        return True  # not read here: the client checks it when it loads it (and rebuilds it)
+    cached_dataset(data_dir, sdir / CACHE_DIR_NAME, **params)
+    return False

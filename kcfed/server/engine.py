@@ -107,8 +107,7 @@ class _Pending:
     sent_at: float
     reserved: int = 0  # bytes of the in-flight budget this task's reply may use
     expect: int = 0  # the size its reply should have (a fit's: the task's arrays)
-    held_bytes: int | None = None  # set when the client said its answer is held
-    pulled: bool = False  # its upload was asked for
+    held: bool = False  # the client said its answer is held (until the server pulls it)
 
 
 @dataclass
@@ -382,13 +381,13 @@ class RoundEngine:
             self._fail(key, "client_error", msg.error or "client reported an error", failures)
             return
         if msg.status == "held":
-            if p.held_bytes is not None:
+            if p.held:
                 self._reject("duplicate", f"second held reply to task {msg.task_id!r}", cid)
                 return
             if msg.results:
                 self._fail(key, "models", "a held reply carries results", failures)
                 return
-            p.held_bytes = msg.held_bytes
+            p.held = True
             self._inflight -= p.reserved  # its answer waits at the client until pulled
             p.reserved = 0
             self._holding.append(key)
@@ -531,7 +530,7 @@ class RoundEngine:
                 if not self._room(size):
                     return
                 self._holding.popleft()
-                p.pulled, p.reserved = True, size
+                p.reserved = size
                 self._inflight += size
                 left = max(1.0, deadline - time.monotonic())
                 up = Task(task_id=p.task_id, server_round=p.server_round, op=p.op,  # type: ignore[arg-type]
