@@ -3,13 +3,18 @@
     python bench/aggregate.py                      # the paper's CNN (2.5 MB) and 22 MB, 16 clients
     python bench/aggregate.py --clients 2 --sizes cnn --repeats 3    # smoke
 
-One round's work on the server for N float32 deltas: N × ``WeightedMeanAccumulator.add``, one
-``mean`` and one ``apply_delta``. "plain" is the expression the accumulator used before
-(``s += np.multiply(d, w, dtype=float64)``, ``(s / W).astype``, ``(p64 + lr·d64).astype``: a
-model-sized temporary per step); "blocked" is :mod:`kcfed.server.strategy.aggregate` (the same
-float64 operations through a cache-sized scratch buffer; the results are bit for bit the same,
-which this script checks). Medians of ``--repeats`` rounds, both measured alternately in one run,
-one thread; a memcpy of the N deltas is the floor.
+One round's work on the server for N float32 deltas, three ways, measured alternately in one run
+(medians of ``--repeats`` rounds); a memcpy of the N deltas is the floor:
+
+- "plain": the numpy expressions (``s += np.multiply(d, w, dtype=float64)``,
+  ``(s * (1 / W)).astype``, ``(p64 + lr·d64).astype``: a model-sized temporary per step);
+- "blocked": N × ``WeightedMeanAccumulator.add`` of writable arrays (each folded in at once), one
+  ``mean`` and one ``apply_delta``, on one thread (``THREADS = 1``);
+- "server": what FedAvg does with received deltas (read-only views of a ``bytes`` frame, so the
+  accumulator keeps up to ``WINDOW`` and folds them together) and ``apply_mean``, on
+  :data:`~kcfed.server.strategy.aggregate.THREADS` threads.
+
+All three give the same bits, which this script checks.
 """
 
 from __future__ import annotations
@@ -26,9 +31,10 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import cnn_arrays, machine, median, save_json
+from kcfed.server.strategy import aggregate
 from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta
 
-__all__ = ["main", "plain_round"]
+__all__ = ["main", "plain_round", "received", "server_round"]
 
 SIZES = {"cnn": 256, "big": 2560}
 
@@ -44,17 +50,39 @@ def plain_round(params: dict[str, np.ndarray], deltas: list[dict[str, np.ndarray
             else:
                 sums[k] = np.asarray(a, dtype=np.float64) * w
     total = float(sum(weights))
-    mean = {k: (s / total).astype(deltas[0][k].dtype, copy=False) for k, s in sums.items()}
+    mean = {k: (s * (1.0 / total)).astype(deltas[0][k].dtype, copy=False) for k, s in sums.items()}
     return {k: (p.astype(np.float64) + lr * mean[k].astype(np.float64)).astype(p.dtype)
             for k, p in params.items()}
 
 
 def blocked_round(params: dict[str, np.ndarray], deltas: list[dict[str, np.ndarray]],
                   weights: list[float], lr: float = 1.0) -> dict[str, np.ndarray]:
+    threads, aggregate.THREADS = aggregate.THREADS, 1
+    try:
+        acc = WeightedMeanAccumulator()
+        for d, w in zip(deltas, weights, strict=True):
+            acc.add(d, w)
+        return apply_delta(params, acc.mean(), lr)
+    finally:
+        aggregate.THREADS = threads
+
+
+def server_round(params: dict[str, np.ndarray], deltas: list[dict[str, np.ndarray]],
+                 weights: list[float], lr: float = 1.0) -> dict[str, np.ndarray]:
     acc = WeightedMeanAccumulator()
     for d, w in zip(deltas, weights, strict=True):
         acc.add(d, w)
-    return apply_delta(params, acc.mean(), lr)
+    return acc.apply_mean(params, lr)
+
+
+def received(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The arrays as a server decodes them: read-only views of one ``bytes`` frame."""
+    frame = b"".join(a.tobytes() for a in arrays.values())
+    out, off = {}, 0
+    for k, a in arrays.items():
+        out[k] = np.frombuffer(frame, a.dtype, a.size, off).reshape(a.shape)
+        off += a.nbytes
+    return out
 
 
 def run_size(name: str, n: int, repeats: int) -> dict[str, Any]:
@@ -64,13 +92,16 @@ def run_size(name: str, n: int, repeats: int) -> dict[str, Any]:
                for k, v in params.items()} for _ in range(n)]
     weights = [float(100 + 7 * i) for i in range(n)]
     nbytes = sum(a.nbytes for a in params.values())
-    a, b = plain_round(params, deltas, weights), blocked_round(params, deltas, weights)
-    same = all(np.array_equal(a[k].view(np.uint8), b[k].view(np.uint8)) for k in a)
-    times: dict[str, list[float]] = {"plain": [], "blocked": [], "memcpy": []}
+    frames = [received(d) for d in deltas]
+    a = plain_round(params, deltas, weights)
+    b, c = blocked_round(params, deltas, weights), server_round(params, frames, weights)
+    same = all(np.array_equal(a[k].view(np.uint8), r[k].view(np.uint8)) for k in a for r in (b, c))
+    times: dict[str, list[float]] = {"plain": [], "blocked": [], "server": [], "memcpy": []}
     for _ in range(repeats):
-        for label, fn in (("plain", plain_round), ("blocked", blocked_round)):
+        for label, fn, ds in (("plain", plain_round, deltas), ("blocked", blocked_round, deltas),
+                              ("server", server_round, frames)):
             t0 = time.perf_counter()
-            fn(params, deltas, weights)
+            fn(params, ds, weights)
             times[label].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         for d in deltas:
@@ -79,8 +110,10 @@ def run_size(name: str, n: int, repeats: int) -> dict[str, Any]:
         times["memcpy"].append(time.perf_counter() - t0)
     med = {k: median(v) for k, v in times.items()}
     return {"model": name, "model_mb": nbytes / 1e6, "clients": n, "bit_identical": same,
-            "plain_s": med["plain"], "blocked_s": med["blocked"], "memcpy_s": med["memcpy"],
-            "speedup": med["plain"] / med["blocked"], "repeats": repeats}
+            "plain_s": med["plain"], "blocked_s": med["blocked"], "server_s": med["server"],
+            "memcpy_s": med["memcpy"], "speedup": med["plain"] / med["blocked"],
+            "server_speedup": med["plain"] / med["server"], "threads": aggregate.THREADS,
+            "window": aggregate.WINDOW, "repeats": repeats}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -99,13 +132,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         pass
     result: dict[str, Any] = {"machine": machine(), "rows": []}
     print(f"# {result['machine']}")
-    print(f"{'model':<6}{'MB':>7}{'N':>4}{'plain s':>10}{'blocked s':>11}{'speedup':>9}"
-          f"{'memcpy s':>10}  same bits")
+    print(f"# server: {aggregate.THREADS} threads, window {aggregate.WINDOW}")
+    print(f"{'model':<6}{'MB':>7}{'N':>4}{'plain s':>10}{'blocked s':>11}{'server s':>10}"
+          f"{'× plain':>9}{'memcpy s':>10}  same bits")
     for name in [s for s in args.sizes.split(",") if s]:
         row = run_size(name, args.clients, args.repeats)
         result["rows"].append(row)
         print(f"{name:<6}{row['model_mb']:>7.2f}{row['clients']:>4}{row['plain_s']:>10.4f}"
-              f"{row['blocked_s']:>11.4f}{row['speedup']:>9.2f}{row['memcpy_s']:>10.4f}"
+              f"{row['blocked_s']:>11.4f}{row['server_s']:>10.4f}{row['server_speedup']:>9.2f}"
+              f"{row['memcpy_s']:>10.4f}"
               f"  {row['bit_identical']}", flush=True)
     return save_json(result, args.json)
 

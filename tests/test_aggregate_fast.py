@@ -33,7 +33,8 @@ def _reference_mean(items: list[tuple[dict[str, np.ndarray], float]]) -> dict[st
             else:
                 sums[k] = np.asarray(a, dtype=np.float64) * w
         total += w
-    return {k: (s / total).astype(items[0][0][k].dtype, copy=False) for k, s in sums.items()}
+    return {k: (s * (1.0 / total)).astype(items[0][0][k].dtype, copy=False)
+            for k, s in sums.items()}
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64, np.float16])
@@ -126,3 +127,97 @@ def test_apply_mean_refuses_what_apply_delta_refuses() -> None:
         acc.apply_mean({"v": np.zeros(3, np.float32)})
     with pytest.raises(ValueError, match="shape"):
         acc.apply_mean({"w": np.zeros(4, np.float32)})
+
+
+def _received(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The arrays as the codec decodes them: read-only views of one ``bytes`` frame."""
+    frame = b"".join(np.ascontiguousarray(a).tobytes() for a in arrays.values())
+    out, off = {}, 0
+    for k, a in arrays.items():
+        out[k] = np.frombuffer(frame, a.dtype, a.size, off).reshape(a.shape)
+        off += a.nbytes
+    return out
+
+
+@pytest.mark.parametrize("window", [1, 2, 4])
+@pytest.mark.parametrize("count", [1, 2, 3, 4, 5, 9])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.float16])
+def test_kept_contributions_give_the_same_bits(window: int, count: int, dtype: type) -> None:
+    rng = np.random.default_rng(100 + count)
+    items = [(_received(_arrays(rng, dtype)), float(w))
+             for w in rng.integers(1, 500, size=count)]
+    params = {k: (rng.standard_normal(a.shape) * 5).astype(np.float32)
+              for k, a in items[0][0].items()}
+    acc = WeightedMeanAccumulator(window)
+    for arrays, w in items:
+        acc.add(arrays, w)
+        assert len(acc._pending) <= window - 1  # never more than window - 1 kept
+    if window > 1 and count < window:
+        assert not acc._sum  # nothing folded: no model-sized sums at all
+    want = _reference_mean(items)
+    for _ in range(2):  # mean and apply_mean leave it usable, and agree
+        got = acc.mean()
+        for k in want:
+            assert np.array_equal(_bits(got[k]), _bits(want[k])), k
+        new = acc.apply_mean(params, 1.0)
+        ref = apply_delta(params, want, 1.0)
+        for k in ref:
+            assert np.array_equal(_bits(new[k]), _bits(ref[k])), k
+
+
+def test_mutable_inputs_are_folded_in_at_once() -> None:
+    rng = np.random.default_rng(5)
+    a, b = (rng.standard_normal(B + 3).astype(np.float32) for _ in range(2))
+    want = _reference_mean([({"x": a}, 2.0), ({"x": b}, 3.0)])
+    x = a.copy()
+    acc = WeightedMeanAccumulator()
+    acc.add({"x": x}, 2.0)
+    assert not acc._pending  # a writable array may change after add: not kept
+    x[:] = np.nan
+    acc.add({"x": b}, 3.0)
+    ro = b.copy()
+    ro.flags.writeable = False  # read-only, but not a bytes object's: it can be made writable
+    acc2 = WeightedMeanAccumulator()
+    acc2.add({"x": ro[:]}, 1.0)
+    assert not acc2._pending
+    assert np.array_equal(acc.mean()["x"], want["x"])
+
+
+@pytest.mark.parametrize("lr", [1.0, 0.5])
+def test_the_loops_give_the_same_bits_on_any_number_of_threads(
+    monkeypatch: pytest.MonkeyPatch, lr: float
+) -> None:
+    rng = np.random.default_rng(9)
+    shapes = {"big": (aggregate._PAR_MIN + 12345,), "m": (700, 513), "s": ()}
+    items = [({k: (rng.standard_normal(s) * 4).astype(np.float32) for k, s in shapes.items()},
+              float(w)) for w in (7, 1, 30, 2, 11)]
+    params = {k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items()}
+    outs = []
+    for threads in (1, 2, 3):
+        monkeypatch.setattr(aggregate, "THREADS", threads)
+        for keep in (False, True):
+            acc = WeightedMeanAccumulator()
+            for arrays, w in items:
+                acc.add(_received(arrays) if keep else arrays, w)
+            outs.append((acc.mean(), acc.apply_mean(params, lr)))
+    want = _reference_mean(items)
+    ref = apply_delta(params, want, lr)
+    for mean, new in outs:
+        for k in want:
+            assert np.array_equal(_bits(mean[k]), _bits(want[k])), k
+            assert np.array_equal(_bits(new[k]), _bits(ref[k])), k
+
+
+def test_plain_update_matches_float64_at_extreme_exponents() -> None:
+    """With lr 1, apply_mean adds in float32; it must round as the float64 update does."""
+    rng = np.random.default_rng(13)
+    n = 4 * B
+    exps = rng.integers(-149, 100, size=n)  # subnormals to near overflow
+    p = (rng.choice([-1.0, 1.0], n) * rng.random(n) * 2.0 ** exps).astype(np.float32)
+    d = (rng.choice([-1.0, 1.0], n) * rng.random(n)
+         * 2.0 ** np.minimum(exps + rng.integers(-30, 30, size=n), 125)).astype(np.float32)
+    acc = WeightedMeanAccumulator()
+    acc.add({"w": d}, 3.0)
+    got = acc.apply_mean({"w": p}, 1.0)["w"]
+    want = apply_delta({"w": p}, acc.mean(), 1.0)["w"]
+    assert np.array_equal(_bits(got), _bits(want))
