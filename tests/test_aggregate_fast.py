@@ -221,3 +221,20 @@ def test_plain_update_matches_float64_at_extreme_exponents() -> None:
     got = acc.apply_mean({"w": p}, 1.0)["w"]
     want = apply_delta({"w": p}, acc.mean(), 1.0)["w"]
     assert np.array_equal(_bits(got), _bits(want))
+
+
+def test_all_accumulators_together_keep_at_most_window_minus_one_contributions() -> None:
+    rng = np.random.default_rng(21)
+    one = {"w": rng.standard_normal(1000).astype(np.float32)}
+    items = [_received(one) for _ in range(6)]
+    accs = [WeightedMeanAccumulator() for _ in range(3)]  # one per cluster, say
+    for k, arrays in enumerate(items):
+        accs[k % 3].add(arrays, 1.0)
+        kept = sum(len(a._pending) for a in accs)
+        assert kept <= aggregate.WINDOW - 1  # the process-wide bound, not 3 x (WINDOW - 1)
+        assert aggregate._kept_bytes == kept * one["w"].nbytes
+    assert accs[0]._sum  # its second contribution was over the bound: both folded
+    for a in accs:  # every result is still the plain mean
+        assert np.array_equal(a.mean()["w"], _reference_mean([(one, 1.0), (one, 1.0)])["w"])
+    assert aggregate._kept_bytes == 0  # a finished round counts nothing
+    del accs

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import os
 import threading
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -72,6 +73,35 @@ THREADS = _default_threads()
 """Threads the fused loops split a large model across (numpy releases the GIL in its loops):
 ``min(4, cores)``, or ``KCFED_AGG_THREADS``. Each element is computed the same way whatever the
 split, so the bits do not depend on it."""
+
+_kept_lock = threading.Lock()
+_kept_bytes = 0  # what all accumulators of the process keep unfolded
+_kept_sizes: Counter[int] = Counter()  # the sizes of the contributions they keep
+
+
+def _reserve(nbytes: int) -> bool:
+    """Count a contribution of ``nbytes`` as kept if all kept ones stay within ``WINDOW - 1``
+    times the largest of them: the bound holds across accumulators (one per cluster)."""
+    global _kept_bytes
+    with _kept_lock:
+        largest = max(nbytes, max(_kept_sizes, default=0))
+        if _kept_bytes + nbytes > (WINDOW - 1) * largest:
+            return False
+        _kept_bytes += nbytes
+        _kept_sizes[nbytes] += 1
+        return True
+
+
+def _release(sizes: list[int]) -> None:
+    global _kept_bytes
+    if sizes:
+        with _kept_lock:
+            for n in sizes:
+                _kept_bytes -= n
+                _kept_sizes[n] -= 1
+                if _kept_sizes[n] <= 0:
+                    del _kept_sizes[n]
+
 
 _PAR_MIN = 8 * _BLOCK  # below this many elements a loop runs on the calling thread
 _pool: ThreadPoolExecutor | None = None
@@ -198,15 +228,17 @@ class WeightedMeanAccumulator:
     views of a ``bytes`` object) are kept, up to :data:`WINDOW`, and folded into the sums
     together: one pass over the sums for several contributions. A round's last ones are folded
     straight into :meth:`mean` or :meth:`apply_mean`, and a round that never reaches the window
-    (two clients) allocates no sums at all. So the accumulator holds at most ``WINDOW - 1``
-    received deltas besides its sums. Any other input is folded in at once, as it may change
-    after :meth:`add` returns.
+    (two clients) allocates no sums at all. All the accumulators of a process together keep at
+    most ``WINDOW - 1`` times the largest contribution (one per cluster share that, they do not
+    each keep their own); past it a contribution is folded in at once. Any other input is also
+    folded in at once, as it may change after :meth:`add` returns.
     """
 
     def __init__(self, window: int = WINDOW) -> None:
         self.window = max(1, int(window))
         self._sum: dict[str, np.ndarray] = {}
         self._pending: list[tuple[dict[str, np.ndarray], float]] = []
+        self._kept: list[int] = []  # sizes of ``_pending`` counted against the process's bound
         self._shapes: dict[str, tuple[int, ...]] = {}
         self._dtypes: dict[str, np.dtype] = {}
         self.weight_sum = 0.0
@@ -230,16 +262,31 @@ class WeightedMeanAccumulator:
                     raise ValueError(
                         f"{name}: shape {np.shape(a)} differs from {self._shapes[name]}")
         flat = {name: _flat(np.asarray(a)) for name, a in arrays.items()}
+        nbytes = sum(a.nbytes for a in flat.values())
+        keep = (len(self._pending) < self.window - 1
+                and all(_frozen(np.asarray(a)) for a in arrays.values()) and _reserve(nbytes))
         self._pending.append((flat, float(weight)))
         self.weight_sum += float(weight)
         self.count += 1
-        keep = self.window > 1 and all(_frozen(np.asarray(a)) for a in arrays.values())
-        if not keep or len(self._pending) >= self.window:
+        if keep:
+            self._kept.append(nbytes)
+        else:
             self._fold()
+
+    def _unkeep(self) -> None:
+        kept, self._kept = self._kept, []
+        _release(kept)
+
+    def __del__(self) -> None:
+        try:
+            self._unkeep()
+        except Exception:  # interpreter shutdown: the module may be gone
+            pass
 
     def _fold(self) -> None:
         """Fold the kept contributions into the float64 sums (allocated on the first fold)."""
         pend, self._pending = self._pending, []
+        self._unkeep()
         if not pend:
             return
         first = not self._sum
@@ -271,8 +318,10 @@ class WeightedMeanAccumulator:
     def _settle(self) -> None:
         if self.count == 0:
             raise ValueError("no contributions to average")
-        if self._sum:  # one fold already: the rest joins the sums (else they stay kept)
+        if self._sum:  # one fold already: the rest joins the sums
             self._fold()
+        else:  # the kept ones stay for the result, no longer counted: the round is over
+            self._unkeep()
 
     def mean(self) -> Arrays:
         """The weighted mean, in each array's original dtype."""
