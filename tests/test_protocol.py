@@ -302,3 +302,50 @@ def test_encode_reserved_gives_the_bytes_of_encode_once_its_views_are_filled() -
     same = np.ones(3, np.float32)
     with pytest.raises(ValueError, match="its own object"):
         encode_reserved(msg.model_copy(update={"models": {"m": {"x": same, "y": same}}}))
+
+
+def test_encode_parts_cover_the_frame_of_encode_bit_for_bit() -> None:
+    from kcfed.protocol.codec import empty_backed, encode_parts
+
+    rng = np.random.default_rng(8)
+    backed = empty_backed((33, 5), np.float32)
+    backed[...] = rng.standard_normal((33, 5))
+    arrays = {"backed": backed, "plain": rng.standard_normal(77).astype(np.float64),
+              "z": np.zeros(0, np.int8), "s": np.asarray(3, np.int64),
+              "strided": rng.standard_normal((6, 8)).astype(np.float32)[:, ::2],
+              "view": backed[1:], "end": np.zeros((0, 3), np.float32)}
+    msg = Task(task_id="t", server_round=1, op="fit", models={"m": arrays}, timeout_s=5)
+    size, parts = encode_parts(msg)
+    want = encode(msg)
+    assert size == len(want)
+    buf, pos = bytearray(size), 0
+    for off, chunk in parts:
+        assert off >= pos  # in order, never overlapping
+        data = chunk if isinstance(chunk, (bytes, bytearray)) else chunk.tobytes()
+        buf[off : off + len(data)] = data
+        pos = off + len(data)
+    assert bytes(buf) == want
+    # the backed array is handed over as its own bytearray, the others are not
+    assert any(c is backed.base.base.obj for _, c in parts)
+    assert not any(isinstance(c, bytearray) and len(c) == arrays["view"].nbytes for _, c in parts)
+    assert empty_backed((0, 4), np.float32).shape == (0, 4)
+
+
+def test_shared_memory_message_gives_the_frame_of_encode() -> None:
+    from kcfed.protocol.codec import empty_backed
+    from kcfed.protocol.transport import ShmPayloads
+
+    big = empty_backed((600_000,), np.float32)
+    big[...] = np.arange(big.size, dtype=np.float32)
+    msg = Task(task_id="t", server_round=2, op="fit", timeout_s=5,
+               models={"m": {"w": big, "b": np.ones(9, np.float16)}})
+    shm = ShmPayloads()
+    payload = shm.message(msg)
+    if shm.enabled and shm.used:
+        assert payload.to_bytes() == encode(msg)
+    else:  # no shared memory on this machine: the plain frame
+        assert payload == encode(msg)
+    small = Task(task_id="t", server_round=2, op="fit", timeout_s=5,
+                 models={"m": {"b": np.ones(9, np.float16)}})
+    assert ShmPayloads().message(small) == encode(small)  # below min_bytes: a plain frame
+    assert ShmPayloads(False).message(msg) == encode(msg)

@@ -50,7 +50,16 @@ DEFAULT_MAX_MESSAGE_BYTES = 512 * 1024 * 1024
 MAX_HEAD_BYTES = 16 * 1024 * 1024
 _HEADER = struct.Struct("<4sI")
 
-__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "MAGIC", "decode", "encode", "encode_reserved", "peek_kind"]
+__all__ = [
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "MAGIC",
+    "decode",
+    "empty_backed",
+    "encode",
+    "encode_parts",
+    "encode_reserved",
+    "peek_kind",
+]
 
 
 def _align(n: int) -> int:
@@ -110,6 +119,68 @@ def encode(msg: pydantic.BaseModel) -> bytes:
 _new_bytearray = ctypes.pythonapi.PyByteArray_FromStringAndSize
 _new_bytearray.restype = ctypes.py_object
 _new_bytearray.argtypes = [ctypes.c_void_p, ctypes.c_ssize_t]
+
+Chunk = bytes | bytearray | np.ndarray
+
+
+def empty_backed(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+    """An uninitialised, writable C-ordered array whose memory is a ``bytearray`` of exactly its
+    bytes. :func:`encode_parts` hands such an array's ``bytearray`` over as it is, so a result
+    computed into one (the server's new parameters) reaches zenoh's shared memory in one copy,
+    not two. Fill every element before use."""
+    dt = np.dtype(dtype)
+    count = 1
+    for d in shape:
+        count *= int(d)
+    if count == 0:
+        return np.empty(shape, dt)
+    return np.frombuffer(_new_bytearray(None, count * dt.itemsize), dtype=dt).reshape(shape)
+
+
+def _backing(a: np.ndarray) -> bytes | bytearray | None:
+    """The ``bytes``/``bytearray`` holding exactly ``a``'s bytes in C order, if there is one."""
+    root: Any = a
+    while isinstance(root, np.ndarray):
+        root = root.base
+    if isinstance(root, memoryview):  # numpy reaches a bytearray through one
+        root = root.obj
+    if not isinstance(root, (bytes, bytearray)) or len(root) != a.nbytes:
+        return None
+    if not a.flags.c_contiguous:
+        return None
+    if np.frombuffer(root, np.uint8).ctypes.data != a.ctypes.data:
+        return None
+    return root
+
+
+def encode_parts(msg: pydantic.BaseModel) -> tuple[int, list[tuple[int, Chunk]]]:
+    """The frame :func:`encode` would build, as ``(size, [(offset, chunk), ...])``, uncopied.
+
+    The chunks cover the frame in order: header and head, zero padding, and each array as the
+    ``bytes``/``bytearray`` that holds exactly its bytes (an array from :func:`empty_backed`, or
+    one decoded alone from a frame), else the array itself (C-ordered). Writing every chunk at
+    its offset into a buffer of ``size`` bytes gives ``encode(msg)`` bit for bit (tested): a
+    transport writes them straight into shared memory, one copy instead of ``encode``'s join and
+    then a copy of the frame.
+    """
+    head, arrays, end = _head(msg)
+    parts: list[tuple[int, Chunk]] = [(0, head)]
+    if not arrays:
+        return len(head), parts
+    base = _align(len(head))
+    pos = len(head)
+    for _, a, off in arrays:
+        if not a.nbytes:
+            continue
+        start = base + off
+        if start > pos:
+            parts.append((pos, bytes(start - pos)))
+        backing = _backing(a)
+        parts.append((start, backing if backing is not None else a))
+        pos = start + a.nbytes
+    if base + end > pos:  # only zero-size arrays after the last bytes
+        parts.append((pos, bytes(base + end - pos)))
+    return base + end, parts
 
 
 def encode_reserved(msg: pydantic.BaseModel) -> tuple[bytearray, dict[int, np.ndarray]]:

@@ -32,7 +32,7 @@ from typing import Any, Literal, Protocol
 import zenoh
 
 from kcfed.errors import ProtocolError
-from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode
+from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode, encode, encode_parts
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.messages import Reply, first_nonfinite
 
@@ -267,18 +267,24 @@ class ShmPayloads:
             self.pool_bytes = size
         return self._provider
 
+    def _alloc(self, n: int) -> Any:
+        """A shared-memory buffer of ``n`` bytes, or ``None`` (counted as a fallback)."""
+        with self._lock:
+            provider = self._pool(n)
+            if provider is None or n > self.pool_bytes:
+                self.fallbacks += 1
+                return None
+            return provider.alloc(n, policy=zenoh.shm.GarbageCollect())
+
     def payload(self, frame: bytes | bytearray | memoryview) -> Any:
         """A ``zenoh.ZBytes`` in shared memory holding ``frame``, or ``frame`` itself."""
         n = len(frame)
         if not self.enabled or n < self.min_bytes:
             return frame
         try:
-            with self._lock:
-                provider = self._pool(n)
-                if provider is None or n > self.pool_bytes:
-                    self.fallbacks += 1
-                    return frame
-                buf = provider.alloc(n, policy=zenoh.shm.GarbageCollect())
+            buf = self._alloc(n)
+            if buf is None:
+                return frame
             buf[0:n] = frame if not isinstance(frame, memoryview) else bytes(frame)
             self.used += 1
             return zenoh.ZBytes(buf)
@@ -286,6 +292,28 @@ class ShmPayloads:
             self.fallbacks += 1
             log.debug("frame of %d bytes not put through shared memory: %r", n, exc)
             return frame
+
+    def message(self, msg: Any) -> Any:
+        """``msg`` encoded as :meth:`payload` would put it, written into shared memory chunk by
+        chunk (:func:`~kcfed.protocol.codec.encode_parts`: an array backed by a ``bytearray`` of
+        its own is copied once, straight in); ``encode(msg)`` when it is small or shared memory
+        is not available."""
+        size, parts = encode_parts(msg)
+        if not self.enabled or size < self.min_bytes:
+            return encode(msg)
+        try:
+            buf = self._alloc(size)
+        except Exception as exc:
+            self.fallbacks += 1
+            log.debug("no shared memory for a %d-byte frame: %r", size, exc)
+            buf = None
+        if buf is None:
+            return encode(msg)
+        for off, chunk in parts:  # ZShmMut takes only bytes/bytearray
+            data = chunk if isinstance(chunk, (bytes, bytearray)) else chunk.tobytes()
+            buf[off : off + len(data)] = data
+        self.used += 1
+        return zenoh.ZBytes(buf)
 
 
 _SHARED: ShmPayloads | None = None
@@ -369,6 +397,11 @@ class ZenohServerTransport:
         """The frame as it will be put: copied into shared memory once if large (reusable)."""
         payload = self.shm.payload(frame)
         return bytes(payload) if isinstance(payload, memoryview) else payload
+
+    def prepare_message(self, msg: Any) -> Any:
+        """:meth:`prepare` of ``encode(msg)``, without building the frame first when it goes
+        through shared memory (:meth:`ShmPayloads.message`)."""
+        return self.shm.message(msg)
 
     def send_many(self, client_ids: Sequence[str], frame: Any) -> None:
         """Send one frame, or a :meth:`prepare`-d one, to several clients (one SHM copy)."""

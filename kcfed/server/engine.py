@@ -448,6 +448,15 @@ class RoundEngine:
         groups: list[_Group] = []
         waiting: deque[tuple[int, str]] = deque()  # (group, client) not sent yet
         prepare = getattr(self.transport, "prepare", None)
+        prepare_message = getattr(self.transport, "prepare_message", None)
+
+        def payload_of(msg: Task) -> Any:  # once per group, however many clients receive it
+            if callable(prepare_message):  # straight into shared memory when it can
+                return prepare_message(msg)
+            frame = encode(msg)
+            # one copy into shared memory for the whole group, whenever its clients get it
+            return prepare(frame) if callable(prepare) else frame
+
         for t in tasks:
             task_id = f"r{server_round}-{t.op}-{uuid.uuid4().hex[:12]}"
             task_ids.append(task_id)
@@ -459,10 +468,7 @@ class RoundEngine:
                 config=dict(t.config),
                 timeout_s=self.round_timeout,
             )
-            frame = encode(msg)  # once per group, however many clients receive it
-            # one copy into shared memory for the whole group, whenever its clients get it
-            payload = prepare(frame) if callable(prepare) else frame
-            del frame
+            payload = payload_of(msg)
             sent = {
                 m: {n: (tuple(a.shape), a.dtype.str) for n, a in arrays.items()}
                 for m, arrays in msg.models.items()
@@ -509,8 +515,8 @@ class RoundEngine:
                 if hold:
                     self.holds += len(targets)
                     if group.held_payload is None:  # the same task, asking to hold the answer
-                        held = encode(group.msg.model_copy(update={"hold_reply": True}))
-                        group.held_payload = prepare(held) if callable(prepare) else held
+                        held = group.msg.model_copy(update={"hold_reply": True})
+                        group.held_payload = payload_of(held)
                 send(targets, group.held_payload if hold else group.payload)
             for g in list(unsent):
                 if unsent[g] == 0:  # every client of the group has it: let its frames go

@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from kcfed.protocol.codec import empty_backed
+
 Arrays = dict[str, np.ndarray]
 
 __all__ = [
@@ -365,7 +367,7 @@ class WeightedMeanAccumulator:
         jobs: list[tuple[int, _Job]] = []
         for name in self._shapes:
             p, mdt = params[name], self._dtypes[name]
-            res = out[name] = np.empty(p.shape, dtype=p.dtype)
+            res = out[name] = empty_backed(p.shape, p.dtype)
             rf, pf = res.reshape(-1), _flat(p)
             plain = lr == 1.0 and p.dtype == mdt and mdt in (np.float32, np.float64)
 
@@ -418,7 +420,7 @@ def apply_delta(
         p = params[name]
         if np.shape(d) != p.shape:
             raise ValueError(f"{name}: delta shape {np.shape(d)} differs from {p.shape}")
-        res = np.empty(p.shape, dtype=p.dtype)
+        res = empty_backed(p.shape, p.dtype)
         rf, pf, df = res.reshape(-1), _flat(p), _flat(np.asarray(d))
         for i, j in _blocks(rf.size):
             t = tmp[: j - i]
