@@ -15,6 +15,11 @@ should grow by a few model sizes, not by one model per client. ``joined MB`` is 
 ``RssAnon`` when the last client has connected, before the first round: what the sessions
 cost by themselves. ``--max-inflight-mb`` is the server's budget of replies in flight (default
 ``auto``; ``0``: none, every reply at once, as before protocol 2's held replies).
+
+``--router`` puts a zenoh router between them (``kcfed-router``, its own process, as in
+``deploy/``): the server and every client connect to it, so the server has one session whatever
+the number of clients, and the router holds the clients' sessions. The router's peak
+``RssAnon`` (sampled every 50 ms by this script) is reported beside the server's.
 """
 
 from __future__ import annotations
@@ -60,9 +65,12 @@ def _server(args: argparse.Namespace) -> None:
     before = _self_hwm()
     anon = _AnonPeak()
     joined = ReadyLog(args.n, _self_anon).attach()  # RssAnon once all clients are connected
+    where: dict[str, Any] = (
+        {"connect": [f"tcp/127.0.0.1:{args.port}"], "listen": [], "mode": "client"}
+        if args.router else {"listen": [f"tcp/127.0.0.1:{args.port}"], "mode": "router"})
     run_server(FedAvg(initial_parameters=init, evaluate_every=0), num_rounds=args.rounds + 1,
                min_clients=args.n, round_timeout=600, join_timeout=args.join_timeout,
-               listen=[f"tcp/127.0.0.1:{args.port}"], mode="router", on_record=on_record,
+               on_record=on_record, **where,
                max_parallel=args.max_parallel or None, zenoh_overrides=json.loads(args.zenoh),
                max_inflight_bytes=parse_inflight_mb(args.max_inflight_mb))
     anon.stop()
@@ -93,11 +101,52 @@ class _AnonPeak:
         self._thread.join()
 
 
-def _self_anon() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
+def _self_anon(pid: int | str = "self") -> float:
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return float("nan")
+    for line in text.splitlines():
         if line.startswith("RssAnon:"):
             return float(line.split()[1]) / 1024
     return float("nan")
+
+
+class _PeerPeak(threading.Thread):
+    """Samples another process's ``RssAnon`` every 50 ms; keeps the first and the peak."""
+
+    def __init__(self, pid: int) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.first, self.peak = pid, float("nan"), 0.0
+        self._done = threading.Event()
+        self.start()
+
+    def run(self) -> None:
+        while not self._done.is_set():
+            v = _self_anon(self.pid)
+            if v == v:  # not NaN
+                self.first = v if self.first != self.first else self.first
+                self.peak = max(self.peak, v)
+            self._done.wait(0.05)
+
+    def stop(self) -> None:
+        self._done.set()
+        self.join()
+
+
+def _wait_port(port: int, proc: Any, timeout: float) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the router exited with {proc.returncode}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise RuntimeError(f"nothing listens on port {port} after {timeout} s")
 
 
 def _self_hwm() -> float:
@@ -145,17 +194,27 @@ def _host(args: argparse.Namespace) -> None:
 def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
               zenoh: str = "{}", join_timeout: float = 240.0,
               client_shm: bool = False, max_parallel: int = 0,
-              server_zenoh: str = "{}", max_inflight_mb: str = "auto") -> dict[str, Any]:
-    """One swarm of ``n`` clients in ``hosts`` processes; timings and the server's memory."""
+              server_zenoh: str = "{}", max_inflight_mb: str = "auto",
+              router: bool = False) -> dict[str, Any]:
+    """One swarm of ``n`` clients in ``hosts`` processes; timings and the server's memory (and
+    the router's, with ``router``: everybody connects to a ``kcfed-router`` in between)."""
     port, out = _free_port(), workdir / f"swarm-{n}.json"
     procs = _Procs(workdir)
+    sampler: _PeerPeak | None = None
     try:
+        if router:
+            rproc = procs.start("router", [
+                sys.executable, "-c", "from kcfed.router import main; main()",
+                "-l", f"tcp/127.0.0.1:{port}",
+            ])  # fmt: skip
+            _wait_port(port, rproc, 60)
+            sampler = _PeerPeak(rproc.pid)
         server = procs.start("server", [
             sys.executable, __file__, "--role", "server", "--port", str(port), "--n", str(n),
             "--size", str(size), "--rounds", str(rounds), "--out", str(out),
             "--join-timeout", str(join_timeout), "--max-parallel", str(max_parallel),
             "--max-inflight-mb", str(max_inflight_mb),
-            "--zenoh", server_zenoh,
+            "--zenoh", server_zenoh, *(["--router"] if router else []),
         ])  # fmt: skip
         hosts = max(1, min(hosts, n))
         per = -(-n // hosts)
@@ -170,6 +229,8 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
             ])  # fmt: skip
         _wait(server, 1800, procs, "server")
     finally:
+        if sampler is not None:
+            sampler.stop()
         procs.stop()
     rec = json.loads(out.read_text())
     stamps = rec["stamps"]
@@ -188,6 +249,9 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
         "server_peak_anon_mb": rec["anon_peak_mb"],
         "server_joined_anon_mb": rec["anon_joined_mb"],
         "held_replies_per_round": rec["held_replies"],
+        "router": router,
+        "router_start_anon_mb": sampler.first if sampler else None,
+        "router_peak_anon_mb": sampler.peak if sampler else None,
     }
 
 
@@ -209,6 +273,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                          "one router stops accepting sessions at ~350 shared-memory peers)")
     ap.add_argument("--join-timeout", type=float, default=240.0,
                     help="seconds the server waits for the whole swarm")
+    ap.add_argument("--router", action="store_true",
+                    help="server and clients connect to a kcfed-router in between (deploy/)")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--role", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -227,9 +293,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     result: dict[str, Any] = {"machine": machine(), "rows": []}
     print(f"# {result['machine']}")
     print(f"# server's budget of replies in flight: {args.max_inflight_mb} MiB;"
-          f" max_parallel {args.max_parallel or 'all'}")
+          f" max_parallel {args.max_parallel or 'all'}"
+          f"{'; through a kcfed-router' if args.router else ''}")
     print(f"{'clients':>8}{'hosts':>6}{'model MB':>9}{'1st round s':>12}{'s/round':>9}"
-          f"{'peak RSS MB':>12}{'joined MB':>10}{'anon MB':>9}{'anon vs 2':>10}{'x model':>8}")
+          f"{'peak RSS MB':>12}{'joined MB':>10}{'anon MB':>9}{'anon vs 2':>10}{'x model':>8}"
+          + (f"{'router MB':>10}" if args.router else ""))
     base = None
     with tempfile.TemporaryDirectory(prefix="kcfed-scale-") as tmp:
         for n in (int(x) for x in args.clients.split(",")):
@@ -238,7 +306,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             try:
                 row = run_swarm(n, args.hosts, args.size, args.rounds, work, args.zenoh,
                                 args.join_timeout, args.client_shm, args.max_parallel,
-                                args.server_zenoh, args.max_inflight_mb)
+                                args.server_zenoh, args.max_inflight_mb, args.router)
             except RuntimeError as exc:  # e.g. not every client could join: report it
                 row = {"clients": n, "error": str(exc)[-1500:]}
                 result["rows"].append(row)
@@ -253,7 +321,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   f"{row['server_peak_rss_mb']:>12.1f}"
                   f"{row['server_joined_anon_mb'] or float('nan'):>10.1f}"
                   f"{row['server_peak_anon_mb']:>9.1f}"
-                  f"{row['growth_mb']:>10.1f}{row['growth_models']:>8.1f}", flush=True)
+                  f"{row['growth_mb']:>10.1f}{row['growth_models']:>8.1f}"
+                  + (f"{row['router_peak_anon_mb']:>10.1f}" if args.router else ""), flush=True)
     return save_json(result, args.json)
 
 

@@ -273,6 +273,15 @@ def test_scale_bench_runs() -> None:
 
 
 @pytest.mark.slow
+def test_scale_bench_runs_through_a_router() -> None:
+    res = scale.main(["--clients", "3", "--hosts", "2", "--rounds", "1", "--size", "20000",
+                      "--router"])
+    _ok(res["rows"], "s_per_round")
+    (row,) = res["rows"]
+    assert row["router"] and row["router_peak_anon_mb"] > 0
+
+
+@pytest.mark.slow
 def test_zenoh_sessions_bench_runs(tmp_path: Path) -> None:
     res = zenoh_sessions.main(["--clients", "3", "--size", "70000", "--par", "2",
                                "--json", str(tmp_path / "z.json")])
