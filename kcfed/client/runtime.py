@@ -22,6 +22,7 @@ import json
 import logging
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -127,14 +128,18 @@ def handle_task(client: Any, task: Task, client_id: str) -> Reply:
     return reply.model_copy(update={"results": results})
 
 
-def answer_task(client: Any, task: Task, client_id: str) -> bytes | bytearray:
+def answer_task(
+    client: Any, task: Task, client_id: str,
+    into: Callable[[int], memoryview | None] | None = None,
+) -> bytes | bytearray | memoryview:
     """:func:`handle_task`, encoded: the frame to send. A fit's deltas are computed straight
     into the frame (:func:`kcfed.protocol.codec.encode_reserved`), not into arrays that are then
-    copied in: the same bytes, two model-sized memory passes fewer."""
+    copied in: the same bytes, two model-sized memory passes fewer. ``into`` may give the buffer
+    to build that frame in (a lane slot, the transport's ``reply_buffer``)."""
     reply, pending = _run(client, task, client_id)
     if not pending:
         return encode(reply)
-    frame, views = encode_reserved(reply)
+    frame, views = encode_reserved(reply, into)
     for r in reply.results.values():
         for old in r.arrays.values():
             _delta(pending[id(old)], old, views[id(old)])
@@ -158,7 +163,12 @@ class HeldReplies:
     def __len__(self) -> int:
         return len(self._held)
 
-    def answer(self, client: Any, task: Task, client_id: str) -> bytes | bytearray:
+    def answer(
+        self, client: Any, task: Task, client_id: str,
+        into: Callable[[int], memoryview | None] | None = None,
+    ) -> bytes | bytearray | memoryview:
+        """The frame to send for ``task``; ``into`` as for :func:`answer_task` (not used for an
+        answer that may be kept: a kept answer lives in its own memory)."""
         now = time.monotonic()
         for tid, (_, rnd, expires) in list(self._held.items()):
             if expires < now or rnd < task.server_round:
@@ -173,7 +183,7 @@ class HeldReplies:
                 error="no answer is held for this task (it expired or was never computed)",
             ))  # fmt: skip
         t0 = time.monotonic()
-        frame = answer_task(client, task, client_id)
+        frame = answer_task(client, task, client_id, None if task.hold_reply else into)
         if not task.hold_reply or len(frame) < HOLD_MIN_BYTES:
             return frame
         self._held[task.task_id] = (frame, task.server_round, now + task.timeout_s)
@@ -223,8 +233,10 @@ class ClientLoop:
         self._warn(reason, msg, *args)
 
     def _hello(self) -> None:
+        offer = getattr(self.transport, "lane_offer", None)
         msg = Hello(
-            client_id=self.client_id, properties=self.properties, software=f"kcfed {__version__}"
+            client_id=self.client_id, properties=self.properties, software=f"kcfed {__version__}",
+            **(offer() if callable(offer) else {}),
         )
         self.transport.send_hello(encode(msg))
 
@@ -304,7 +316,9 @@ class ClientLoop:
                 return False
             log.info("round %d: %s%s", msg.server_round, msg.op,
                      " (upload)" if msg.upload else " (hold)" if msg.hold_reply else "")
-            self.transport.send_reply(self.held.answer(self.client, msg, self.client_id))
+            into = getattr(self.transport, "reply_buffer", None)
+            self.transport.send_reply(self.held.answer(self.client, msg, self.client_id,
+                                                       into if callable(into) else None))
             if not msg.upload:
                 self.tasks_done += 1
         elif isinstance(msg, Status):

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import ctypes
 import struct
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -183,7 +184,9 @@ def encode_parts(msg: pydantic.BaseModel) -> tuple[int, list[tuple[int, Chunk]]]
     return base + end, parts
 
 
-def encode_reserved(msg: pydantic.BaseModel) -> tuple[bytearray, dict[int, np.ndarray]]:
+def encode_reserved(
+    msg: pydantic.BaseModel, into: Callable[[int], memoryview | None] | None = None
+) -> tuple[bytearray | memoryview, dict[int, np.ndarray]]:
     """Encode ``msg`` with its arrays' bytes left for the caller to write.
 
     Returns the frame and, for each array object of ``msg`` (by ``id``), a writable view of
@@ -194,11 +197,16 @@ def encode_reserved(msg: pydantic.BaseModel) -> tuple[bytearray, dict[int, np.nd
     into the frame. Everything else (header, head, padding) is written here; the frame is
     allocated without zero-filling it first (``PyByteArray_FromStringAndSize(NULL, n)``), so an
     unwritten view leaves the previous contents of that memory in the frame: fill them all.
+
+    ``into``, if given, is asked for a writable buffer of the frame's size (a lane slot,
+    :mod:`kcfed.protocol.lane`); when it gives one, the frame is built there and returned as
+    that buffer, else in a new ``bytearray``.
     """
     head, arrays, end = _head(msg)
     base = _align(len(head))
     total = base + end if arrays else len(head)
-    frame: bytearray = _new_bytearray(None, total)
+    given = into(total) if into is not None else None
+    frame: bytearray | memoryview = given if given is not None else _new_bytearray(None, total)
     frame[: len(head)] = head
     views: dict[int, np.ndarray] = {}
     pos = len(head)

@@ -38,10 +38,11 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 """The protocol version this build speaks; a message with another one is refused. 2 added
 held replies (``Task.hold_reply``, ``Task.upload``, ``Reply.status="held"``,
-``Reply.held_bytes``)."""
+``Reply.held_bytes``); 3 added same-host lanes (``Hello.lane``, ``Hello.lane_token``,
+``Welcome.lane``; :mod:`kcfed.protocol.lane`)."""
 
 ALLOWED_DTYPES = frozenset(
     {"<f2", "<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"}
@@ -107,25 +108,36 @@ class _Msg(BaseModel):
     model_config = ConfigDict(
         frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
     )
-    protocol: Literal[2] = PROTOCOL_VERSION
+    protocol: Literal[3] = PROTOCOL_VERSION
+
+
+_LANE_ID = r"^(kcfed-lane-\d{1,10}-[0-9a-f]{16})?$"
 
 
 class Hello(_Msg):
-    """A client announces itself; ``properties`` are scalars the client chooses to share."""
+    """A client announces itself; ``properties`` are scalars the client chooses to share.
+
+    ``lane`` and ``lane_token`` offer a same-host lane (:mod:`kcfed.protocol.lane`): the lane's
+    id and the token its probe file holds (both empty: no lane)."""
 
     kind: Literal["hello"] = "hello"
     client_id: Id
     properties: ScalarDict = Field(default_factory=dict)
     software: str = Field(default="", max_length=128)
+    lane: str = Field(default="", pattern=_LANE_ID)
+    lane_token: str = Field(default="", pattern=r"^([0-9a-f]{32})?$")
 
 
 class Welcome(_Msg):
-    """The server registered ``client_id``; ``server_round`` is its current round."""
+    """The server registered ``client_id``; ``server_round`` is its current round. ``lane`` is
+    the server's lane id when it read the client's lane probe (large frames go by lane from
+    now on), else empty."""
 
     kind: Literal["welcome"] = "welcome"
     client_id: Id
     server_id: str = Field(max_length=128)
     server_round: int = Field(ge=0)
+    lane: str = Field(default="", pattern=_LANE_ID)
 
 
 class Task(_Msg):

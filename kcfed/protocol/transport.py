@@ -29,12 +29,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
+import numpy as np
 import zenoh
 
 from kcfed.errors import ProtocolError
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode, encode, encode_parts
 from kcfed.protocol.keys import Keys
-from kcfed.protocol.messages import Reply, first_nonfinite
+from kcfed.protocol.lane import LANE_MAGIC, Lane, LaneReader, check_probe, decode_ref, encode_ref
+from kcfed.protocol.lane import open_lane as _open_lane
+from kcfed.protocol.messages import Hello, Reply, Task, Welcome, first_nonfinite
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +50,7 @@ __all__ = [
     "Event",
     "EventKind",
     "Inbox",
+    "Prepared",
     "ServerTransport",
     "ShmPayloads",
     "ZenohClientTransport",
@@ -74,6 +78,7 @@ class Event:
     shm: bool = False  # the payload came in zenoh shared memory (a peer on this host)
     finite_checked: bool = False  # a reply's float arrays were checked for NaN/Inf on decode
     nonfinite: str | None = None  # then: ``model/array`` of the first bad one
+    lane: bool = False  # the frame came by lane ref (:mod:`kcfed.protocol.lane`)
 
 
 class ServerTransport(Protocol):
@@ -201,16 +206,51 @@ def _payload(sample: zenoh.Sample) -> bytes:
     return sample.payload.to_bytes()
 
 
+_REF_MAX = 256  # a lane ref is shorter than this
+
+
+class _Lanes:
+    """A transport's lane ends: what it may read (the expected lane of each sender) and with
+    what. ``copy``: the frame is copied out of the peer's file before it is decoded (the server
+    does, so a client rewriting its file cannot change a checked reply)."""
+
+    def __init__(self, copy: bool) -> None:
+        self.reader = LaneReader()
+        self.copy = copy
+        self.expected: dict[str | None, str] = {}  # sender (client id, None: the server) -> lane
+
+
 def _decode_event(
-    q: Inbox, keys: Keys, sample: zenoh.Sample, max_bytes: int, *, from_client: bool
+    q: Inbox, keys: Keys, sample: zenoh.Sample, max_bytes: int, *, from_client: bool,
+    lanes: _Lanes | None = None, seen: Any = None,
 ) -> None:
     key = str(sample.key_expr)
     cid = keys.client_of(key) if from_client else None
     size = len(sample.payload)
     shm = size >= SHM_MIN_BYTES and sample.payload.as_shm() is not None
-    q.reserve(size)
+    lane = False
+    if size < _REF_MAX:
+        data: Any = _payload(sample)
+        if bytes(data[:4]) == LANE_MAGIC:
+            try:
+                if lanes is None:
+                    raise ProtocolError("a lane ref, but no lane is open here", reason="lane")
+                name, size = decode_ref(data, max_bytes)
+                view = lanes.reader.view(name, size, lanes.expected.get(cid))
+            except ProtocolError as exc:
+                q.put(Event("rejected", cid, reason=exc.reason, detail=str(exc), key=key))
+                return
+            q.reserve(size)
+            data = bytes(view) if lanes.copy else view
+            del view
+            shm = lane = True
+        else:
+            q.reserve(size)
+    else:
+        q.reserve(size)
+        data = _payload(sample)
     try:
-        msg = decode(_payload(sample), max_bytes=max_bytes)
+        msg = decode(data, max_bytes=max_bytes)
     except ProtocolError as exc:
         q.put(Event("rejected", cid, reason=exc.reason, detail=str(exc), key=key), size)
         return
@@ -220,8 +260,10 @@ def _decode_event(
     checked, bad = False, None
     if isinstance(msg, Reply) and msg.results:  # on this (zenoh's) thread, not the engine's
         checked, bad = True, first_nonfinite(msg)
+    if seen is not None:
+        seen(cid, msg)
     q.put(Event("message", cid, message=msg, key=key, nbytes=size, shm=shm,
-                finite_checked=checked, nonfinite=bad), size)
+                finite_checked=checked, nonfinite=bad, lane=lane), size)
 
 
 SHM_MIN_BYTES = 1 << 20
@@ -299,8 +341,14 @@ class ShmPayloads:
         its own is copied once, straight in); ``encode(msg)`` when it is small or shared memory
         is not available."""
         size, parts = encode_parts(msg)
+        payload = self.from_parts(size, parts)
+        return encode(msg) if payload is None else payload
+
+    def from_parts(self, size: int, parts: Sequence[tuple[int, Any]]) -> Any:
+        """The frame of :func:`~kcfed.protocol.codec.encode_parts` in shared memory, or
+        ``None`` when it is small or shared memory is not available."""
         if not self.enabled or size < self.min_bytes:
-            return encode(msg)
+            return None
         try:
             buf = self._alloc(size)
         except Exception as exc:
@@ -308,12 +356,58 @@ class ShmPayloads:
             log.debug("no shared memory for a %d-byte frame: %r", size, exc)
             buf = None
         if buf is None:
-            return encode(msg)
+            return None
         for off, chunk in parts:  # ZShmMut takes only bytes/bytearray
             data = chunk if isinstance(chunk, (bytes, bytearray)) else chunk.tobytes()
             buf[off : off + len(data)] = data
         self.used += 1
         return zenoh.ZBytes(buf)
+
+
+def _write_parts(lane: Lane, size: int, parts: Sequence[tuple[int, Any]]) -> bytes:
+    """Write a frame's parts into a slot of ``lane``; the lane ref to send."""
+    name, view = lane.acquire(size)
+    dst = np.frombuffer(view, dtype=np.uint8)
+    for off, chunk in parts:
+        src = (np.frombuffer(chunk, dtype=np.uint8) if isinstance(chunk, (bytes, bytearray))
+               else chunk.reshape(-1).view(np.uint8))
+        dst[off : off + src.size] = src
+    del dst
+    view.release()
+    return encode_ref(name, size)
+
+
+class Prepared:
+    """A message for several clients, put the way each can take it: by lane ref to a client
+    with a lane, else as a zenoh payload (in zenoh shared memory when large); each built once,
+    on first use."""
+
+    def __init__(self, msg: Any, shm: ShmPayloads, lane: Lane | None) -> None:
+        self.msg = msg
+        self.size, self._parts = encode_parts(msg)
+        self._shm, self._lane = shm, lane
+        self._payload: Any = None
+        self._ref: bytes | None = None
+
+    def payload(self) -> Any:
+        if self._payload is None:
+            shared = self._shm.from_parts(self.size, self._parts)
+            self._payload = encode(self.msg) if shared is None else shared
+        return self._payload
+
+    def ref(self) -> bytes | None:
+        """The lane ref, or ``None`` if the frame is small or the lane failed."""
+        if self._lane is None or self.size < SHM_MIN_BYTES:
+            return None
+        if self._ref is None:
+            try:
+                self._ref = _write_parts(self._lane, self.size, self._parts)
+            except OSError as exc:  # e.g. /dev/shm full: zenoh's way instead
+                log.warning("lane write of %d bytes failed (%r); sending through zenoh",
+                            self.size, exc)
+                self._lane = None
+                return None
+        return self._ref
 
 
 _SHARED: ShmPayloads | None = None
@@ -351,6 +445,8 @@ class ZenohServerTransport:
     ) -> None:
         self.keys = keys
         self.shm = shared_payloads() if shm else ShmPayloads(False)
+        self.lane = _open_lane() if shm else None
+        self._lanes = _Lanes(copy=True) if self.lane is not None else None
         self._session = session
         self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
@@ -377,7 +473,29 @@ class ZenohServerTransport:
         self.inbox.put(Event(kind, cid, key=str(sample.key_expr)))
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        _decode_event(self.inbox, self.keys, sample, self._max, from_client=True)
+        _decode_event(self.inbox, self.keys, sample, self._max, from_client=True,
+                      lanes=self._lanes, seen=self._seen)
+
+    def _seen(self, cid: str | None, msg: Any) -> None:
+        # a hello on a client's own key offering a lane: read its probe (same tmpfs and user?)
+        if self._lanes is None or cid is None or not isinstance(msg, Hello):
+            return
+        if msg.client_id == cid and msg.lane and check_probe(msg.lane, msg.lane_token):
+            self._lanes.expected[cid] = msg.lane
+        else:
+            self._lanes.expected.pop(cid, None)
+
+    def lane_for(self, client_id: str) -> str:
+        """This server's lane id if large frames to and from ``client_id`` go by lane, else
+        empty (the welcome tells the client)."""
+        if self.lane is None or self._lanes is None or client_id not in self._lanes.expected:
+            return ""
+        return self.lane.id
+
+    def end_exchange(self) -> None:
+        """An exchange of tasks is over: lane slots sent two exchanges ago may be rewritten."""
+        if self.lane is not None:
+            self.lane.end_exchange()
 
     def next_event(self, timeout: float) -> Event | None:
         return self.inbox.get(timeout)
@@ -398,14 +516,21 @@ class ZenohServerTransport:
         payload = self.shm.payload(frame)
         return bytes(payload) if isinstance(payload, memoryview) else payload
 
-    def prepare_message(self, msg: Any) -> Any:
-        """:meth:`prepare` of ``encode(msg)``, without building the frame first when it goes
-        through shared memory (:meth:`ShmPayloads.message`)."""
-        return self.shm.message(msg)
+    def prepare_message(self, msg: Any) -> Prepared:
+        """``msg`` ready to be sent to several clients (:class:`Prepared`): by lane ref to
+        those with a lane, else through zenoh, with one copy each way at most."""
+        return Prepared(msg, self.shm, self.lane)
 
     def send_many(self, client_ids: Sequence[str], frame: Any) -> None:
-        """Send one frame, or a :meth:`prepare`-d one, to several clients (one SHM copy)."""
+        """Send one frame, or a :meth:`prepare`-d or :meth:`prepare_message`-d one, to several
+        clients (one copy into shared memory, or into the lane, for all of them)."""
         if not client_ids:
+            return
+        if isinstance(frame, Prepared):
+            expected = self._lanes.expected if self._lanes is not None else {}
+            for cid in client_ids:
+                ref = frame.ref() if cid in expected else None
+                self._publisher(cid).put(ref if ref is not None else frame.payload())
             return
         payload = frame if isinstance(frame, zenoh.ZBytes) else self.prepare(frame)
         for cid in client_ids:
@@ -429,6 +554,8 @@ class ZenohServerTransport:
         for obj in [*pubs, *reversed(self._declared)]:
             _undeclare(obj)
         self._declared.clear()
+        if self.lane is not None:
+            self.lane.close()
 
 
 class ZenohClientTransport:
@@ -447,6 +574,9 @@ class ZenohClientTransport:
         self.keys = keys
         self.client_id = client_id
         self.shm = shared_payloads() if shm else ShmPayloads(False)
+        self.lane = _open_lane() if shm else None
+        self._lanes = _Lanes(copy=False) if self.lane is not None else None
+        self._slot: tuple[memoryview, str] | None = None
         self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
         self._declared: list[Any] = []
@@ -462,7 +592,39 @@ class ZenohClientTransport:
         self._declared.append(session.liveliness().declare_token(keys.alive(client_id)))
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        _decode_event(self.inbox, self.keys, sample, self._max, from_client=False)
+        _decode_event(self.inbox, self.keys, sample, self._max, from_client=False,
+                      lanes=self._lanes, seen=self._seen)
+
+    def _seen(self, cid: str | None, msg: Any) -> None:
+        if self._lanes is None or self.lane is None:
+            return
+        if isinstance(msg, Welcome) and msg.client_id == self.client_id:
+            if msg.lane:  # the server reads our lane: its tasks and our replies go by lane
+                self._lanes.expected[None] = msg.lane
+            else:
+                self._lanes.expected.pop(None, None)
+        elif isinstance(msg, Task) and not msg.upload:
+            self.lane.end_exchange()  # our reply two tasks ago has been read by now
+
+    def lane_offer(self) -> dict[str, str]:
+        """The ``lane`` and ``lane_token`` fields of this client's hello (empty: no lane)."""
+        if self.lane is None:
+            return {}
+        return {"lane": self.lane.id, "lane_token": self.lane.token}
+
+    def reply_buffer(self, nbytes: int) -> memoryview | None:
+        """A lane slot to build a reply of ``nbytes`` in, if the server reads this client's
+        lane and the reply is large; :meth:`send_reply` of it sends a lane ref."""
+        if (self.lane is None or self._lanes is None or None not in self._lanes.expected
+                or nbytes < SHM_MIN_BYTES):
+            return None
+        try:
+            name, view = self.lane.acquire(nbytes)
+        except OSError as exc:
+            log.warning("no lane slot of %d bytes (%r); replying through zenoh", nbytes, exc)
+            return None
+        self._slot = (view, name)
+        return view
 
     def _on_server(self, sample: zenoh.Sample) -> None:
         up = sample.kind == zenoh.SampleKind.PUT
@@ -474,7 +636,11 @@ class ZenohClientTransport:
     def send_hello(self, frame: bytes | bytearray) -> None:
         self._hello.put(frame)
 
-    def send_reply(self, frame: bytes | bytearray) -> None:
+    def send_reply(self, frame: bytes | bytearray | memoryview) -> None:
+        slot, self._slot = self._slot, None
+        if slot is not None and frame is slot[0]:  # built in a lane slot: send its ref
+            self._reply.put(encode_ref(slot[1], len(frame)))
+            return
         self._reply.put(self.shm.payload(frame))
 
     def close(self) -> None:
@@ -482,6 +648,8 @@ class ZenohClientTransport:
         for obj in reversed(self._declared):
             _undeclare(obj)
         self._declared.clear()
+        if self.lane is not None:
+            self.lane.close()
 
 
 def _undeclare(obj: Any) -> None:

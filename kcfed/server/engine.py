@@ -183,6 +183,7 @@ class RoundEngine:
         self.max_parallel = max_parallel
         self.max_inflight_bytes = max_inflight_bytes
         self.holds = 0  # tasks sent with hold_reply, over the run
+        self.lane_replies = 0  # accepted replies that came by lane ref (same host), over the run
         if num_rounds < 1:
             raise ValueError(f"num_rounds must be >= 1, got {num_rounds}")
         if min_clients < 1:
@@ -277,7 +278,9 @@ class RoundEngine:
                    detail)
 
     def _welcome(self, cid: str, *, new: bool) -> None:
-        msg = Welcome(client_id=cid, server_id=self.server_id, server_round=self.current_round)
+        lane_for = getattr(self.transport, "lane_for", None)
+        msg = Welcome(client_id=cid, server_id=self.server_id, server_round=self.current_round,
+                      lane=lane_for(cid) if callable(lane_for) else "")
         self.transport.send(cid, encode(msg))
         if new:
             log.info("client %s connected (%d ready)", cid, len(self.ready))
@@ -401,6 +404,8 @@ class RoundEngine:
         self._pending.pop(key)
         self._inflight -= p.reserved
         self._done.add(key)
+        if ev is not None and ev.lane:
+            self.lane_replies += 1
         for model, r in msg.results.items():
             res = ClientRes(
                 client_id=cid,
@@ -570,6 +575,9 @@ class RoundEngine:
         self._holding.clear()
         self._inflight = 0
         self._closed_tasks.update(task_ids)
+        end_exchange = getattr(self.transport, "end_exchange", None)
+        if callable(end_exchange):  # lane slots of two exchanges ago may be rewritten now
+            end_exchange()
         self._deadline = None
         self._phase = "aggregating"
         self._notify()
@@ -742,7 +750,7 @@ class RoundEngine:
     def _round(self, server_round: int) -> dict[str, Any]:
         t0 = time.monotonic()
         failures_before = Counter(self.failures)
-        holds_before = self.holds
+        holds_before, lanes_before = self.holds, self.lane_replies
         self._publish_status("running")
         assign_tasks = self.strategy.configure_assign(server_round, self.ready)
         assign_metrics: dict[str, Any] = {}
@@ -792,6 +800,7 @@ class RoundEngine:
             "new_base_models": added,
             "failures": dict(round_failures),
             "held_replies": self.holds - holds_before,
+            "lane_replies": self.lane_replies - lanes_before,
             "rejections": dict(since),
             "rejections_total": dict(self.rejections),
         }

@@ -209,12 +209,10 @@ def _update_block(out: np.ndarray, p: np.ndarray, d: np.ndarray, lr: float,
 
 def _add_scaled(t: np.ndarray, x: np.ndarray, w: float, u: np.ndarray, first: bool) -> None:
     """``t = w * x`` (``first``) or ``t += w * x``, in float64; ``u`` a scratch of t's size."""
-    if first:
-        t[...] = x  # the exact cast first: a plain float64 multiply is faster
-        np.multiply(t, w, out=t)  # than one that casts as it goes (same bits)
+    if first:  # the exact cast to float64, then the multiply (the same bits as cast, then *)
+        np.multiply(x, w, out=t, dtype=np.float64)
         return
-    u[...] = x
-    np.multiply(u, w, out=u)
+    np.multiply(x, w, out=u, dtype=np.float64)
     np.add(t, u, out=t)
 
 
