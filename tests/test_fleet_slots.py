@@ -160,3 +160,30 @@ def test_default_slots_is_the_cores() -> None:
     assert default_slots() == len(os.sched_getaffinity(0))
     with pytest.raises(ValueError):
         Slots("/tmp", 0)
+
+
+def test_a_release_wakes_the_head_waiter_without_its_poll(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import kcfed.client.fleet as fleet
+
+    monkeypatch.setattr(fleet, "_POLL_MAX", 600.0)  # its own look would come far too late
+    slots = Slots(tmp_path, 1)
+    held = tmp_path / "held"
+
+    def holder() -> None:
+        with slots.hold():
+            held.touch()
+            time.sleep(0.5)
+
+    def waiter() -> None:
+        while not held.exists():
+            time.sleep(0.01)
+        with slots.hold():  # only the holder's word on the FIFO can wake it in time
+            (tmp_path / "got").touch()
+
+    pids = [_fork(holder), _fork(waiter)]
+    assert _wait_all(pids, timeout=20) == [0, 0]
+    assert (tmp_path / "got").exists()
+    slots.close()
+    slots._released()  # after close: a no-op, never an error

@@ -225,3 +225,15 @@ def test_hello_and_welcome_carry_lane_ids_or_nothing() -> None:
     for bad in ({"lane": "/dev/shm/x"}, {"lane_token": "xyz"}):
         with pytest.raises(ValueError):
             Hello(client_id="c", **bad)
+
+
+def test_a_full_directory_sends_through_zenoh_instead(lane: L.Lane, tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    def full(fd: int, offset: int, size: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(L.os, "posix_fallocate", full)
+    msg = _task(SHM_MIN_BYTES // 4 + 100)
+    prep = Prepared(msg, ShmPayloads(False), lane)
+    assert prep.ref() is None and prep.payload() == encode(msg)
+    assert sorted(os.listdir(tmp_path)) == [f"{lane.id}-probe"]  # no half-made slot left

@@ -25,6 +25,7 @@ import ctypes
 import fcntl
 import logging
 import os
+import select
 import shutil
 import signal
 import sys
@@ -54,11 +55,14 @@ class Slots:
 
     :meth:`hold` is a context manager that takes whichever slot is free first. A caller tries
     each slot without blocking; if none is free it queues on one more lock file, and the one
-    waiter at the head of that queue watches all ``n`` slots (trying them every 0.5–2 ms) until
-    one frees, then passes the head on. So a slot never stays idle while anyone waits for
-    another (session 3 tied each waiter to one slot, and a round ended with one core idle
-    behind an uneven queue), and only one process polls. The kernel releases a dead holder's or
-    waiter's lock, so no slot can leak.
+    waiter at the head of that queue waits for a release, then tries all ``n`` slots again, and
+    passes the head on once it has one. A holder that lets go writes a byte into a FIFO in the
+    folder, which wakes the head at once (``select``); a holder that died without a word (its
+    lock is released by the kernel) is noticed by the head's own look every
+    :data:`_POLL_MAX` seconds. So a slot never stays idle while anyone waits for another (session
+    3 tied each waiter to one slot, and a round ended with one core idle behind an uneven
+    queue), no slot can leak, and nobody spins: session 4's head polled every 0.5-2 ms, which
+    took about 6 % off a 16-client training round on 2 cores (``bench/RESULTS.md``, session 5).
     """
 
     def __init__(self, folder: str | Path, n: int) -> None:
@@ -69,9 +73,23 @@ class Slots:
         self._queue = self.folder / "queue.lock"
         for p in [*self._paths, self._queue]:
             p.touch()
+        fifo = self.folder / "released.fifo"
+        try:
+            os.mkfifo(fifo, 0o600)
+        except FileExistsError:
+            pass
+        # read and write ends in one descriptor (Linux opens a FIFO O_RDWR without waiting for
+        # a peer); non-blocking: a release never waits, a wake-up reads what is there
+        self._fifo = os.open(fifo, os.O_RDWR | os.O_NONBLOCK)
 
     def hold(self) -> _Held:
         return _Held(self)
+
+    def close(self) -> None:
+        """Close this process's end of the FIFO (the slots stay usable by the others)."""
+        if self._fifo >= 0:
+            os.close(self._fifo)
+            self._fifo = -1
 
     def _try(self, fds: list[int]) -> int | None:
         """The first of ``fds`` (one per slot) that could be locked, or ``None``."""
@@ -83,6 +101,22 @@ class Slots:
                 continue
         return None
 
+    def _released(self) -> None:
+        """Tell the head waiter a slot was let go."""
+        try:
+            os.write(self._fifo, b"r")
+        except (BlockingIOError, OSError):  # full of unread news: a wake-up is pending anyway
+            pass
+
+    def _wait(self, timeout: float) -> None:
+        """Until a release is told, or ``timeout`` seconds; the news is read up."""
+        select.select([self._fifo], [], [], timeout)
+        try:
+            while os.read(self._fifo, 4096):
+                pass
+        except BlockingIOError:
+            pass
+
     def _acquire(self) -> int:
         fds = [os.open(p, os.O_RDWR) for p in self._paths]
         got: int | None = None
@@ -92,10 +126,8 @@ class Slots:
                 queue = os.open(self._queue, os.O_RDWR)
                 try:
                     fcntl.flock(queue, fcntl.LOCK_EX)  # wait to be the head of the queue
-                    delay = _POLL_MIN
                     while (got := self._try(fds)) is None:
-                        time.sleep(delay)
-                        delay = min(2 * delay, _POLL_MAX)
+                        self._wait(_POLL_MAX)
                 finally:
                     os.close(queue)  # the next waiter becomes the head
             return got
@@ -105,8 +137,8 @@ class Slots:
                     os.close(fd)
 
 
-_POLL_MIN = 0.0005
-_POLL_MAX = 0.002
+_POLL_MAX = 0.05
+"""The head waiter's own look at the slots, for a holder that died without telling."""
 
 
 class _Held:
@@ -121,6 +153,7 @@ class _Held:
         if self.fd >= 0:
             os.close(self.fd)  # closing the only descriptor drops the lock
             self.fd = -1
+            self.slots._released()
 
 
 class TakingTurns:

@@ -26,7 +26,11 @@ message. A client decodes a task in place: its arrays are read-only views of the
 file, valid while the task runs (see :meth:`Lane.end_exchange`).
 
 A lane's files are unlinked when the lane is closed (at exit too); files left by a process that
-died are removed by the next lane of the same user (:func:`sweep`).
+died are removed by the next lane of the same user (:func:`sweep`). A slot's pages are reserved
+when it is created (``posix_fallocate``), so a full ``/dev/shm`` fails there, and the frame goes
+through zenoh, instead of crashing the writer on its first touch. Lanes trust the user, not
+the peer: only processes of the same user can open the files, and such a process could as
+well signal or trace its peer.
 """
 
 from __future__ import annotations
@@ -170,7 +174,9 @@ class Lane:
         self._count += 1
         fd = os.open(self._path(name), os.O_CREAT | os.O_EXCL | os.O_RDWR | os.O_CLOEXEC, 0o600)
         try:
-            os.ftruncate(fd, capacity)
+            # reserve the pages now: on a full tmpfs this fails here (ENOSPC, and the frame goes
+            # through zenoh), where a mere ftruncate would let the first write crash (SIGBUS)
+            os.posix_fallocate(fd, 0, capacity)
             mm = mmap.mmap(fd, capacity, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
         except BaseException:
             os.close(fd)
