@@ -312,3 +312,27 @@ def test_round_records_account_for_every_rejection() -> None:
     for r in rounds:
         per_round.update(r["rejections"])
     assert per_round == Counter(rounds[-1]["rejections_total"]) == Counter(eng.rejections)
+
+
+def test_per_task_bookkeeping_stays_bounded_over_many_rounds() -> None:
+    from kcfed.server import engine as engine_mod
+
+    t = MemoryTransport()
+    tasks: list[Task] = []
+
+    def keep(task: Task) -> Reply:
+        tasks.append(task)
+        return handle_task(Adder(1.0), task, "a")
+
+    t.add_client("a", keep)
+    t.add_client("b", _handler(Adder(1.0), "b"))
+    rounds = engine_mod.KEEP_EXCHANGES * 3
+    eng = _engine(t, num_rounds=rounds, min_clients=2,
+                  strategy=FedAvg(initial_parameters={"w": np.zeros(4, np.float32)},
+                                  evaluate_every=0))
+    eng.run()
+    assert len(eng._done) <= 2 * engine_mod.KEEP_EXCHANGES  # not 2 x rounds
+    t.inject("a", encode(handle_task(Adder(1.0), tasks[-1], "a")))  # recent: a duplicate
+    t.inject("a", encode(handle_task(Adder(1.0), tasks[0], "a")))  # long ago: stale
+    eng.pump(0.1)
+    assert eng.rejections["duplicate"] == 1 and eng.rejections["stale"] == 1

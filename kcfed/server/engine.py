@@ -67,6 +67,12 @@ INFLIGHT_MODELS = 4
 """The automatic budget is this many of the exchange's largest model (or the minimum above)."""
 
 
+KEEP_EXCHANGES = 4
+"""Exchanges whose per-client outcomes the engine keeps (to call a late reply a duplicate)."""
+MAX_CLOSED_TASKS = 100_000
+"""Closed task ids remembered (a reply to an older one is an ``unknown_task``)."""
+
+
 def parse_inflight_mb(text: str) -> int | str | None:
     """A ``--max-inflight-mb`` value as ``max_inflight_bytes``: ``auto``, ``0`` (no limit: every
     reply may come at once) or a number of MiB. ``ValueError`` otherwise."""
@@ -212,10 +218,16 @@ class RoundEngine:
         self._budget: int | None = None  # the current exchange's in-flight budget
         self._holding: deque[tuple[str, str]] = deque()  # held answers, in the order announced
         self._local: set[str] = set()  # clients whose last large reply came in shared memory
-        self._done: set[tuple[str, str]] = set()  # answered
-        self._failed: set[tuple[str, str]] = set()  # timed out, disconnected, rejected
+        # (task, client) answered, and failed (timed out, disconnected, rejected): kept for the
+        # last KEEP_EXCHANGES exchanges, so a late reply is told "duplicate" from "stale"; older
+        # ones are dropped (a long federation must not grow by clients x rounds), and a reply to
+        # one of their tasks is "stale"
+        self._done: set[tuple[str, str]] = set()
+        self._failed: set[tuple[str, str]] = set()
+        self._exchanges: deque[set[str]] = deque()  # the task ids of the latest exchanges
         self._warn = RateLimitedWarnings(log)
-        self._closed_tasks: set[str] = set()
+        self._closed_tasks: set[str] = set()  # of the last MAX_CLOSED_TASKS exchanges' tasks
+        self._closed_order: deque[str] = deque()
         self._round_rejections: Counter[str] = Counter()
         self._state_name = "waiting"
         self.monitor = monitor
@@ -574,7 +586,7 @@ class RoundEngine:
             self._fail(key, "timeout", f"no reply within {self.round_timeout:g} s", failures)
         self._holding.clear()
         self._inflight = 0
-        self._closed_tasks.update(task_ids)
+        self._close_tasks(task_ids)
         end_exchange = getattr(self.transport, "end_exchange", None)
         if callable(end_exchange):  # lane slots of two exchanges ago may be rewritten now
             end_exchange()
@@ -582,6 +594,20 @@ class RoundEngine:
         self._phase = "aggregating"
         self._notify()
         return results, failures
+
+    def _close_tasks(self, task_ids: Sequence[str]) -> None:
+        """Remember an exchange's tasks as closed; forget the bookkeeping of old exchanges."""
+        for tid in task_ids:
+            if tid not in self._closed_tasks:
+                self._closed_tasks.add(tid)
+                self._closed_order.append(tid)
+        while len(self._closed_order) > MAX_CLOSED_TASKS:
+            self._closed_tasks.discard(self._closed_order.popleft())
+        self._exchanges.append(set(task_ids))
+        if len(self._exchanges) > KEEP_EXCHANGES:
+            old = self._exchanges.popleft()
+            self._done = {k for k in self._done if k[0] not in old}
+            self._failed = {k for k in self._failed if k[0] not in old}
 
     def _inflight_budget(self, largest: int) -> int | None:
         if self.max_inflight_bytes == "auto":
