@@ -237,3 +237,22 @@ def test_a_full_directory_sends_through_zenoh_instead(lane: L.Lane, tmp_path: Pa
     prep = Prepared(msg, ShmPayloads(False), lane)
     assert prep.ref() is None and prep.payload() == encode(msg)
     assert sorted(os.listdir(tmp_path)) == [f"{lane.id}-probe"]  # no half-made slot left
+
+
+def test_any_failure_to_map_a_lane_file_is_a_rejection(lane: L.Lane, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    keys = Keys("fed")
+    lanes = _Lanes(copy=True)
+    lanes.expected["c1"] = lane.id
+
+    def broken(*args: Any) -> memoryview:
+        raise ValueError("mmap length is greater than file size")
+
+    monkeypatch.setattr(lanes.reader, "view", broken)
+    q = Inbox()
+    ref = L.encode_ref(f"{lane.id}-0", 4096)
+    _decode_event(q, keys, _Sample(keys.reply("c1"), ref), 1 << 30, from_client=True,
+                  lanes=lanes)
+    ev = q.get(1)
+    assert ev is not None and ev.kind == "rejected" and ev.reason == "lane"
+    assert q.queued_bytes == 0  # nothing reserved for it

@@ -240,6 +240,9 @@ def _decode_event(
             except ProtocolError as exc:
                 q.put(Event("rejected", cid, reason=exc.reason, detail=str(exc), key=key))
                 return
+            except Exception as exc:  # e.g. mmap refused: never kill zenoh's callback thread
+                q.put(Event("rejected", cid, reason="lane", detail=repr(exc), key=key))
+                return
             q.reserve(size)
             data = bytes(view) if lanes.copy else view
             del view
@@ -364,6 +367,20 @@ class ShmPayloads:
         return zenoh.ZBytes(buf)
 
 
+_lane_warned = False
+
+
+def _lane_failed(msg: str, *args: Any) -> None:
+    """A lane write failed (e.g. a small or full ``/dev/shm``): a warning the first time in the
+    process, then debug lines (the frame goes through zenoh either way)."""
+    global _lane_warned
+    if _lane_warned:
+        log.debug(msg, *args)
+        return
+    _lane_warned = True
+    log.warning(msg + " (further lane failures are logged at debug level)", *args)
+
+
 def _write_parts(lane: Lane, size: int, parts: Sequence[tuple[int, Any]]) -> bytes:
     """Write a frame's parts into a slot of ``lane``; the lane ref to send."""
     name, view = lane.acquire(size)
@@ -403,8 +420,8 @@ class Prepared:
             try:
                 self._ref = _write_parts(self._lane, self.size, self._parts)
             except OSError as exc:  # e.g. /dev/shm full: zenoh's way instead
-                log.warning("lane write of %d bytes failed (%r); sending through zenoh",
-                            self.size, exc)
+                _lane_failed("lane write of %d bytes failed (%r); sending through zenoh",
+                             self.size, exc)
                 self._lane = None
                 return None
         return self._ref
@@ -621,7 +638,7 @@ class ZenohClientTransport:
         try:
             name, view = self.lane.acquire(nbytes)
         except OSError as exc:
-            log.warning("no lane slot of %d bytes (%r); replying through zenoh", nbytes, exc)
+            _lane_failed("no lane slot of %d bytes (%r); replying through zenoh", nbytes, exc)
             return None
         self._slot = (view, name)
         return view
