@@ -73,6 +73,9 @@ class NumPyClient:
     ``copy_parameters = False``: it then gets the received arrays themselves, read-only views
     of the message, and the runtime saves one model-sized copy per task. Writing into one raises
     numpy's ``ValueError: assignment destination is read-only``, never corrupts the delta.
+    They are valid for that task only: over a same-host lane (:mod:`kcfed.protocol.lane`) they
+    are views of the server's file, which is rewritten two exchanges later, so copy
+    (``np.array(a)``) what the client keeps beyond the task.
     """
 
     copy_parameters: bool = True
