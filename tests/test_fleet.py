@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import signal
 import time
@@ -45,7 +46,8 @@ def test_forked_clients_give_the_same_model_as_separate_processes(tmp_path: Path
         assert all(set(r["fit_clients"]) == {"f0", "f1", "f2"} for r in rounds)
         assert [r["held_replies"] for r in rounds] == ([2, 2] if run == "held" else [0, 0])
         # one host: the 2.5 MB replies came by lane ref (protocol 3), except without shm
-        assert [r["lane_replies"] for r in rounds] == ([0, 0] if run == "held" else [3, 3])
+        lanes = run != "held" and os.access("/dev/shm", os.W_OK)
+        assert [r["lane_replies"] for r in rounds] == ([3, 3] if lanes else [0, 0])
         models[run] = read_npz(res.state_dir / "global_model.npz")
         logs = sorted(p.name for p in res.logs_dir.iterdir())
         assert logs == (["fleet.log", "server.log"] if launch == "fork"
