@@ -256,3 +256,19 @@ def test_any_failure_to_map_a_lane_file_is_a_rejection(lane: L.Lane, tmp_path: P
     ev = q.get(1)
     assert ev is not None and ev.kind == "rejected" and ev.reason == "lane"
     assert q.queued_bytes == 0  # nothing reserved for it
+
+
+def test_a_client_reuses_a_reply_slot_two_large_replies_later(lane: L.Lane) -> None:
+    from kcfed.protocol.transport import ZenohClientTransport
+
+    t = object.__new__(ZenohClientTransport)  # its lane end only, no zenoh session
+    t.lane, t._lanes, t._slot = lane, _Lanes(copy=False), None
+    assert t.reply_buffer(2 << 20) is None  # not welcomed with a lane yet
+    t._lanes.expected[None] = "kcfed-lane-1-0123456789abcdef"
+    assert t.reply_buffer(1000) is None  # small: through zenoh
+    names = []
+    for _ in range(3):
+        view = t.reply_buffer(2 << 20)
+        assert view is not None and t._slot is not None and t._slot[0] is view
+        names.append(t._slot[1])
+    assert names[0] != names[1] and names[2] == names[0]

@@ -142,7 +142,7 @@ class Lane:
     those already cooling become free. A frame's file is thus rewritten two exchanges after it
     was sent at the earliest: by then its receivers have answered it (or were timed out, and a
     late answer is refused as stale). The server ends an exchange when a round's exchange
-    returns; a client when it receives its next task.
+    returns; a client before it builds each large reply.
     """
 
     def __init__(self, directory: str = LANE_DIR) -> None:

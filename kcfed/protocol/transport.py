@@ -37,7 +37,7 @@ from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode, encode, enco
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.lane import LANE_MAGIC, Lane, LaneReader, check_probe, decode_ref, encode_ref
 from kcfed.protocol.lane import open_lane as _open_lane
-from kcfed.protocol.messages import Hello, Reply, Task, Welcome, first_nonfinite
+from kcfed.protocol.messages import Hello, Reply, Welcome, first_nonfinite
 
 log = logging.getLogger(__name__)
 
@@ -620,8 +620,6 @@ class ZenohClientTransport:
                 self._lanes.expected[None] = msg.lane
             else:
                 self._lanes.expected.pop(None, None)
-        elif isinstance(msg, Task) and not msg.upload:
-            self.lane.end_exchange()  # our reply two tasks ago has been read by now
 
     def lane_offer(self) -> dict[str, str]:
         """The ``lane`` and ``lane_token`` fields of this client's hello (empty: no lane)."""
@@ -636,6 +634,10 @@ class ZenohClientTransport:
                 or nbytes < SHM_MIN_BYTES):
             return None
         try:
+            # a new reply: the one before the last has been read by now (the server copies a
+            # reply as it arrives, and sent the task we answer only after that round closed);
+            # counted per reply built, so replayed tasks, which are never answered, do not count
+            self.lane.end_exchange()
             name, view = self.lane.acquire(nbytes)
         except OSError as exc:
             _lane_failed("no lane slot of %d bytes (%r); replying through zenoh", nbytes, exc)
