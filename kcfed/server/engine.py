@@ -226,7 +226,7 @@ class RoundEngine:
         self._failed: set[tuple[str, str]] = set()
         self._exchanges: deque[set[str]] = deque()  # the task ids of the latest exchanges
         self._warn = RateLimitedWarnings(log)
-        self._closed_tasks: set[str] = set()  # of the last MAX_CLOSED_TASKS exchanges' tasks
+        self._closed_tasks: set[str] = set()  # the last MAX_CLOSED_TASKS closed task ids
         self._closed_order: deque[str] = deque()
         self._round_rejections: Counter[str] = Counter()
         self._state_name = "waiting"
