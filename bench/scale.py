@@ -82,19 +82,25 @@ def _server(args: argparse.Namespace) -> None:
 
 
 class _AnonPeak:
-    """Samples this process's private resident memory (``RssAnon``: heap, not mapped files or
-    the peers' shared-memory segments that ``VmHWM`` also counts) every 20 ms; keeps the peak."""
+    """Samples a process's private resident memory (``RssAnon``: heap, not mapped files or the
+    peers' shared-memory segments that ``VmHWM`` also counts) every ``interval`` seconds; keeps
+    the first value and the peak. ``pid`` ``"self"``: this process."""
 
-    def __init__(self) -> None:
-        self.peak = 0.0
+    def __init__(self, pid: int | str = "self", interval: float = 0.02) -> None:
+        self.pid, self.interval = pid, interval
+        self.first, self.peak = float("nan"), 0.0
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
         while not self._done.is_set():
-            self.peak = max(self.peak, _self_anon())
-            self._done.wait(0.02)
+            v = _self_anon(self.pid)
+            if v == v:  # not NaN (the process may be gone)
+                if self.first != self.first:
+                    self.first = v
+                self.peak = max(self.peak, v)
+            self._done.wait(self.interval)
 
     def stop(self) -> None:
         self._done.set()
@@ -110,28 +116,6 @@ def _self_anon(pid: int | str = "self") -> float:
         if line.startswith("RssAnon:"):
             return float(line.split()[1]) / 1024
     return float("nan")
-
-
-class _PeerPeak(threading.Thread):
-    """Samples another process's ``RssAnon`` every 50 ms; keeps the first and the peak."""
-
-    def __init__(self, pid: int) -> None:
-        super().__init__(daemon=True)
-        self.pid, self.first, self.peak = pid, float("nan"), 0.0
-        self._done = threading.Event()
-        self.start()
-
-    def run(self) -> None:
-        while not self._done.is_set():
-            v = _self_anon(self.pid)
-            if v == v:  # not NaN
-                self.first = v if self.first != self.first else self.first
-                self.peak = max(self.peak, v)
-            self._done.wait(0.05)
-
-    def stop(self) -> None:
-        self._done.set()
-        self.join()
 
 
 def _wait_port(port: int, proc: Any, timeout: float) -> None:
@@ -200,7 +184,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
     the router's, with ``router``: everybody connects to a ``kcfed-router`` in between)."""
     port, out = _free_port(), workdir / f"swarm-{n}.json"
     procs = _Procs(workdir)
-    sampler: _PeerPeak | None = None
+    sampler: _AnonPeak | None = None
     try:
         if router:
             rproc = procs.start("router", [
@@ -208,7 +192,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
                 "-l", f"tcp/127.0.0.1:{port}",
             ])  # fmt: skip
             _wait_port(port, rproc, 60)
-            sampler = _PeerPeak(rproc.pid)
+            sampler = _AnonPeak(rproc.pid, 0.05)
         server = procs.start("server", [
             sys.executable, __file__, "--role", "server", "--port", str(port), "--n", str(n),
             "--size", str(size), "--rounds", str(rounds), "--out", str(out),

@@ -333,19 +333,19 @@ def test_encode_parts_cover_the_frame_of_encode_bit_for_bit() -> None:
 
 def test_shared_memory_message_gives_the_frame_of_encode() -> None:
     from kcfed.protocol.codec import empty_backed
-    from kcfed.protocol.transport import ShmPayloads
+    from kcfed.protocol.transport import Prepared, ShmPayloads
 
     big = empty_backed((600_000,), np.float32)
     big[...] = np.arange(big.size, dtype=np.float32)
     msg = Task(task_id="t", server_round=2, op="fit", timeout_s=5,
                models={"m": {"w": big, "b": np.ones(9, np.float16)}})
     shm = ShmPayloads()
-    payload = shm.message(msg)
+    payload = Prepared(msg, shm, None).payload()
     if shm.enabled and shm.used:
         assert payload.to_bytes() == encode(msg)
     else:  # no shared memory on this machine: the plain frame
         assert payload == encode(msg)
     small = Task(task_id="t", server_round=2, op="fit", timeout_s=5,
                  models={"m": {"b": np.ones(9, np.float16)}})
-    assert ShmPayloads().message(small) == encode(small)  # below min_bytes: a plain frame
-    assert ShmPayloads(False).message(msg) == encode(msg)
+    assert Prepared(small, ShmPayloads(), None).payload() == encode(small)  # small: plain
+    assert Prepared(msg, ShmPayloads(False), None).payload() == encode(msg)

@@ -54,11 +54,13 @@ _HEADER = struct.Struct("<4sI")
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
     "MAGIC",
+    "buffer_owner",
     "decode",
     "empty_backed",
     "encode",
     "encode_parts",
     "encode_reserved",
+    "join_parts",
     "peek_kind",
 ]
 
@@ -97,24 +99,18 @@ def _head(msg: pydantic.BaseModel) -> tuple[bytes, list[tuple[Any, np.ndarray, i
 def encode(msg: pydantic.BaseModel) -> bytes:
     """Encode a message to one frame; each array is copied once into the result.
 
-    The frame is assembled by one ``bytes.join`` over the header, the head, the padding and the
-    arrays' own buffers: one allocation, one copy of each array, no zero-filling first (a
-    ``bytearray`` of the frame's size, then copies into it, wrote every byte twice).
+    The frame is assembled by one ``bytes.join`` over the pieces of :func:`encode_parts` (the
+    header, the head, the padding and the arrays' own buffers): one allocation, one copy of each
+    array, no zero-filling first (a ``bytearray`` of the frame's size, then copies into it, wrote
+    every byte twice).
     """
-    head, arrays, end = _head(msg)
-    parts: list[Any] = [head]
-    if arrays:
-        base = _align(len(head))
-        pos = len(head)
-        for _, a, off in arrays:
-            if a.nbytes:
-                if base + off > pos:
-                    parts.append(bytes(base + off - pos))
-                parts.append(memoryview(a.reshape(-1)).cast("B"))
-                pos = base + off + a.nbytes
-        if base + end > pos:  # only zero-size arrays after the last bytes
-            parts.append(bytes(base + end - pos))
-    return b"".join(parts)
+    return join_parts(encode_parts(msg)[1])
+
+
+def join_parts(parts: list[tuple[int, Chunk]]) -> bytes:
+    """The frame whose pieces :func:`encode_parts` gave, in one ``bytes``."""
+    return b"".join(c if isinstance(c, (bytes, bytearray)) else memoryview(c.reshape(-1)).cast("B")
+                    for _, c in parts)
 
 
 _new_bytearray = ctypes.pythonapi.PyByteArray_FromStringAndSize
@@ -138,13 +134,24 @@ def empty_backed(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
     return np.frombuffer(_new_bytearray(None, count * dt.itemsize), dtype=dt).reshape(shape)
 
 
+def buffer_owner(a: np.ndarray) -> tuple[Any, bool]:
+    """The object that owns ``a``'s memory, down the chain of its bases (through the
+    ``memoryview`` numpy keeps of a ``bytes``/``bytearray``), and whether ``a`` and every array
+    on the way are read-only."""
+    root: Any = a
+    readonly = True
+    while isinstance(root, np.ndarray):
+        readonly = readonly and not root.flags.writeable
+        root = root.base
+    if isinstance(root, memoryview):
+        readonly = readonly and root.readonly
+        root = root.obj
+    return root, readonly
+
+
 def _backing(a: np.ndarray) -> bytes | bytearray | None:
     """The ``bytes``/``bytearray`` holding exactly ``a``'s bytes in C order, if there is one."""
-    root: Any = a
-    while isinstance(root, np.ndarray):
-        root = root.base
-    if isinstance(root, memoryview):  # numpy reaches a bytearray through one
-        root = root.obj
+    root, _ = buffer_owner(a)
     if not isinstance(root, (bytes, bytearray)) or len(root) != a.nbytes:
         return None
     if not a.flags.c_contiguous:

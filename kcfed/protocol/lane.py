@@ -161,8 +161,12 @@ class Lane:
     def _path(self, name: str) -> str:
         return os.path.join(self.directory, name)
 
+    def _new_file(self, name: str) -> int:
+        """A descriptor of a new private file ``name`` (mode 0600; an existing one is an error)."""
+        return os.open(self._path(name), os.O_CREAT | os.O_EXCL | os.O_RDWR | os.O_CLOEXEC, 0o600)
+
     def _write(self, name: str, data: bytes) -> None:
-        fd = os.open(self._path(name), os.O_CREAT | os.O_EXCL | os.O_RDWR | os.O_CLOEXEC, 0o600)
+        fd = self._new_file(name)
         try:
             os.write(fd, data)
         finally:
@@ -172,7 +176,7 @@ class Lane:
         capacity = -(-size // _GRANULE) * _GRANULE
         name = f"{self.id}-{self._count}"
         self._count += 1
-        fd = os.open(self._path(name), os.O_CREAT | os.O_EXCL | os.O_RDWR | os.O_CLOEXEC, 0o600)
+        fd = self._new_file(name)
         try:
             # reserve the pages now: on a full tmpfs this fails here (ENOSPC, and the frame goes
             # through zenoh), where a mere ftruncate would let the first write crash (SIGBUS)

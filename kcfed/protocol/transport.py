@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from kcfed.errors import ProtocolError
-from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode, encode, encode_parts
+from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode, encode_parts, join_parts
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.lane import LANE_MAGIC, Lane, LaneReader, check_probe, decode_ref, encode_ref
 from kcfed.protocol.lane import open_lane as _open_lane
@@ -338,15 +338,6 @@ class ShmPayloads:
             log.debug("frame of %d bytes not put through shared memory: %r", n, exc)
             return frame
 
-    def message(self, msg: Any) -> Any:
-        """``msg`` encoded as :meth:`payload` would put it, written into shared memory chunk by
-        chunk (:func:`~kcfed.protocol.codec.encode_parts`: an array backed by a ``bytearray`` of
-        its own is copied once, straight in); ``encode(msg)`` when it is small or shared memory
-        is not available."""
-        size, parts = encode_parts(msg)
-        payload = self.from_parts(size, parts)
-        return encode(msg) if payload is None else payload
-
     def from_parts(self, size: int, parts: Sequence[tuple[int, Any]]) -> Any:
         """The frame of :func:`~kcfed.protocol.codec.encode_parts` in shared memory, or
         ``None`` when it is small or shared memory is not available."""
@@ -409,7 +400,7 @@ class Prepared:
     def payload(self) -> Any:
         if self._payload is None:
             shared = self._shm.from_parts(self.size, self._parts)
-            self._payload = encode(self.msg) if shared is None else shared
+            self._payload = join_parts(self._parts) if shared is None else shared
         return self._payload
 
     def ref(self) -> bytes | None:

@@ -30,11 +30,10 @@ import threading
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
 
 import numpy as np
 
-from kcfed.protocol.codec import empty_backed
+from kcfed.protocol.codec import buffer_owner, empty_backed
 
 Arrays = dict[str, np.ndarray]
 
@@ -187,14 +186,8 @@ def _run(jobs: Sequence[tuple[int, _Job]]) -> None:
 def _frozen(a: np.ndarray) -> bool:
     """Whether ``a``'s values can never change: read-only, and its memory is a ``bytes`` object
     (an array decoded from a received frame) down the chain of its bases."""
-    b: Any = a
-    while isinstance(b, np.ndarray):
-        if b.flags.writeable:
-            return False
-        b = b.base
-    if isinstance(b, memoryview):
-        return b.readonly and isinstance(b.obj, bytes)
-    return isinstance(b, bytes)
+    root, readonly = buffer_owner(a)
+    return readonly and isinstance(root, bytes)
 
 
 def _update_block(out: np.ndarray, p: np.ndarray, d: np.ndarray, lr: float,
