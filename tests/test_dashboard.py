@@ -247,11 +247,19 @@ def test_dashboard_in_chromium_follows_a_real_federation(fed: Federation, browse
     _wait(lambda: "Tag 0" in _text(browser, "clusters"), 30, "the new task flagged")
     clusters = _text(browser, "clusters")
     assert "P2:" in clusters and "G2:" in clusters and "Tag 0" in clusters, clusters
-    # it updates when a round ends...
-    done = completed()
-    _wait(lambda: completed() > done, 30, "a round to end")
-    points = int(_attr(browser, "chart", "data-points"))
-    assert points >= 2 * (done + 1)  # two clusters, one point per round each
+    # it updates when a round ends: one more point per cluster (round 1 may have started with
+    # min_clients=3 of the five, one cluster short, so count from here, not from round 1)
+    def progress() -> tuple[int, int]:
+        done, points = browser.execute_script(
+            "const r = document.getElementById('round'), c = document.getElementById('chart');"
+            "return [r.getAttribute('data-completed'), c.getAttribute('data-points')];")
+        return int(done or 0), int(points or 0)
+
+    done, before = progress()
+    _wait(lambda: progress()[0] > done, 30, "a round to end")
+    now, points = progress()
+    assert points >= before + 2 * (now - done), (done, before, now, points,
+                                                 _text(browser, "events"))
     assert _text(browser, "state") == "running"
     assert "deadline in" in _text(browser, "deadline")
     # ...and when a client is killed (SIGKILL by PID): its liveliness token goes away
@@ -259,7 +267,7 @@ def test_dashboard_in_chromium_follows_a_real_federation(fed: Federation, browse
     _wait(lambda: _rows(browser).get("g1-a") == "false", 30, "g1-a shown offline")
     assert "client g1-a left" in _text(browser, "events")
     _wait(lambda: "disconnected" in _text(browser, "failures"), 30, "the failure counted")
-    _wait(lambda: completed() > done + 1, 30, "the next round")
+    _wait(lambda: completed() > now, 30, "the next round")
     shot = _shot(browser, tmp_path, "dashboard.png")
     assert shot.stat().st_size > 10_000
     # without the token the page says so and shows no data
