@@ -55,16 +55,26 @@ def _server(args: argparse.Namespace) -> None:
 
     held: list[int] = []
 
+    heap = _HeapTrace() if args.trace_heap else None
+
     def on_record(rec: dict[str, Any]) -> None:
         if rec.get("event") == "round":
             stamps.append(time.perf_counter())
             rss.append(_self_hwm())
             held.append(int(rec.get("held_replies", 0)))
+            if heap is not None and len(stamps) == args.rounds + 1:
+                heap.snap("end")
 
     init = {"w": np.zeros(args.size, np.float32)}
     before = _self_hwm()
     anon = _AnonPeak()
-    joined = ReadyLog(args.n, _self_anon).attach()  # RssAnon once all clients are connected
+
+    def at_join() -> float:
+        if heap is not None:
+            heap.snap("joined")
+        return _self_anon()
+
+    joined = ReadyLog(args.n, at_join).attach()  # RssAnon once all clients are connected
     where: dict[str, Any] = (
         {"connect": [f"tcp/127.0.0.1:{args.port}"], "listen": [], "mode": "client"}
         if args.router else {"listen": [f"tcp/127.0.0.1:{args.port}"], "mode": "router"})
@@ -78,7 +88,39 @@ def _server(args: argparse.Namespace) -> None:
         "start": t0, "stamps": stamps, "hwm_mb": rss, "hwm_before_mb": before,
         "hwm_end_mb": _self_hwm(), "anon_peak_mb": anon.peak,
         "anon_joined_mb": joined.value, "held_replies": held,
+        "heap": heap.report(args.trace_heap) if heap is not None else None,
     }))
+
+
+class _HeapTrace:
+    """``tracemalloc`` snapshots of the server's Python heap (``--trace-heap``): at the start,
+    when the swarm has joined and after the last round. The growth from start to end, by source
+    line, splits the server's growth into Python objects and the rest (zenoh's native state;
+    numpy's buffers count as Python, numpy reports them to tracemalloc)."""
+
+    def __init__(self) -> None:
+        import tracemalloc
+
+        tracemalloc.start(1)
+        self._tm = tracemalloc
+        self.snaps: dict[str, Any] = {}
+        self.traced: dict[str, float] = {}
+        self.snap("start")
+
+    def snap(self, name: str) -> None:
+        self.snaps[name] = self._tm.take_snapshot()
+        self.traced[name] = self._tm.get_traced_memory()[0] / 2**20
+
+    def report(self, top: int) -> dict[str, Any]:
+        out: dict[str, Any] = {"traced_mb": self.traced,
+                               "traced_peak_mb": self._tm.get_traced_memory()[1] / 2**20}
+        if "end" in self.snaps:
+            diff = self.snaps["end"].compare_to(self.snaps["start"], "lineno")
+            out["top_growth"] = [
+                {"where": f"{d.traceback[0].filename}:{d.traceback[0].lineno}",
+                 "kb": round(d.size_diff / 1024, 1), "count": d.count_diff}
+                for d in diff[:top]]
+        return out
 
 
 class _AnonPeak:
@@ -179,7 +221,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
               zenoh: str = "{}", join_timeout: float = 240.0,
               client_shm: bool = False, max_parallel: int = 0,
               server_zenoh: str = "{}", max_inflight_mb: str = "auto",
-              router: bool = False) -> dict[str, Any]:
+              router: bool = False, trace_heap: int = 0) -> dict[str, Any]:
     """One swarm of ``n`` clients in ``hosts`` processes; timings and the server's memory (and
     the router's, with ``router``: everybody connects to a ``kcfed-router`` in between)."""
     port, out = _free_port(), workdir / f"swarm-{n}.json"
@@ -199,6 +241,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
             "--join-timeout", str(join_timeout), "--max-parallel", str(max_parallel),
             "--max-inflight-mb", str(max_inflight_mb),
             "--zenoh", server_zenoh, *(["--router"] if router else []),
+            "--trace-heap", str(trace_heap),
         ])  # fmt: skip
         hosts = max(1, min(hosts, n))
         per = -(-n // hosts)
@@ -236,6 +279,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
         "router": router,
         "router_start_anon_mb": sampler.first if sampler else None,
         "router_peak_anon_mb": sampler.peak if sampler else None,
+        "heap": rec.get("heap"),
     }
 
 
@@ -259,6 +303,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="seconds the server waits for the whole swarm")
     ap.add_argument("--router", action="store_true",
                     help="server and clients connect to a kcfed-router in between (deploy/)")
+    ap.add_argument("--trace-heap", type=int, default=0, metavar="TOP",
+                    help="trace the server's Python heap (tracemalloc; slows it): report its "
+                         "growth from the start to the last round, TOP lines")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--role", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -290,7 +337,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             try:
                 row = run_swarm(n, args.hosts, args.size, args.rounds, work, args.zenoh,
                                 args.join_timeout, args.client_shm, args.max_parallel,
-                                args.server_zenoh, args.max_inflight_mb, args.router)
+                                args.server_zenoh, args.max_inflight_mb, args.router,
+                                args.trace_heap)
             except RuntimeError as exc:  # e.g. not every client could join: report it
                 row = {"clients": n, "error": str(exc)[-1500:]}
                 result["rows"].append(row)
@@ -307,6 +355,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   f"{row['server_peak_anon_mb']:>9.1f}"
                   f"{row['growth_mb']:>10.1f}{row['growth_models']:>8.1f}"
                   + (f"{row['router_peak_anon_mb']:>10.1f}" if args.router else ""), flush=True)
+            if row.get("heap"):
+                h = row["heap"]
+                print(f"#   python heap MB: {h['traced_mb']}, peak {h['traced_peak_mb']:.1f}")
+                for g in h.get("top_growth", []):
+                    print(f"#     {g['kb']:>9.1f} kB {g['count']:>7} {g['where']}")
     return save_json(result, args.json)
 
 

@@ -275,10 +275,16 @@ def test_scale_bench_runs() -> None:
 @pytest.mark.slow
 def test_scale_bench_runs_through_a_router() -> None:
     res = scale.main(["--clients", "3", "--hosts", "2", "--rounds", "1", "--size", "20000",
-                      "--router"])
+                      "--router", "--trace-heap", "5"])
     _ok(res["rows"], "s_per_round")
     (row,) = res["rows"]
     assert row["router"] and row["router_peak_anon_mb"] > 0
+    heap = row["heap"]  # the server's Python heap, traced from its start to the last round
+    assert set(heap["traced_mb"]) == {"start", "joined", "end"}
+    assert heap["traced_peak_mb"] >= heap["traced_mb"]["end"] > heap["traced_mb"]["start"]
+    assert len(heap["top_growth"]) == 5 and all(g["where"] for g in heap["top_growth"])
+    # the 80 kB model the server starts from is among what it holds at the end
+    assert any(g["kb"] >= 78 for g in heap["top_growth"]), heap["top_growth"]
 
 
 @pytest.mark.slow

@@ -458,16 +458,12 @@ class ZenohServerTransport:
         self._session = session
         self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
-        self._lock = threading.Lock()
-        self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._declared.append(
             session.liveliness().declare_subscriber(keys.alive("*"), self._on_alive, history=True)
         )
         for key in (keys.hello("*"), keys.reply("*")):
             self._declared.append(session.declare_subscriber(key, self._on_message))
-        self._status_pub = _model_publisher(session, keys.status)
-        self._declared.append(self._status_pub)
         # Declared last: clients that see the server's token can count on its subscribers.
         self._token = session.liveliness().declare_token(keys.server)
         self._declared.append(self._token)
@@ -508,13 +504,12 @@ class ZenohServerTransport:
     def next_event(self, timeout: float) -> Event | None:
         return self.inbox.get(timeout)
 
-    def _publisher(self, client_id: str) -> zenoh.Publisher:
-        key = self.keys.task(client_id)
-        with self._lock:
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._publishers[key] = _model_publisher(self._session, key)
-        return pub
+    def _put(self, client_id: str, payload: Any) -> None:
+        # Session.put, not a publisher declared per client: a declared publisher costs the
+        # session 2-3 kB of zenoh state per key (and the router's subscriber declarations it
+        # asks for), i.e. per client of a swarm. Same QoS: put's reliability is RELIABLE.
+        self._session.put(self.keys.task(client_id), payload,
+                          congestion_control=zenoh.CongestionControl.BLOCK)
 
     def send(self, client_id: str, frame: bytes | bytearray) -> None:
         self.send_many([client_id], frame)
@@ -538,28 +533,19 @@ class ZenohServerTransport:
             expected = self._lanes.expected if self._lanes is not None else {}
             for cid in client_ids:
                 ref = frame.ref() if cid in expected else None
-                self._publisher(cid).put(ref if ref is not None else frame.payload())
+                self._put(cid, ref if ref is not None else frame.payload())
             return
         payload = frame if isinstance(frame, zenoh.ZBytes) else self.prepare(frame)
         for cid in client_ids:
-            self._publisher(cid).put(payload)
-
-    def forget(self, client_id: str) -> None:
-        """Drop the cached publisher of a client that left."""
-        with self._lock:
-            pub = self._publishers.pop(self.keys.task(client_id), None)
-        if pub is not None:
-            _undeclare(pub)
+            self._put(cid, payload)
 
     def publish_status(self, frame: bytes | bytearray) -> None:
-        self._status_pub.put(frame)
+        self._session.put(self.keys.status, frame,
+                          congestion_control=zenoh.CongestionControl.BLOCK)
 
     def close(self) -> None:
         self.inbox.close()  # first: a callback waiting for inbox room must not hold up undeclare
-        with self._lock:
-            pubs = list(self._publishers.values())
-            self._publishers.clear()
-        for obj in [*pubs, *reversed(self._declared)]:
+        for obj in reversed(self._declared):
             _undeclare(obj)
         self._declared.clear()
         if self.lane is not None:
