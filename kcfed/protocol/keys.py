@@ -15,6 +15,7 @@ only ``task/<id>``, ``status`` and ``server``: that is what access control enfor
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 from kcfed.protocol.messages import check_id
@@ -64,7 +65,8 @@ class Keys:
         if len(parts) != 4 or parts[0] != ROOT or parts[1] != self.federation:
             return None
         try:
-            return check_id(parts[3])
+            # interned: the ids a swarm's events carry, and the engine keeps, share one string
+            return sys.intern(check_id(parts[3]))
         except ValueError:
             return None
 

@@ -365,7 +365,7 @@ class RoundEngine:
     ) -> None:
         p = self._pending.pop(key)
         self._inflight -= p.reserved
-        self._failed.add(key)
+        self._failed.add((p.task_id, p.client_id))  # the engine's strings, not a message's
         self.failures[reason] += 1
         failures.append(Failure(p.client_id, p.op, reason, detail))  # type: ignore[arg-type]
         self._notify(force=False)
@@ -415,7 +415,9 @@ class RoundEngine:
             return
         self._pending.pop(key)
         self._inflight -= p.reserved
-        self._done.add(key)
+        # kept for KEEP_EXCHANGES exchanges: the task's shared id and the engine's client id,
+        # not the reply's decoded copies (two strings and a tuple less per client and round)
+        self._done.add((p.task_id, p.client_id))
         if ev is not None and ev.lane:
             self.lane_replies += 1
         for model, r in msg.results.items():
