@@ -13,8 +13,10 @@ clients' zenoh shared-memory pools that the server maps) and its peak private me
 (``RssAnon``, sampled every 20 ms) against the 2-client case: with streaming aggregation that
 should grow by a few model sizes, not by one model per client. ``joined MB`` is the server's
 ``RssAnon`` when the last client has connected, before the first round: what the sessions
-cost by themselves. ``--max-inflight-mb`` is the server's budget of replies in flight (default
-``auto``; ``0``: none, every reply at once, as before protocol 2's held replies).
+cost by themselves; ``after MB`` its ``RssAnon`` when the last round has ended (what stays, as
+against the peak within a round). ``--max-inflight-mb`` is the server's budget of replies in
+flight (default ``auto``; ``0``: none, every reply at once, as before protocol 2's held
+replies).
 
 ``--router`` puts a zenoh router between them (``kcfed-router``, its own process, as in
 ``deploy/``): the server and every client connect to it, so the server has one session whatever
@@ -54,6 +56,7 @@ def _server(args: argparse.Namespace) -> None:
     rss: list[float] = []
 
     held: list[int] = []
+    anon_rounds: list[float] = []  # RssAnon as each round ends
 
     heap = _HeapTrace() if args.trace_heap else None
 
@@ -62,6 +65,7 @@ def _server(args: argparse.Namespace) -> None:
             stamps.append(time.perf_counter())
             rss.append(_self_hwm())
             held.append(int(rec.get("held_replies", 0)))
+            anon_rounds.append(_self_anon())
             if heap is not None and len(stamps) == args.rounds + 1:
                 heap.snap("end")
 
@@ -87,7 +91,7 @@ def _server(args: argparse.Namespace) -> None:
     Path(args.out).write_text(json.dumps({
         "start": t0, "stamps": stamps, "hwm_mb": rss, "hwm_before_mb": before,
         "hwm_end_mb": _self_hwm(), "anon_peak_mb": anon.peak,
-        "anon_joined_mb": joined.value, "held_replies": held,
+        "anon_joined_mb": joined.value, "held_replies": held, "anon_rounds_mb": anon_rounds,
         "heap": heap.report(args.trace_heap) if heap is not None else None,
     }))
 
@@ -275,6 +279,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
         "server_rss_before_mb": rec["hwm_before_mb"],
         "server_peak_anon_mb": rec["anon_peak_mb"],
         "server_joined_anon_mb": rec["anon_joined_mb"],
+        "server_anon_after_rounds_mb": rec["anon_rounds_mb"],
         "held_replies_per_round": rec["held_replies"],
         "router": router,
         "router_start_anon_mb": sampler.first if sampler else None,
@@ -327,7 +332,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
           f" max_parallel {args.max_parallel or 'all'}"
           f"{'; through a kcfed-router' if args.router else ''}")
     print(f"{'clients':>8}{'hosts':>6}{'model MB':>9}{'1st round s':>12}{'s/round':>9}"
-          f"{'peak RSS MB':>12}{'joined MB':>10}{'anon MB':>9}{'anon vs 2':>10}{'x model':>8}"
+          f"{'peak RSS MB':>12}{'joined MB':>10}{'after MB':>9}{'anon MB':>9}{'anon vs 2':>10}"
+          f"{'x model':>8}"
           + (f"{'router MB':>10}" if args.router else ""))
     base = None
     with tempfile.TemporaryDirectory(prefix="kcfed-scale-") as tmp:
@@ -352,6 +358,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   f"{row['first_round_done_s']:>12.2f}{row['s_per_round']:>9.3f}"
                   f"{row['server_peak_rss_mb']:>12.1f}"
                   f"{row['server_joined_anon_mb'] or float('nan'):>10.1f}"
+                  f"{(row['server_anon_after_rounds_mb'] or [float('nan')])[-1]:>9.1f}"
                   f"{row['server_peak_anon_mb']:>9.1f}"
                   f"{row['growth_mb']:>10.1f}{row['growth_models']:>8.1f}"
                   + (f"{row['router_peak_anon_mb']:>10.1f}" if args.router else ""), flush=True)

@@ -270,6 +270,9 @@ def test_scale_bench_runs() -> None:
     assert [r["clients"] for r in res["rows"]] == [2, 12]
     assert [r["held_replies_per_round"] for r in res["rows"]] == [[1, 1], [11, 11]]
     assert all(r["server_joined_anon_mb"] > 0 for r in res["rows"])
+    assert all(len(r["server_anon_after_rounds_mb"]) == 2 for r in res["rows"])
+    assert all(0 < r["server_anon_after_rounds_mb"][-1] <= r["server_peak_anon_mb"] + 1
+               for r in res["rows"])
 
 
 @pytest.mark.slow
