@@ -132,7 +132,8 @@ class WindowModel(nn.Module):
 class RecordingModel(WindowModel):
     """Deterministic resampling too: ``(T, 12)`` raw recording → ``(1, 4)`` mean probabilities."""
 
-    def __init__(self, cnn: nn.Module, stats: ChannelStats, draws: int = DEFAULT_EXPORT_DRAWS):
+    def __init__(self, cnn: nn.Module, stats: ChannelStats,
+                 draws: int = DEFAULT_EXPORT_DRAWS) -> None:
         super().__init__(cnn, stats)
         if draws < 1:
             raise ValueError(f"draws must be >= 1, got {draws}")
