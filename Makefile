@@ -22,6 +22,7 @@ demo: $(STAMP)
 ## Every test, the slow multi-process ones included (what CI runs).
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -m "slow or not slow"
 
 ## The fast suite only (unit tests and quick CLI checks).
@@ -30,6 +31,7 @@ test-fast: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 clean:
 	rm -rf $(VENV) demo-out .pytest_cache

@@ -22,7 +22,9 @@ __all__ = ["atomic_open", "read_npz", "write_bytes", "write_json", "write_npz"]
 
 
 @contextlib.contextmanager
-def atomic_open(path: str | Path, mode: str = "wb", *, durable: bool = True) -> Iterator[IO[Any]]:
+def atomic_open(
+    path: str | os.PathLike[str], mode: str = "wb", *, durable: bool = True
+) -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
 
     ``durable=False`` skips the fsyncs: still never half a file, but a crash may lose the write
@@ -73,7 +75,7 @@ def write_json(path: str | Path, obj: Any) -> None:
 def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> bytes:
     """Write arrays as an uncompressed ``.npz`` atomically; return the bytes written."""
     buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
     data = buf.getvalue()
     write_bytes(path, data)
     return data

@@ -6,6 +6,7 @@ import importlib
 import inspect
 import logging
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import typer
@@ -47,7 +48,7 @@ def load_app(spec: str, data: Path | None, app_args: dict[str, Any]) -> Any:
         try:
             params = inspect.signature(factory).parameters
         except (TypeError, ValueError):
-            params = {}
+            params = MappingProxyType({})
         takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
         if "data_dir" in params or takes_any:
             kwargs["data_dir"] = str(data)

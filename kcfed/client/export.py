@@ -113,6 +113,9 @@ class ImageModel(nn.Module):
 class WindowModel(nn.Module):
     """Normalisation and image layout built in: ``(N, 1296, 12)`` raw windows → ``(N, 4)``."""
 
+    mean: torch.Tensor  # buffers (register_buffer)
+    std: torch.Tensor
+
     def __init__(self, cnn: nn.Module, stats: ChannelStats) -> None:
         super().__init__()
         self.cnn = cnn
@@ -131,6 +134,9 @@ class WindowModel(nn.Module):
 
 class RecordingModel(WindowModel):
     """Deterministic resampling too: ``(T, 12)`` raw recording → ``(1, 4)`` mean probabilities."""
+
+    frac: torch.Tensor  # buffers (register_buffer)
+    seg: torch.Tensor
 
     def __init__(self, cnn: nn.Module, stats: ChannelStats,
                  draws: int = DEFAULT_EXPORT_DRAWS) -> None:

@@ -61,10 +61,9 @@ def _config_number(config: Config, key: str, default: float, kind: type) -> Any:
     if key not in config:
         return default
     value = config[key]
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
-    if kind is int:
-        ok = ok and float(value).is_integer()
-    if not ok or not math.isfinite(value) or value <= 0:
+    if (not isinstance(value, int | float) or isinstance(value, bool)
+            or not math.isfinite(value) or value <= 0
+            or (kind is int and not float(value).is_integer())):
         raise ValueError(f"config {key!r} must be a positive {kind.__name__}, got {value!r}")
     return kind(value)
 

@@ -314,9 +314,9 @@ def run_fleet(
     Start nothing that owns threads (a zenoh session, a torch thread pool in use) in the parent
     before calling this.
     """
-    folders = [Path(f) for f in folders]
-    if len(folders) != len(client_ids):
-        raise ValueError(f"{len(folders)} folders but {len(client_ids)} client ids")
+    paths = [Path(f) for f in folders]
+    if len(paths) != len(client_ids):
+        raise ValueError(f"{len(paths)} folders but {len(client_ids)} client ids")
     if len(set(client_ids)) != len(client_ids):
         raise ValueError(f"client ids must be distinct: {list(client_ids)}")
     if not hasattr(os, "fork"):
@@ -324,10 +324,10 @@ def run_fleet(
     n_slots = default_slots() if slots is None else int(slots)
     if n_slots < 0:
         raise ValueError(f"slots must be >= 0, got {slots}")
-    slot_dir = tempfile.mkdtemp(prefix="kcfed-fleet-") if 0 < n_slots < len(folders) else None
+    slot_dir = tempfile.mkdtemp(prefix="kcfed-fleet-") if 0 < n_slots < len(paths) else None
     shared = Slots(slot_dir, n_slots) if slot_dir else None
     try:
-        return _fork_all(folders, client_ids, make_client, dict(run_kwargs or {}), shared)
+        return _fork_all(paths, client_ids, make_client, dict(run_kwargs or {}), shared)
     finally:
         if slot_dir:
             shutil.rmtree(slot_dir, ignore_errors=True)
@@ -373,9 +373,9 @@ def _fork_all(
                 break
             except InterruptedError:
                 continue
-            cid = children.pop(pid, None)
-            if cid is not None:
-                status[cid] = os.waitstatus_to_exitcode(st)
+            gone = children.pop(pid, None)
+            if gone is not None:
+                status[gone] = os.waitstatus_to_exitcode(st)
     finally:
         for s, h in old.items():
             signal.signal(s, h)

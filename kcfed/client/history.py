@@ -127,7 +127,8 @@ def client_history(
         return out
     model, stats, meta = load_diagnosis_model(model_file)
     out.model_meta = meta
-    kept = meta.get("split") if isinstance(meta.get("split"), dict) else {}
+    split = meta.get("split")
+    kept = split if isinstance(split, dict) else {}
     if test_fraction is None:
         test_fraction = float(kept.get("test_fraction", 0.25))
     if train_runs is None and kept.get("train_runs") is not None:

@@ -158,7 +158,7 @@ class HeldReplies:
 
     def __init__(self) -> None:
         # task id -> (frame, round, expiry)
-        self._held: dict[str, tuple[bytes | bytearray, int, float]] = {}
+        self._held: dict[str, tuple[bytes | bytearray | memoryview, int, float]] = {}
 
     def __len__(self) -> int:
         return len(self._held)

@@ -230,7 +230,7 @@ def cached_dataset(
     factory, ds = build_dataset(root, **params)
     try:
         with atomic_open(path, "wb", durable=False) as f:  # a torn file is rebuilt when read
-            np.savez(f, **_to_arrays(ds, key))
+            np.savez(f, **_to_arrays(ds, key))  # type: ignore[arg-type]
         for old in folder.glob(f"{_PREFIX}*.npz"):
             if old != path:
                 old.unlink(missing_ok=True)

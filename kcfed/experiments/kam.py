@@ -52,7 +52,7 @@ SIZES = {
                 "extra_targets": [0.8, 0.85]},
 }
 
-PAPER = {
+PAPER: dict[str, Any] = {
     "epochs_before": {"R1": 63, "R2": 49, "R3": 117},
     "epochs_after": {"R1": 25, "R2": 38, "R3": 65},
     "accuracy_before": {"R1": 0.9625, "R2": 1.0, "R3": 0.9375},

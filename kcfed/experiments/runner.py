@@ -37,7 +37,7 @@ def sizes(name: str) -> dict[str, dict[str, Any]]:
     """The ``quick`` and ``default`` size presets of experiment ``name``."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
-    return importlib.import_module(EXPERIMENTS[name][0]).SIZES  # type: ignore[no-any-return]
+    return importlib.import_module(EXPERIMENTS[name][0]).SIZES
 
 
 def run_experiment(

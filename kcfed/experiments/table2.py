@@ -69,7 +69,7 @@ def run(ctx: Context) -> Report:
             cid = f.name
             b = best[cid]
             imp = [i + 1 for i, v in enumerate(b)
-                   if v is not None and (i == 0 or b[i - 1] is None or v > b[i - 1])]
+                   if v is not None and (i == 0 or (prev := b[i - 1]) is None or v > prev)]
             rows[cid.rsplit("-", 1)[0]] = {
                 "client": cid,
                 "best_test_accuracy": _last(best[cid]),
@@ -81,7 +81,7 @@ def run(ctx: Context) -> Report:
             }
         per[str(n)] = rows
         ts = list(zip(*[best[f.name] for f in folders], strict=True))
-        curves[str(n)] = [sum(v) / len(v) if None not in v else None for v in ts]  # type: ignore[arg-type,misc]
+        curves[str(n)] = [sum(v) / len(v) if None not in v else None for v in ts]
 
     def avg(n: int, key: str) -> float | None:
         vals = [per[str(n)][t][key] for t in tasks if per[str(n)][t][key] is not None]

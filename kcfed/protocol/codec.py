@@ -109,7 +109,7 @@ def encode(msg: pydantic.BaseModel) -> bytes:
 
 def join_parts(parts: list[tuple[int, Chunk]]) -> bytes:
     """The frame whose pieces :func:`encode_parts` gave, in one ``bytes``."""
-    return b"".join(c if isinstance(c, (bytes, bytearray)) else memoryview(c.reshape(-1)).cast("B")
+    return b"".join(c if isinstance(c, (bytes, bytearray)) else c.reshape(-1).view(np.uint8).data
                     for _, c in parts)
 
 
@@ -270,8 +270,8 @@ def decode_head(
         if code != ARRAY_EXT:
             raise DecodeError(f"unknown msgpack extension type {code}", reason="bad_array")
         arr = _decode_array(payload, data, base, n)
-        ends.append(base + int(arr.base_end))  # type: ignore[attr-defined]
-        return arr.value  # type: ignore[attr-defined]
+        ends.append(base + int(arr.base_end))
+        return arr.value
 
     try:
         obj = msgpack.unpackb(

@@ -288,9 +288,11 @@ app.add_typer(base_app, name="base")
 def _registry(state: Path | None, registry: Path | None) -> Any:
     from kcfed.server.registry import BaseModelRegistry
 
-    if registry is None and state is None:
+    if registry is not None:
+        return BaseModelRegistry(registry)
+    if state is None:
         fail("give --state DIR (registry in DIR/base-models) or --registry DIR")
-    return BaseModelRegistry(registry if registry is not None else state / "base-models")
+    return BaseModelRegistry(state / "base-models")
 
 
 _STATE = typer.Option(None, "--state", help="The server's state folder.")

@@ -168,12 +168,12 @@ def plot_rounds(result: FederationResult, path: str | Path, *, title: str = "") 
     xs = [r["round"] for r in rounds]
     clients = sorted({c for r in rounds for c in r.get("fit_clients", {})})
     last: dict[str, float] = {}
-    mean: list[float | None] = []
+    mean: list[float] = []  # NaN: no client yet (a gap in the line)
     for r in rounds:  # a client whose cluster stopped keeps its last value (carried forward)
         for cid, m in r.get("fit_clients", {}).items():
             if isinstance(m.get("test_accuracy"), int | float):
                 last[cid] = float(m["test_accuracy"])
-        mean.append(sum(last.values()) / len(last) if last else None)
+        mean.append(sum(last.values()) / len(last) if last else float("nan"))
     for cid in clients:
         ys = [r.get("fit_clients", {}).get(cid, {}).get("test_accuracy") for r in rounds]
         ax.plot(xs, ys, lw=0.8, alpha=0.5, label=f"{cid} (local, fine-tuned)")

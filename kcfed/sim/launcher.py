@@ -227,15 +227,15 @@ class Federation:
         """Start one ``kcfed-client --data f1 --data f2 ...``: a warm parent that forks one
         client process per folder (ids: the folder names unless given). Stopping this
         :class:`Proc` by its PID stops every client of the fleet."""
-        folders = [Path(f).resolve() for f in folders]
-        ids = list(ids) if ids is not None else [f.name for f in folders]
+        paths = [Path(f).resolve() for f in folders]
+        ids = list(ids) if ids is not None else [f.name for f in paths]
         args = [
             "-m", "kcfed.client.cli",
             "--connect", self.endpoint,
             "--federation", self.federation,
             "--join-timeout", str(join_timeout),
         ]  # fmt: skip
-        for folder, cid in zip(folders, ids, strict=True):
+        for folder, cid in zip(paths, ids, strict=True):
             args += ["--data", str(folder), "--id", cid]
         return self.spawn(name, [*args, *extra])
 

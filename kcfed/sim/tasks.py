@@ -21,7 +21,7 @@ import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 __all__ = ["FAMILIES", "STATES", "TASKS", "TaskSpec", "get_task", "parse_tasks", "tasks_digest"]
 
@@ -94,13 +94,12 @@ class TaskSpec:
 #: Height of the gear shaft's shoulder above the fixture base.
 GEAR_SHOULDER_HEIGHT = 0.010
 
-_PEG = dict(family="peg", station=(0.40, -0.14), base_z=0.02, teeth=0, inner=0.0,
+_PEG: dict[str, Any] = dict(family="peg", station=(0.40, -0.14), base_z=0.02, teeth=0, inner=0.0,
             tcp_radius=0.0, grasp=0.035, approach=0.012, speed=0.020,
             tilt_scale=0.5)
-_GEAR = dict(family="gear", station=(0.42, 0.12), base_z=0.03, tcp_radius=0.0, grasp=0.045,
-             approach=0.010, speed=0.016, tilt_scale=2.0,
-             spin=1.0)
-_RING = dict(family="ring", station=(0.30, 0.28), base_z=0.01, teeth=0, grasp=0.030,
+_GEAR: dict[str, Any] = dict(family="gear", station=(0.42, 0.12), base_z=0.03, tcp_radius=0.0,
+                             grasp=0.045, approach=0.010, speed=0.016, tilt_scale=2.0, spin=1.0)
+_RING: dict[str, Any] = dict(family="ring", station=(0.30, 0.28), base_z=0.01, teeth=0, grasp=0.030,
              approach=0.008, speed=0.030, tilt_scale=3.5,
              traverse=0.06)
 
