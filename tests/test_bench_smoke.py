@@ -300,6 +300,16 @@ def test_zenoh_sessions_bench_runs(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_zenoh_sessions_bench_runs_behind_a_router() -> None:
+    # the server-like session as a client of a router (a child process) that holds the sessions
+    res = zenoh_sessions.main(["--clients", "3", "--size", "2000", "--par", "2",
+                               "--behind-router", "--task-put", "--no-liveliness"])
+    (row,) = res["rows"]
+    assert row["behind_router"] and row["task_put"] and not row["liveliness"]
+    assert row["sessions"] == 3 and row["anon_after_mb"] > 0
+
+
+@pytest.mark.slow
 def test_train_bench_runs(tmp_path: Path) -> None:
     res = train.main(["--clients", "2", "--rounds", "1", "--repeats", "1", "--runs-per-state",
                       "4", "--train-runs", "2", "--systems",
