@@ -4,6 +4,7 @@ the calibration smoke test."""
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -121,6 +122,25 @@ def test_copies_draw_disjoint_train_runs(tmp_path: Path) -> None:
         assert len(seen) == len(set(seen)) == 20  # 4 disjoint copies fit a pool of 20
         assert all(set(p.test[s]) <= set(plans[0].test[s]) | set(plans[1].test[s])
                    for p in plans)
+
+
+def test_copies_that_wrap_round_the_train_pool_are_warned_about(
+        caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.WARNING, logger="kcfed.sim.generate"):
+        plan_factories("P2", runs=30, copies=4, train_runs=5, test_runs=5, test_pool=10, seed=0)
+    assert not caplog.records  # 4 x 5 runs fit the pool of 20
+    with caplog.at_level(logging.WARNING, logger="kcfed.sim.generate"):
+        plans = plan_factories("P2", runs=30, copies=7, train_runs=5, test_runs=5,
+                               test_pool=10, seed=0)
+    (rec,) = caplog.records
+    msg = rec.getMessage()
+    assert "share training runs" in msg and "copies a=e, b=f, c=g are identical" in msg
+    assert "raise runs to at least 45" in msg
+    assert plans[4].train == plans[0].train and plans[4].test == plans[0].test  # as it says
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="kcfed.sim.generate"):
+        plan_factories("P2", runs=45, copies=7, train_runs=5, test_runs=5, test_pool=10, seed=0)
+    assert not caplog.records
 
 
 def test_second_call_hits_the_cache(factories: tuple[Path, list[Path], float]) -> None:

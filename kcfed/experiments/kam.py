@@ -18,7 +18,9 @@ accuracy on the new base model colours the points.
 (``kcfed/server/strategy/scm.py``): with ``peers`` G2 clients plus R_i it needs ``peers >= 5`` and
 tight accuracies among the G2 clients. To keep the runs affordable the default size uses
 ``threshold_rule=loo`` (each client against the mean and std of the others) with 3 peers; set
-``--set threshold_rule='"paper"' --set peers=6`` for the paper's rule.
+``--set threshold_rule='"paper"' --set peers=6 --set runs=45`` for the paper's rule (7 copies of
+P2 and G2 of 5 training runs each need a train pool of 35 runs per state; with the default 30,
+copies e to g would repeat a to c).
 """
 
 from __future__ import annotations

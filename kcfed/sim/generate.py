@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import multiprocessing as mp
 import os
 import shutil
@@ -185,6 +186,9 @@ class FactoryPlan:
         return factory_name(self.task, self.copy)
 
 
+log = logging.getLogger(__name__)
+
+
 def _take(pool: Sequence[int], start: int, n: int) -> tuple[int, ...]:
     return tuple(sorted(pool[(start + i) % len(pool)] for i in range(n)))
 
@@ -207,6 +211,7 @@ def plan_factories(
         raise ValueError(f"test_runs must be in 1..{test_pool} (test_pool), got {test_runs}")
     if not 1 <= copies <= 26:
         raise ValueError(f"copies must be in 1..26, got {copies}")
+    _warn_overlap(task, runs - test_pool, test_pool, copies, train_runs, test_runs)
     plans = [FactoryPlan(task, k, {}, {}) for k in range(copies)]
     for s in STATES:
         rng = np.random.default_rng([seed, zlib.crc32(task.encode()), STATES.index(s), 7])
@@ -216,6 +221,30 @@ def plan_factories(
             plan.train[s] = _take(train_ids, k * train_runs, train_runs)
             plan.test[s] = _take(test_ids, k * test_runs, test_runs)
     return plans
+
+
+def _warn_overlap(task: str, train_pool: int, test_pool: int, copies: int, train_runs: int,
+                  test_runs: int) -> None:
+    """Warn when copies wrap round the train pool: they then share training runs, and two
+    copies with the same train and test slices are the same factory twice (an experiment's
+    "independent" clients would not be)."""
+    if copies * train_runs <= train_pool:
+        return
+    slices: dict[tuple[int, int], int] = {}
+    same: list[str] = []
+    for k in range(copies):
+        key = (k * train_runs % train_pool, k * test_runs % test_pool)
+        if key in slices:
+            same.append(f"{string.ascii_lowercase[slices[key]]}={string.ascii_lowercase[k]}")
+        else:
+            slices[key] = k
+    log.warning(
+        "%s: %d copies of %d training runs per state need %d, but the train pool has %d "
+        "(runs - test_pool): copies share training runs%s; raise runs to at least %d",
+        task, copies, train_runs, copies * train_runs, train_pool,
+        f", and copies {', '.join(same)} are identical" if same else "",
+        copies * train_runs + test_pool,
+    )
 
 
 def write_factory(
