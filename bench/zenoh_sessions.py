@@ -134,6 +134,7 @@ def measure(n: int, size: int, par: int, overrides: dict[str, Any] | None = None
     try:
         server = zenoh.open(_config(mode, port, overrides or {}))
         got = threading.Semaphore(0)
+        # kept referenced: they live until the session closes
         decl = [server.declare_subscriber(f"{_FED}/hello/*", lambda s: None),
                 server.declare_subscriber(f"{_FED}/reply/*",
                                           lambda s: (s.payload.to_bytes(), got.release())),

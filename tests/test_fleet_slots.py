@@ -26,6 +26,22 @@ def _fork(fn) -> int:  # type: ignore[no-untyped-def]
     return pid
 
 
+def _holder(slots: Slots, marker: Path, seconds: float):  # type: ignore[no-untyped-def]
+    """A child's body: hold a slot, say so with ``marker``, keep it ``seconds``."""
+    def hold() -> None:
+        with slots.hold():
+            marker.touch()
+            time.sleep(seconds)
+    return hold
+
+
+def _wait_for(path: Path, timeout: float = 10) -> bool:
+    end = time.monotonic() + timeout
+    while not path.exists() and time.monotonic() < end:
+        time.sleep(0.01)
+    return path.exists()
+
+
 def _wait_all(pids: list[int], timeout: float = 30) -> list[int]:
     end, codes = time.monotonic() + timeout, {}
     while len(codes) < len(pids) and time.monotonic() < end:
@@ -71,17 +87,8 @@ def test_at_most_n_hold_at_once(tmp_path: Path, n: int) -> None:
 def test_a_killed_holder_gives_its_slot_back(tmp_path: Path) -> None:
     slots = Slots(tmp_path, 1)
     held = tmp_path / "held"
-
-    def hold_forever() -> None:
-        with slots.hold():
-            held.touch()
-            time.sleep(60)
-
-    pid = _fork(hold_forever)
-    end = time.monotonic() + 10
-    while not held.exists() and time.monotonic() < end:
-        time.sleep(0.01)
-    assert held.exists()
+    pid = _fork(_holder(slots, held, 60))
+    assert _wait_for(held)
     got = tmp_path / "got"
     waiter = _fork(lambda: slots.hold().__enter__() and got.touch())
     time.sleep(0.2)
@@ -97,21 +104,14 @@ def test_waiters_take_whichever_slot_frees(tmp_path: Path) -> None:
     slots = Slots(tmp_path, 2)
     held, done = tmp_path / "held", tmp_path / "done"
 
-    def long_holder() -> None:
-        with slots.hold():
-            held.touch()
-            time.sleep(3)
-
     def short() -> None:
         with slots.hold():
             time.sleep(0.2)
         with open(done, "a") as f:
             f.write(f"{time.monotonic()}\n")
 
-    holder = _fork(long_holder)
-    end = time.monotonic() + 10
-    while not held.exists() and time.monotonic() < end:
-        time.sleep(0.01)
+    holder = _fork(_holder(slots, held, 3))
+    _wait_for(held)
     t0 = time.monotonic()
     pids = [_fork(short) for _ in range(4)]
     assert _wait_all(pids) == [0] * 4
@@ -171,18 +171,12 @@ def test_a_release_wakes_the_head_waiter_without_its_poll(
     slots = Slots(tmp_path, 1)
     held = tmp_path / "held"
 
-    def holder() -> None:
-        with slots.hold():
-            held.touch()
-            time.sleep(0.5)
-
     def waiter() -> None:
-        while not held.exists():
-            time.sleep(0.01)
+        _wait_for(held)
         with slots.hold():  # only the holder's word on the FIFO can wake it in time
             (tmp_path / "got").touch()
 
-    pids = [_fork(holder), _fork(waiter)]
+    pids = [_fork(_holder(slots, held, 0.5)), _fork(waiter)]
     assert _wait_all(pids, timeout=20) == [0, 0]
     assert (tmp_path / "got").exists()
     slots.close()
