@@ -13,6 +13,7 @@ the round loop is everything under ``RoundEngine.run`` / ``ClientLoop.run``.
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import shutil
 import sys
@@ -24,6 +25,7 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.common import judge_rounds
 from bench.round_overhead import _free_port, _Procs, _wait, echo_client_argv
 
 __all__ = ["main", "summarise"]
@@ -89,6 +91,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             procs.procs[1].wait(timeout=60)  # py-spy writes its file when the client exits
         finally:
             procs.stop()
+        rounds = json.loads((work / "stamps.json").read_text())["rounds"]
+        failed = judge_rounds(rounds, args.clients, trains=False, expected=args.rounds)
+        if failed:  # a profile of failing rounds profiles the failure, not a round
+            print(f"FAILED: {failed}", file=sys.stderr)
+            return {"failed": failed}
         for who in ("server", "client"):
             path = work / f"{who}.txt"
             if not path.exists():
@@ -105,4 +112,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(1 if "failed" in main() else 0)

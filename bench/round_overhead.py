@@ -2,7 +2,7 @@
 
     python bench/round_overhead.py                       # kcfed, raw TCP, Flower gRPC + deployment
     python bench/round_overhead.py --clients 2 --sizes cnn --rounds 3 --systems kcfed,tcp  # smoke
-    python bench/round_overhead.py --setup-flwr          # create bench/.venv-flwr first if missing
+    python bench/round_overhead.py --setup-flwr          # create or complete bench/.venv-flwr first
 
 Every client returns the parameters it receives without training (``bench/echo_app.py`` for
 kcfed, the same for Flower), so a round is one model down to each client and one back, plus the
@@ -20,7 +20,9 @@ inside each server:
   ``flwr run`` of a generated Flower App using the Message API FedAvg), ``cnn`` size only by
   default (it takes seconds per round).
 
-Results print as a table and, with ``--json``, as one JSON document.
+Results print as a table and, with ``--json``, as one JSON document. An arm with a failed fit
+or a missing reply in any round prints ``FAILED: <reason>`` instead of a time (and the script
+exits 1).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -42,14 +45,21 @@ if __package__ in (None, ""):
 
 from bench.common import (
     HIDDEN,
+    ArmFailedError,
     child_env,
     cnn_arrays,
     cnn_shapes,
     exit_on_sigterm,
+    failed_rows,
+    fit_round,
+    flwr_fit_round,
     flwr_python,
+    kcfed_round,
     machine,
+    mark_failed,
     median,
     periods,
+    require_rounds,
     save_json,
 )
 
@@ -156,21 +166,24 @@ def _kcfed_server(args: argparse.Namespace) -> None:
     from kcfed.server.strategy import FedAvg
 
     stamps: list[float] = []
+    rounds: list[dict[str, Any]] = []
 
     def on_record(rec: dict[str, Any]) -> None:
         if rec.get("event") == "round":
             stamps.append(time.perf_counter())
+            rounds.append(kcfed_round(rec))
 
     strategy = FedAvg(initial_parameters=cnn_arrays(args.hidden), evaluate_every=0)
     run_server(strategy, num_rounds=args.rounds, min_clients=args.n, round_timeout=300,
                join_timeout=120, listen=[f"tcp/127.0.0.1:{args.port}"], mode="router",
                on_record=on_record, zenoh_overrides=json.loads(args.zenoh or "{}"))
-    Path(args.out).write_text(json.dumps({"stamps": stamps}))
+    Path(args.out).write_text(json.dumps({"stamps": stamps, "rounds": rounds}))
 
 
 def run_kcfed(n: int, hidden: int, rounds: int, workdir: Path,
               zenoh: dict[str, Any] | None = None) -> list[float]:
-    """Round periods (s) of a kcfed federation of ``n`` echo clients."""
+    """Round periods (s) of a kcfed federation of ``n`` echo clients (:class:`ArmFailedError` if a
+    round had failures or missing replies)."""
     port, out = _free_port(), workdir / f"kcfed-{n}-{hidden}.json"
     procs = _Procs(workdir)
     try:
@@ -184,7 +197,9 @@ def run_kcfed(n: int, hidden: int, rounds: int, workdir: Path,
         _wait(server, 600, procs, "kcfed-server")
     finally:
         procs.stop()
-    return periods(json.loads(out.read_text())["stamps"])
+    rec = json.loads(out.read_text())
+    require_rounds(rec["rounds"], n, trains=False, expected=rounds + 2)
+    return periods(rec["stamps"])
 
 
 # -- raw TCP floor ----------------------------------------------------------------------------
@@ -243,11 +258,13 @@ def _flwr_grpc_server(args: argparse.Namespace) -> None:
     import flwr as fl
 
     stamps: list[float] = []
+    rounds: list[dict[str, Any]] = []
 
     class TimedFedAvg(fl.server.strategy.FedAvg):
         def aggregate_fit(self, server_round, results, failures):  # type: ignore[no-untyped-def]
             out = super().aggregate_fit(server_round, results, failures)
             stamps.append(time.perf_counter())
+            rounds.append(flwr_fit_round(results, failures))
             return out
 
     init = fl.common.ndarrays_to_parameters(list(cnn_arrays(args.hidden).values()))
@@ -256,7 +273,7 @@ def _flwr_grpc_server(args: argparse.Namespace) -> None:
     fl.server.start_server(server_address=f"127.0.0.1:{args.port}",
                            config=fl.server.ServerConfig(num_rounds=args.rounds),
                            strategy=strategy)
-    Path(args.out).write_text(json.dumps({"stamps": stamps}))
+    Path(args.out).write_text(json.dumps({"stamps": stamps, "rounds": rounds}))
 
 
 def _flwr_grpc_client(args: argparse.Namespace) -> None:
@@ -294,7 +311,9 @@ def run_flwr_grpc(py: str, n: int, hidden: int, rounds: int, workdir: Path) -> l
         _wait(server, 1200, procs, "flwr-grpc-server")
     finally:
         procs.stop()
-    return periods(json.loads(out.read_text())["stamps"])
+    rec = json.loads(out.read_text())
+    require_rounds(rec["rounds"], n, trains=False, expected=rounds + 2)
+    return periods(rec["stamps"])
 
 
 # -- Flower: a deployment (SuperLink, SuperNodes, flwr run) -----------------------------------
@@ -326,6 +345,7 @@ out = ""
 """
 
 _APP_SERVER = """\
+import json
 import time
 
 import numpy as np
@@ -344,9 +364,15 @@ class TimedFedAvg(FedAvg):
         self.out = out
 
     def aggregate_train(self, server_round, replies):
+        replies = list(replies)
         res = super().aggregate_train(server_round, replies)
+        errors = [str(m.error.reason).strip().splitlines()[-1][:200] if str(m.error.reason).strip()
+                  else "error" for m in replies if m.has_error()]
+        examples = [int(m.content["metrics"]["num-examples"]) for m in replies
+                    if not m.has_error()]
+        line = {{"time": time.time(), "errors": errors, "examples": examples}}
         with open(self.out, "a") as f:
-            f.write(f"{{time.time()}}\\n")
+            f.write(json.dumps(line) + "\\n")
         return res
 
 
@@ -417,7 +443,7 @@ def run_flwr_deploy(py: str, n: int, hidden: int, rounds: int, workdir: Path) ->
         stall = 180 + 15 * n  # no round completed for this long: the deployment is stuck
         last, seen = time.monotonic(), 0
         while True:
-            lines = out.read_text().split() if out.exists() else []
+            lines = out.read_text().splitlines() if out.exists() else []
             if len(lines) >= rounds + 2:
                 break
             if len(lines) > seen:
@@ -431,7 +457,13 @@ def run_flwr_deploy(py: str, n: int, hidden: int, rounds: int, workdir: Path) ->
             time.sleep(0.5)
     finally:
         procs.stop()
-    return periods([float(x) for x in out.read_text().split()])
+    recs = [json.loads(x) for x in out.read_text().splitlines()]
+    require_rounds([_deploy_round(r) for r in recs], n, trains=False, expected=rounds + 2)
+    return periods([r["time"] for r in recs])
+
+
+def _deploy_round(rec: dict[str, Any]) -> dict[str, Any]:
+    return fit_round(len(rec["examples"]), dict(Counter(rec["errors"])), rec["examples"])
 
 
 # -- driver ---------------------------------------------------------------------------------------
@@ -491,17 +523,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     t0 = time.monotonic()
                     try:
                         ps = _run_one(system, py, n, hidden, nbytes, args, work)
-                        error = ""
+                        failed = None
+                    except ArmFailedError as exc:
+                        ps, failed = [], str(exc)
                     except Exception as exc:  # one failing system must not lose the others
-                        ps, error = [], f"{type(exc).__name__}: {exc}"[:4000]
-                    row = {"size": size, "mbytes": round(nbytes / 1e6, 2), "clients": n,
-                           "system": system, "periods": [round(p, 5) for p in ps],
-                           "median_s": median(ps), "min_s": min(ps) if ps else float("nan"),
-                           "wall_s": round(time.monotonic() - t0, 1), "error": error}
+                        ps, failed = [], f"{type(exc).__name__}: {exc}"[:4000]
+                    row = mark_failed({
+                        "size": size, "mbytes": round(nbytes / 1e6, 2), "clients": n,
+                        "system": system, "periods": [round(p, 5) for p in ps],
+                        "median_s": median(ps), "min_s": min(ps) if ps else float("nan"),
+                        "wall_s": round(time.monotonic() - t0, 1)}, failed)
                     result["rows"].append(row)
+                    if failed:
+                        print(f"{size:<5}{n:>4}  {system:<12}  FAILED: {failed[:600]}",
+                              flush=True)
+                        continue
                     print(f"{size:<5}{n:>4}  {system:<12}{len(ps):>7}{row['median_s']:>10.4f}"
-                          f"{row['min_s']:>9.4f}" + (f"  ERROR {error[:300]}" if error else ""),
-                          flush=True)
+                          f"{row['min_s']:>9.4f}", flush=True)
     return save_json(result, args.json)
 
 
@@ -522,4 +560,4 @@ def _run_one(system: str, py: str | None, n: int, hidden: int, nbytes: int,
 SHM_CONFIG: dict[str, Any] = {"transport/shared_memory/enabled": True}
 
 if __name__ == "__main__":
-    main()
+    sys.exit(1 if failed_rows(main()) else 0)

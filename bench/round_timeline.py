@@ -26,13 +26,14 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import cnn_arrays, machine, median, save_json
+from bench.common import cnn_arrays, fit_round, judge_rounds, machine, median, save_json
 from bench.round_overhead import _free_port, _Procs, _wait, echo_client_argv
 
 __all__ = ["main"]
@@ -73,6 +74,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from kcfed.server.strategy import FedAvg
 
     events: list[tuple[str, int, float]] = []
+    fits: list[dict[str, Any]] = []
     cpu_marks: dict[str, tuple[float, float]] = {}
     procs: list[subprocess.Popen[bytes]] = []
 
@@ -94,6 +96,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
         def aggregate_fit(self, server_round: int, results: Any, failures: Any) -> Any:
             t0 = time.perf_counter()
+            fits.append(fit_round(len(results), Counter(f.reason for f in failures),
+                                  [r.num_examples for r in results]))
             out = super().aggregate_fit(server_round, results, failures)
             events.append(("agg0", server_round, t0))
             events.append(("agg1", server_round, time.perf_counter()))
@@ -117,6 +121,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         finally:
             clients.stop()
 
+    failed = judge_rounds(fits, args.clients, trains=False, expected=args.rounds)
+    if failed:
+        print(f"FAILED: {failed}")
+        return save_json({"machine": machine(), "config": vars(args) | {"json": None},
+                          "failed": failed, "rows": [{"failed": failed}]}, args.json)
     by: dict[int, dict[str, list[float]]] = {}
     for kind, r, t in events:
         by.setdefault(r, {}).setdefault(kind, []).append(t)
@@ -154,4 +163,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(1 if "failed" in main() else 0)

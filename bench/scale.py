@@ -38,7 +38,18 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.common import ReadyLog, exit_on_sigterm, machine, median, periods, save_json
+from bench.common import (
+    ArmFailedError,
+    ReadyLog,
+    exit_on_sigterm,
+    failed_rows,
+    kcfed_round,
+    machine,
+    median,
+    periods,
+    require_rounds,
+    save_json,
+)
 from bench.round_overhead import _free_port, _Procs, _wait
 
 __all__ = ["main", "run_swarm"]
@@ -57,12 +68,14 @@ def _server(args: argparse.Namespace) -> None:
 
     held: list[int] = []
     anon_rounds: list[float] = []  # RssAnon as each round ends
+    rounds: list[dict[str, Any]] = []
 
     heap = _HeapTrace() if args.trace_heap else None
 
     def on_record(rec: dict[str, Any]) -> None:
         if rec.get("event") == "round":
             stamps.append(time.perf_counter())
+            rounds.append(kcfed_round(rec))
             rss.append(_self_hwm())
             held.append(int(rec.get("held_replies", 0)))
             anon_rounds.append(_self_anon())
@@ -93,6 +106,7 @@ def _server(args: argparse.Namespace) -> None:
         "hwm_end_mb": _self_hwm(), "anon_peak_mb": anon.peak,
         "anon_joined_mb": joined.value, "held_replies": held, "anon_rounds_mb": anon_rounds,
         "heap": heap.report(args.trace_heap) if heap is not None else None,
+        "rounds": rounds,
     }))
 
 
@@ -264,6 +278,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
             sampler.stop()
         procs.stop()
     rec = json.loads(out.read_text())
+    require_rounds(rec["rounds"], n, trains=False, expected=rounds + 1)
     stamps = rec["stamps"]
     return {
         "clients": n,
@@ -346,9 +361,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                 args.server_zenoh, args.max_inflight_mb, args.router,
                                 args.trace_heap)
             except RuntimeError as exc:  # e.g. not every client could join: report it
-                row = {"clients": n, "error": str(exc)[-1500:]}
+                why = str(exc) if isinstance(exc, ArmFailedError) else str(exc)[-1500:]
+                row = {"clients": n, "failed": why}
                 result["rows"].append(row)
-                print(f"{n:>8}  ERROR {row['error'][-400:]}", flush=True)
+                print(f"{n:>8}  FAILED: {why[-600:]}", flush=True)
                 continue
             base = row["server_peak_anon_mb"] if base is None else base
             row["growth_mb"] = row["server_peak_anon_mb"] - base
@@ -371,4 +387,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(1 if failed_rows(main()) else 0)

@@ -29,16 +29,23 @@ def _round_overhead(rows: list[dict[str, Any]]) -> list[str]:
            " kcfed / TCP (goal ≤ 2 for 22 MB) |", "|" + "---|" * 9]
     for size, n in sorted({(r["size"], r["clients"]) for r in rows},
                           key=lambda k: (k[0] != "cnn", k[1])):
-        get = {s: by.get((size, n, s), {}).get("median_s") for s in
-               ("kcfed", "tcp", "flwr-grpc", "flwr-deploy")}
+        arms = {s: by.get((size, n, s), {}) for s in ("kcfed", "tcp", "flwr-grpc", "flwr-deploy")}
+        get = {s: None if _failed_row(r) else r.get("median_s") for s, r in arms.items()}
         k, t, g, d = get["kcfed"], get["tcp"], get["flwr-grpc"], get["flwr-deploy"]
         mb = next(r["mbytes"] for r in rows if r["size"] == size)
+
+        def cell(system: str, fmt: str, arms: dict[str, Any] = arms,
+                 get: dict[str, Any] = get) -> str:
+            return "FAILED" if _failed_row(arms[system]) else _f(get[system], fmt)
+
         out.append(
-            f"| {mb:g} MB | {n} | {_f(k, '.4f')} | {_f(t, '.4f')} | {_f(g, '.4f')} |"
-            f" {_f(d, '.2f')} |"
+            f"| {mb:g} MB | {n} | {cell('kcfed', '.4f')} | {cell('tcp', '.4f')} |"
+            f" {cell('flwr-grpc', '.4f')} | {cell('flwr-deploy', '.2f')} |"
             f" {_f(k / g if k and g else None, '.2f')} | {_f(d / k if k and d else None, '.0f')} |"
             f" {_f(k / t if k and t else None, '.2f')} |"
         )
+    out += [f"\n{r['system']}, {r['mbytes']:g} MB, N = {r['clients']}: {_failed(r)}"
+            for r in rows if _failed_row(r)]
     return out
 
 
@@ -62,8 +69,8 @@ def _scale(rows: list[dict[str, Any]]) -> list[str]:
            " server peak RSS MB | server peak private (RssAnon) MB | private growth vs 2 clients"
            " (× model) |", "|" + "---|" * 9]
     for r in rows:
-        if r.get("error"):
-            out.append(f"| {r['clients']} | did not run: {r['error'][-200:]!r} |")
+        if _failed_row(r):
+            out.append(f"| {r['clients']} | {_failed(r)} |")
             continue
         out.append(f"| {r['clients']} | {r['hosts']} | {r.get('max_parallel') or 'all'} |"
                    f" {r['model_mb']:.2f} |"
@@ -79,12 +86,24 @@ def _train(rows: list[dict[str, Any]]) -> list[str]:
     for r in rows:
         if r["system"] == "throughput":
             continue
+        if _failed_row(r):
+            out.append(f"| {r['system']} | {_failed(r)} |")
+            continue
         out.append(f"| {r['system']} | {_f(r.get('s_per_round'), '.2f')} |"
                    f" {_f(r.get('x_ideal'), '.2f')} | {_f(r.get('ready_s'), '.2f')} |"
                    f" {_f(r.get('first_round_done_s'), '.1f')} |"
-                   f" {_f(r.get('peak_pss_mb'), '.0f')} |"
-                   + (f" error: {r['error'][:120]}" if r.get("error") else ""))
+                   f" {_f(r.get('peak_pss_mb'), '.0f')} |")
     return out
+
+
+def _failed_row(row: dict[str, Any]) -> bool:
+    return bool(row.get("failed") or row.get("error"))
+
+
+def _failed(row: dict[str, Any]) -> str:
+    """A failed arm's cell: FAILED and the reason's first line, never a time."""
+    why = str(row.get("failed") or row.get("error")).strip().splitlines()[0]
+    return "FAILED: " + why[:200].replace("|", "/")
 
 
 def _aggregate(rows: list[dict[str, Any]]) -> list[str]:
@@ -100,7 +119,7 @@ def _aggregate(rows: list[dict[str, Any]]) -> list[str]:
 def render(doc: dict[str, Any]) -> str:
     """One benchmark's JSON document as a markdown table (with its machine line)."""
     rows = doc["rows"]
-    first = rows[0] if rows else {}
+    first = {k: v for r in rows for k, v in r.items()}  # the keys of every row
     if "system" in first and "size" in first:
         lines = _round_overhead(rows)
     elif "speedup" in first:

@@ -1,8 +1,9 @@
 """Training: the default client's throughput, and a 16-client training round against sequential
 work in one process and Flower's simulation engine, in the same run.
 
-    python bench/train.py                                  # everything (Flower if installed)
-    python bench/train.py --clients 2 --rounds 2 --systems seq,kcfed --images 40   # smoke
+    python bench/train.py --setup-flwr                     # everything (sets up Flower's venv)
+    python bench/train.py --clients 2 --rounds 1 --runs-per-state 4 --train-runs 2 \
+        --systems seq,kcfed,flwr-sim-2 --setup-flwr            # smoke
 
 Data: one synthetic factory folder per client (:func:`kcfed.data.write_synthetic_factory`, 13 runs
 per state, 10 train runs per state kept, 10 augmented images per run: 400 training images and
@@ -31,11 +32,15 @@ model, train and test accuracy) and its A_max bookkeeping, the same call in ever
   imports torch itself, every one training at once);
 - ``flwr-sim`` / ``flwr-sim-2``: Flower's simulation engine (Ray, ``run_simulation``) with the same
   client wrapped in a Flower ``ClientApp``: default resources (2 CPUs per client: one actor here)
-  and 1 CPU per client (two actors), in ``bench/.venv-flwr``.
+  and 1 CPU per client (two actors), in ``bench/.venv-flwr`` (``--setup-flwr`` creates it:
+  torch, kcfed from this checkout, Flower; :func:`bench.common.flwr_python`).
 
 Reported: s/round (median period between round completions after the first round), the ratio to
 the ideal, the time from launch until every client is connected (and until the first round is
-done), and the peak PSS of all processes of the system (sampled every 2 s).
+done), and the peak PSS of all processes of the system (sampled every 2 s). An arm in which a
+fit failed, a client did not reply, or a client reported no examples or no training loss is
+reported as ``FAILED: <reason>`` instead (:func:`bench.common.judge_rounds`), and the script
+exits 1.
 """
 
 from __future__ import annotations
@@ -59,8 +64,14 @@ from bench.common import (
     child_env,
     cnn_arrays,
     exit_on_sigterm,
+    failed_rows,
+    fit_round,
     flwr_python,
+    flwr_round,
+    judge_rounds,
+    kcfed_round,
     machine,
+    mark_failed,
     median,
     periods,
     pss_mb,
@@ -115,16 +126,17 @@ def _role_throughput(args: argparse.Namespace) -> None:
         epoch.append(time.perf_counter() - t0)
     params = c.get_parameters({})
     c.fit(params, {"local_epochs": 1, "server_round": 99})  # warm-up
-    fit = []
+    fit, rounds = [], []
     for rep in range(args.repeats):
         t0 = time.perf_counter()
-        c.fit(params, {"local_epochs": 1, "server_round": rep + 1})
+        _, k, m = c.fit(params, {"local_epochs": 1, "server_round": rep + 1})
         fit.append(time.perf_counter() - t0)
+        rounds.append(fit_round(1, examples=[k], losses=[m.get("train_loss")]))
     n = len(ds.y_train)
     Path(args.out).write_text(json.dumps({
         "images": n, "threads": torch.get_num_threads(), "epoch_s": median(epoch),
         "fit_s": median(fit), "images_per_s": n / median(epoch),
-        "fit_images_per_s": n / median(fit),
+        "fit_images_per_s": n / median(fit), "rounds": rounds,
     }))
 
 
@@ -140,11 +152,13 @@ def _role_seq(args: argparse.Namespace) -> None:
     load = time.perf_counter() - t0
     params = {k: v.copy() for k, v in cnn_arrays(256).items()}
     stamps = [time.perf_counter()]
+    rounds = []
     for r in range(args.rounds + 1):  # the first round warms up, as in the federations
-        for c in clients:
-            c.fit(params, {"local_epochs": 1, "server_round": r + 1})
+        fits = [c.fit(params, {"local_epochs": 1, "server_round": r + 1}) for c in clients]
         stamps.append(time.perf_counter())
-    Path(args.out).write_text(json.dumps({"load_s": load, "stamps": stamps}))
+        rounds.append(fit_round(len(fits), examples=[k for _, k, _ in fits],
+                                losses=[m.get("train_loss") for _, _, m in fits]))
+    Path(args.out).write_text(json.dumps({"load_s": load, "stamps": stamps, "rounds": rounds}))
 
 
 def _role_server(args: argparse.Namespace) -> None:
@@ -153,16 +167,19 @@ def _role_server(args: argparse.Namespace) -> None:
 
     ready = ReadyLog(args.n).attach()
     stamps: list[float] = []
+    rounds: list[dict[str, Any]] = []
 
     def on_record(rec: dict[str, Any]) -> None:
         if rec.get("event") == "round":
             stamps.append(time.monotonic())
+            rounds.append(kcfed_round(rec))
 
     strategy = FedAvg(initial_parameters=cnn_arrays(256), evaluate_every=0)
     run_server(strategy, num_rounds=args.rounds, min_clients=args.n, round_timeout=900,
                join_timeout=600, listen=[f"tcp/127.0.0.1:{args.port}"], mode="router",
                on_record=on_record, max_parallel=args.max_parallel or None)
-    Path(args.out).write_text(json.dumps({"ready": ready.value, "stamps": stamps}))
+    Path(args.out).write_text(json.dumps({"ready": ready.value, "stamps": stamps,
+                                          "rounds": rounds}))
 
 
 # -- Flower simulation (runs in bench/.venv-flwr) ---------------------------------------------
@@ -182,10 +199,14 @@ def _role_flwr_sim(args: argparse.Namespace) -> None:
     stamps: list[float] = []
     names = list(cnn_arrays(256))
 
+    rounds: list[dict[str, Any]] = []
+
     class TimedFedAvg(FedAvg):
         def aggregate_train(self, server_round, replies):  # type: ignore[no-untyped-def]
+            replies = list(replies)
             res = super().aggregate_train(server_round, replies)
             stamps.append(time.monotonic())
+            rounds.append(flwr_round(replies))
             return res
 
     client_app = ClientApp()
@@ -199,9 +220,10 @@ def _role_flwr_sim(args: argparse.Namespace) -> None:
         c = _FLWR_CLIENTS[pid]
         arrays = msg.content["arrays"].to_numpy_ndarrays()
         params = {k: np.asarray(a, dtype=np.float32) for k, a in zip(names, arrays, strict=True)}
-        new, n, _ = c.fit(params, {"local_epochs": 1, "server_round": 1})
+        new, n, m = c.fit(params, {"local_epochs": 1, "server_round": 1})
         content = RecordDict({"arrays": ArrayRecord([new[k] for k in names]),
-                              "metrics": MetricRecord({"num-examples": n})})
+                              "metrics": MetricRecord({"num-examples": n,
+                                                       "train_loss": m["train_loss"]})})
         return Message(content=content, reply_to=msg)
 
     server_app = ServerApp()
@@ -216,7 +238,7 @@ def _role_flwr_sim(args: argparse.Namespace) -> None:
     backend = {"client_resources": {"num_cpus": args.cpus_per_client, "num_gpus": 0.0}}
     run_simulation(server_app=server_app, client_app=client_app,
                    num_supernodes=len(folders), backend_config=backend)
-    Path(args.out).write_text(json.dumps({"stamps": stamps}))
+    Path(args.out).write_text(json.dumps({"stamps": stamps, "rounds": rounds}))
 
 
 # -- driver ---------------------------------------------------------------------------------------
@@ -273,17 +295,21 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
     procs = _Procs(work)
     t0 = time.monotonic()
     row: dict[str, Any] = {"system": system, "clients": len(folders)}
+    failed: str | None = None
     with _PssSampler(procs) as pss:
         try:
             if system == "throughput":
                 p = procs.start(system, [sys.executable, __file__, "--role", "throughput",
                                          "--repeats", str(args.repeats), *common])
                 _wait(p, 900, procs, system)
-                row.update(json.loads(out.read_text()))
+                rec = json.loads(out.read_text())
+                failed = judge_rounds(rec.pop("rounds"), 1, expected=args.repeats)
+                row.update(rec)
             elif system in ("seq", "seq-tuned"):
                 p = procs.start(system, seq_argv(folders, out, system == "seq-tuned"))
                 _wait(p, 3600, procs, system)
                 rec = json.loads(out.read_text())
+                failed = judge_rounds(rec["rounds"], len(folders), expected=args.rounds + 1)
                 row["load_s"] = rec["load_s"]
                 row["periods"] = periods(rec["stamps"], skip=1)
             elif system == "seq-2":
@@ -292,8 +318,11 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                       for k, half in enumerate(halves)]
                 for k, p in enumerate(ps):
                     _wait(p, 3600, procs, f"{system}-{k}")
-                each = [periods(json.loads((work / f"out-{k}.json").read_text())["stamps"],
-                                skip=1) for k in range(2)]
+                recs = [json.loads((work / f"out-{k}.json").read_text()) for k in range(2)]
+                failed = next((f"half {k}: {why}" for k, (rec, half) in enumerate(
+                    zip(recs, halves, strict=True)) if (why := judge_rounds(
+                        rec["rounds"], len(half), expected=args.rounds + 1))), None)
+                each = [periods(rec["stamps"], skip=1) for rec in recs]
                 row["periods"] = [max(a, b) for a, b in zip(*each, strict=True)]
             elif system.startswith("kcfed"):
                 for f in folders:  # no kept model from an earlier system's run
@@ -328,6 +357,7 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                             "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"])
                 _wait(server, 3600, procs, "server")
                 rec = json.loads(out.read_text())
+                failed = judge_rounds(rec["rounds"], len(folders), expected=args.rounds + 1)
                 row["ready_s"] = rec["ready"] - t0 if rec["ready"] else None
                 row["first_round_done_s"] = rec["stamps"][0] - t0
                 row["periods"] = periods(rec["stamps"], skip=0)
@@ -339,6 +369,7 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
                     "--cpus-per-client", str(cpus), *common], env=child_env(RAY_DEDUP_LOGS="0"))
                 _wait(p, 3600, procs, system)
                 rec = json.loads(out.read_text())
+                failed = judge_rounds(rec["rounds"], len(folders), expected=args.rounds + 1)
                 row["first_round_done_s"] = rec["stamps"][0] - t0
                 row["periods"] = periods(rec["stamps"], skip=0)
         finally:
@@ -347,7 +378,7 @@ def _run_system(system: str, args: argparse.Namespace, folders: list[Path], work
     row["wall_s"] = time.monotonic() - t0
     if "periods" in row:
         row["s_per_round"] = median(row["periods"])
-    return row
+    return mark_failed(row, failed)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -398,15 +429,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             try:
                 row = _run_system(system, args, folders, work, flwr_py)
             except Exception as exc:
-                row = {"system": system, "error": f"{type(exc).__name__}: {exc}"[:3000]}
+                row = {"system": system, "failed": f"{type(exc).__name__}: {exc}"[:3000]}
             if system in ("seq", "seq-tuned") and "s_per_round" in row:  # the faster one
                 seq = min(seq or row["s_per_round"], row["s_per_round"])
             if seq and "s_per_round" in row:
                 row["ideal_s"] = seq / (os.cpu_count() or 1)
                 row["x_ideal"] = row["s_per_round"] / row["ideal_s"]
             result["rows"].append(row)
-            note = row.get("error", "")
-            if system == "throughput" and not note:
+            if row.get("failed"):
+                print(f"{system:<12}  FAILED: {row['failed'][:600]}", flush=True)
+                continue
+            note = ""
+            if system == "throughput":
                 note = (f"{row['images_per_s']:.0f} images/s one epoch,"
                         f" {row['fit_images_per_s']:.0f} images/s whole fit"
                         f" ({row['images']} images, {row['threads']} thread)")
@@ -424,4 +458,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(1 if failed_rows(main()) else 0)

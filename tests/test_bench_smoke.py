@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import struct
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -37,8 +38,27 @@ if str(REPO) not in sys.path:
 
 from bench import aggregate as bench_aggregate  # noqa: E402
 from bench import codec as bench_codec  # noqa: E402
-from bench import round_overhead, round_timeline, scale, train, zenoh_sessions  # noqa: E402
-from bench.common import cnn_arrays, flwr_python  # noqa: E402
+from bench import (  # noqa: E402
+    round_overhead,
+    round_timeline,
+    scale,
+    tables,
+    train,
+    zenoh_sessions,
+)
+from bench.common import (  # noqa: E402
+    ArmFailedError,
+    cnn_arrays,
+    fit_round,
+    flwr_fit_round,
+    flwr_python,
+    flwr_round,
+    flwr_venv_problem,
+    judge_rounds,
+    kcfed_round,
+    mark_failed,
+    require_rounds,
+)
 
 HAVE_FLWR = flwr_python() is not None
 needs_flwr = pytest.mark.skipif(not HAVE_FLWR, reason="flwr not installed in bench/.venv-flwr")
@@ -214,11 +234,105 @@ def test_large_frames_through_shared_memory_arrive_bit_for_bit() -> None:
             server.close()
 
 
+# -- the verdict on an arm: a time only when every client trained ----------------------------
+def _healthy(n: int = 2, rounds: int = 3) -> list[dict[str, Any]]:
+    return [fit_round(n, {}, [400] * n, [0.7] * n) for _ in range(rounds)]
+
+
+def test_healthy_rounds_are_a_result() -> None:
+    assert judge_rounds(_healthy(), 2) is None
+    assert judge_rounds(_healthy(), 2, expected=3) is None
+    row = mark_failed({"system": "kcfed", "s_per_round": 1.5, "periods": [1.5]}, None)
+    assert row == {"system": "kcfed", "s_per_round": 1.5, "periods": [1.5]}
+
+
+def test_rounds_with_failed_fits_are_failed_with_the_reason_and_no_time() -> None:
+    rounds = _healthy()
+    rounds[1] = fit_round(0, {"ModuleNotFoundError: No module named 'torch'": 2})
+    rounds[2] = fit_round(0, {"ModuleNotFoundError: No module named 'torch'": 2})
+    why = judge_rounds(rounds, 2)
+    assert why == ("round 2: 2 failed fits (ModuleNotFoundError: No module named 'torch' 2)"
+                   " (and 1 more of 3 rounds)")
+    row = mark_failed({"system": "flwr-sim-2", "s_per_round": 0.4, "x_ideal": 0.04,
+                       "periods": [0.4], "first_round_done_s": 3.0, "peak_pss_mb": 900}, why)
+    assert row == {"system": "flwr-sim-2", "peak_pss_mb": 900, "failed": why}
+    with pytest.raises(ArmFailedError, match="round 2: 2 failed fits"):
+        require_rounds(rounds, 2)
+
+
+@pytest.mark.parametrize(("rounds", "trains", "why"), [
+    ([], True, "no round completed"),
+    ([fit_round(1, {}, [400], [0.5])], True, "round 1: 1 of 2 clients replied"),
+    ([fit_round(2, {"timeout": 1}, [400, 400], [0.5, 0.5])], True,
+     "round 1: 1 failed fits (timeout 1)"),
+    ([fit_round(2, {}, [0, 0], [0.5, 0.5])], True, "round 1: the clients reported 0 examples"),
+    ([fit_round(2, {}, [400, 400], [0.5, None])], True,
+     "round 1: 1 of 2 clients reported no training loss"),
+    ([fit_round(2, {}, [400, 400], [math.nan, 0.5])], True,
+     "round 1: 1 of 2 clients reported no training loss"),
+    ([fit_round(2, {}, [400, 400])], True, "round 1: 2 of 2 clients reported no training loss"),
+])
+def test_rounds_whose_clients_did_not_train_are_failed(rounds: list[dict[str, Any]],
+                                                       trains: bool, why: str) -> None:
+    assert judge_rounds(rounds, 2, trains) == why
+
+
+def test_echo_rounds_need_no_loss_but_every_reply_and_all_rounds() -> None:
+    echo = [fit_round(2, {}, [10, 10]) for _ in range(3)]
+    assert judge_rounds(echo, 2, trains=False) is None
+    assert judge_rounds(echo, 2, trains=True) is not None
+    assert judge_rounds(echo, 2, trains=False, expected=4) == "3 of 4 rounds completed"
+
+
+def test_round_records_of_each_system_become_verdict_rounds() -> None:
+    rec = {"event": "round", "failures": {"client_error": 1, "timeout": 0},
+           "fit_clients": {"a": {"num_examples": 400, "train_loss": 0.6, "loss": None}}}
+    assert kcfed_round(rec) == fit_round(1, {"client_error": 1}, [400], [0.6])
+
+    class Msg:
+        def __init__(self, error: str | None = None, n: int = 0) -> None:
+            self.error = type("E", (), {"reason": error})() if error else None
+            self.content = {"metrics": {"num-examples": n, "train_loss": 0.4}}
+
+        def has_error(self) -> bool:
+            return self.error is not None
+
+    got = flwr_round([Msg(n=400), Msg("Traceback ...\nModuleNotFoundError: No module named "
+                                      "'torch'")])
+    assert got == fit_round(1, {"ModuleNotFoundError: No module named 'torch'": 1}, [400], [0.4])
+    assert judge_rounds([got], 2).startswith("round 1: 1 failed fits (ModuleNotFoundError")
+
+    class FitRes:
+        num_examples = 10
+
+    assert flwr_fit_round([(None, FitRes())], [RuntimeError("x")]) == fit_round(
+        1, {"RuntimeError": 1}, [10])
+
+
+def test_the_tables_show_a_failed_arm_as_failed() -> None:
+    doc = {"machine": "m", "rows": [
+        {"system": "seq", "clients": 2, "s_per_round": 2.0, "x_ideal": 1.0, "peak_pss_mb": 1},
+        {"system": "flwr-sim-2", "clients": 2, "failed": "round 1: 2 failed fits (x 2)"}]}
+    text = tables.render(doc)
+    assert "| flwr-sim-2 | FAILED: round 1: 2 failed fits (x 2) |" in text
+    assert "| seq | 2.00 |" in text
+
+
+def test_a_flower_venv_without_torch_or_kcfed_is_refused_with_the_reason(tmp_path: Path) -> None:
+    assert "does not exist" in str(flwr_venv_problem(tmp_path / "bin" / "python"))
+    # what --setup-flwr made before: a --system-site-packages venv of the base interpreter,
+    # which has neither this environment's torch nor kcfed
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip",
+                    str(tmp_path / "v")], check=True, timeout=60)
+    why = str(flwr_venv_problem(tmp_path / "v" / "bin" / "python"))
+    assert " lacks " in why and "kcfed" in why and "flwr" in why, why
+
+
 # -- the benchmarks themselves, tiny ------------------------------------------------------------
 def _ok(rows: list[dict[str, Any]], key: str) -> None:
     assert rows
     for r in rows:
-        assert not r.get("error"), r.get("error")
+        assert not r.get("failed") and not r.get("error"), r
         assert math.isfinite(r[key]) and r[key] > 0, r
 
 
@@ -316,7 +430,7 @@ def test_train_bench_runs(tmp_path: Path) -> None:
                       "throughput,seq,seq-tuned,seq-2,kcfed,kcfed-warm,kcfed-all,kcfed-mp",
                       "--data", str(tmp_path / "data")])
     rows = {r["system"]: r for r in res["rows"]}
-    assert not any(r.get("error") for r in rows.values()), rows
+    assert not any(r.get("failed") for r in rows.values()), rows
     assert rows["throughput"]["images_per_s"] > 0
     assert rows["seq"]["s_per_round"] > 0 and rows["kcfed"]["s_per_round"] > 0
     assert rows["kcfed"]["ready_s"] is not None and rows["kcfed"]["peak_pss_mb"] > 0
