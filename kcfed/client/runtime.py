@@ -14,12 +14,19 @@ exits when the server reports the federation finished (unless told to stay). A t
 ``held`` reply says it is ready; the server's ``upload`` task for it sends it. Every message it
 refuses is counted by reason in :attr:`ClientLoop.rejections` (logged one by one for the first few
 of each reason, then as a periodic summary, and in full when the loop ends).
+
+Each :class:`ClientLoop` draws a random ``instance`` (protocol 4) and says it in its hellos. It
+takes only a welcome for its own instance, runs no task before one, and stops with
+:class:`RefusedError` when the server refuses its instance (``duplicate_id``: another process
+with this client id is connected); a refusal naming another instance (that other process's,
+which shares this task key) is ignored.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import secrets
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -29,18 +36,42 @@ import numpy as np
 
 from kcfed import __version__
 from kcfed.client.api import check_evaluate_return, check_fit_return, check_parameters
-from kcfed.errors import TransportError
+from kcfed.errors import KcfedError, TransportError
 from kcfed.protocol.codec import encode, encode_reserved
-from kcfed.protocol.messages import Hello, ModelResult, Reply, Status, Task, Welcome
+from kcfed.protocol.messages import (
+    DUPLICATE_ID,
+    ErrorMsg,
+    Hello,
+    ModelResult,
+    Reply,
+    Status,
+    Task,
+    Welcome,
+)
 from kcfed.protocol.transport import ClientTransport
 from kcfed.ratelog import RateLimitedWarnings
 
 log = logging.getLogger(__name__)
 
-__all__ = ["HOLD_MIN_BYTES", "ClientLoop", "HeldReplies", "answer_task", "handle_task"]
+__all__ = [
+    "HOLD_MIN_BYTES",
+    "ClientLoop",
+    "HeldReplies",
+    "RefusedError",
+    "answer_task",
+    "handle_task",
+]
 
 HOLD_MIN_BYTES = 64 * 1024
 """An answer smaller than this is sent at once even when the server asked to hold it."""
+
+
+class RefusedError(KcfedError):
+    """The server refused this client process (``code``: why, e.g. ``duplicate_id``)."""
+
+    def __init__(self, message: str, code: str) -> None:
+        super().__init__(message)
+        self.code = code
 
 
 def _for_client(client: Any, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -221,6 +252,7 @@ class ClientLoop:
         self.hello_interval = hello_interval
         self.properties = dict(properties or {})
         self.welcomed = False
+        self.instance = secrets.token_hex(8)  # this process, told apart from others of its id
         self.tasks_done = 0
         self.rejections: Counter[str] = Counter()
         self._recent: deque[str] = deque(maxlen=256)
@@ -236,7 +268,7 @@ class ClientLoop:
         offer = getattr(self.transport, "lane_offer", None)
         msg = Hello(
             client_id=self.client_id, properties=self.properties, software=f"kcfed {__version__}",
-            **(offer() if callable(offer) else {}),
+            instance=self.instance, **(offer() if callable(offer) else {}),
         )
         self.transport.send_hello(encode(msg))
 
@@ -296,7 +328,9 @@ class ClientLoop:
 
     def _on_message(self, msg: Any, received: float) -> bool:
         if isinstance(msg, Welcome):
-            if msg.client_id == self.client_id:
+            if msg.client_id == self.client_id and msg.instance not in ("", self.instance):
+                log.debug("a welcome for another process with id %s", msg.client_id)
+            elif msg.client_id == self.client_id:
                 if not self.welcomed:
                     log.info("welcomed by %s at round %d", msg.server_id, msg.server_round)
                 self.welcomed = True
@@ -304,6 +338,9 @@ class ClientLoop:
             else:
                 self._reject("client_mismatch", "a welcome for %r", msg.client_id)
         elif isinstance(msg, Task):
+            if self._server is None:  # never welcomed: another process's task (same key)
+                self._reject("not_welcomed", "dropping task %s: not welcomed yet", msg.task_id)
+                return False
             self.welcomed = True
             if not msg.upload:  # an upload names the task whose answer it asks for
                 if msg.task_id in self._recent:
@@ -321,6 +358,14 @@ class ClientLoop:
                                                        into if callable(into) else None))
             if not msg.upload:
                 self.tasks_done += 1
+        elif isinstance(msg, ErrorMsg) and msg.code == DUPLICATE_ID:
+            if msg.client_id == self.client_id and msg.instance == self.instance:
+                raise RefusedError(
+                    f"the server refused client {self.client_id!r} ({DUPLICATE_ID}):"
+                    f" {msg.message or 'its id is connected from another process'}",
+                    DUPLICATE_ID,
+                )
+            log.debug("a %s refusal for another process with id %s", msg.code, msg.client_id)
         elif isinstance(msg, Status):
             if msg.state == "finished" and self.exit_on_finish and self.welcomed:
                 log.info("the server finished the federation after round %d", msg.server_round)

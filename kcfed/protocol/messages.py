@@ -5,15 +5,17 @@ There are exactly six kinds, one discriminated union (:data:`Message`):
 ======== ================ =================================================================
 kind     direction        purpose
 ======== ================ =================================================================
-hello    client → server  "I am ``client_id`` and ready for tasks" (sent again until welcomed)
-welcome  server → client  the server has registered the client
+hello    client → server  "I am ``client_id`` (process ``instance``) and ready for tasks" (sent
+                          again until welcomed)
+welcome  server → client  the server has registered the client (that ``instance`` of it)
 task     server → client  an instruction: ``fit``, ``evaluate`` or ``get_parameters`` on one or
                           several named models, a config dict of scalars, round, task id, timeout;
                           or ``upload``: send the reply held for ``task_id`` now
 reply    client → server  the answer to a task: status, and per model the metrics, named
                           arrays (a delta or parameters) and ``num_examples``; or ``held``: the
                           answer is ready, ``held_bytes`` long, and waits for an ``upload``
-error    either way       a peer could not accept a message (its reason code and text)
+error    either way       a peer could not accept a message (its reason code and text); from
+                          the server, ``duplicate_id``: a hello refused (names its ``instance``)
 status   server → all     the server's state: waiting, running (round n), finished
 ======== ================ =================================================================
 
@@ -27,6 +29,16 @@ client runs it as usual, keeps the encoded answer and sends a short ``reply`` wi
 ``status="held"``; the server pulls the answer with a ``task`` of the same ``task_id`` and
 ``upload=True`` once earlier replies are folded in. The clients still compute in parallel; only
 their uploads take turns.
+
+**Instances** (protocol 4) tell apart two processes that claim one client id. Each client
+process draws a random ``instance`` and says it in every hello. While a client id is connected
+(its liveliness token is there), the server welcomes only the instance it first welcomed for it;
+a hello of another instance is answered with an ``error`` of code ``duplicate_id`` naming that
+instance. Both processes subscribe to the same task key, so the welcome and the refusal name the
+instance they are for: only the refused process stops, and it runs no task before a welcome of
+its own. When the id's token goes away (the client exited), the server forgets the instance, so
+a restarted client (a new instance) is welcomed; a restarted server knows no instance yet and
+welcomes whoever says hello first.
 """
 
 from __future__ import annotations
@@ -38,11 +50,12 @@ from typing import Annotated, Any, Final, Literal
 import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
-PROTOCOL_VERSION: Final = 3
+PROTOCOL_VERSION: Final = 4
 """The protocol version this build speaks; a message with another one is refused. 2 added
 held replies (``Task.hold_reply``, ``Task.upload``, ``Reply.status="held"``,
 ``Reply.held_bytes``); 3 added same-host lanes (``Hello.lane``, ``Hello.lane_token``,
-``Welcome.lane``; :mod:`kcfed.protocol.lane`)."""
+``Welcome.lane``; :mod:`kcfed.protocol.lane`); 4 added client instances (``Hello.instance``,
+``Welcome.instance``, ``ErrorMsg.instance``, the ``duplicate_id`` refusal)."""
 
 ALLOWED_DTYPES = frozenset(
     {"<f2", "<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"}
@@ -108,20 +121,26 @@ class _Msg(BaseModel):
     model_config = ConfigDict(
         frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
     )
-    protocol: Literal[3] = PROTOCOL_VERSION
+    protocol: Literal[4] = PROTOCOL_VERSION
 
 
 _LANE_ID = r"^(kcfed-lane-\d{1,10}-[0-9a-f]{16})?$"
+_INSTANCE = r"^([0-9a-f]{8,32})?$"
+DUPLICATE_ID: Final = "duplicate_id"
+"""The ``ErrorMsg.code`` of a hello refused because its client id is connected from another
+process."""
 
 
 class Hello(_Msg):
     """A client announces itself; ``properties`` are scalars the client chooses to share.
 
     ``lane`` and ``lane_token`` offer a same-host lane (:mod:`kcfed.protocol.lane`): the lane's
-    id and the token its probe file holds (both empty: no lane)."""
+    id and the token its probe file holds (both empty: no lane). ``instance`` is the client
+    process's random nonce (empty: not given, never refused as a duplicate)."""
 
     kind: Literal["hello"] = "hello"
     client_id: Id
+    instance: str = Field(default="", pattern=_INSTANCE)
     properties: ScalarDict = Field(default_factory=dict)
     software: str = Field(default="", max_length=128)
     lane: str = Field(default="", pattern=_LANE_ID)
@@ -131,13 +150,14 @@ class Hello(_Msg):
 class Welcome(_Msg):
     """The server registered ``client_id``; ``server_round`` is its current round. ``lane`` is
     the server's lane id when it read the client's lane probe (large frames go by lane from
-    now on), else empty."""
+    now on), else empty. ``instance`` is the hello's: the process welcomed (empty: any)."""
 
     kind: Literal["welcome"] = "welcome"
     client_id: Id
     server_id: str = Field(max_length=128)
     server_round: int = Field(ge=0)
     lane: str = Field(default="", pattern=_LANE_ID)
+    instance: str = Field(default="", pattern=_INSTANCE)
 
 
 class Task(_Msg):
@@ -187,13 +207,15 @@ class Reply(_Msg):
 
 
 class ErrorMsg(_Msg):
-    """A peer could not accept a message (``code`` is the rejection reason)."""
+    """A peer could not accept a message (``code`` is the rejection reason). ``instance``
+    names the client process it is for (:data:`DUPLICATE_ID`: the refused one)."""
 
     kind: Literal["error"] = "error"
     client_id: Id | None = None
     task_id: str | None = Field(default=None, max_length=128)
     code: str = Field(max_length=64)
     message: str = Field(default="", max_length=4096)
+    instance: str = Field(default="", pattern=_INSTANCE)
 
 
 class Status(_Msg):
@@ -232,6 +254,39 @@ def first_nonfinite(reply: Reply) -> str | None:
     return None
 
 
+class InstanceClaims:
+    """Protocol 4's rule of which process owns a client id, kept by each server-side party that
+    must agree on it (the engine, the transport's lane bookkeeping).
+
+    While an id is connected (:meth:`joined`, until :meth:`left`), the first instance that said
+    hello owns it and :meth:`claim` refuses any other; while it is not connected, the latest
+    hello's instance does (its liveliness token may simply not have arrived yet). A hello
+    without an instance is never refused. Both parties see the liveliness events and hellos in
+    one order, so they decide alike.
+    """
+
+    def __init__(self) -> None:
+        self.owner: dict[str, str] = {}
+        self._alive: set[str] = set()
+
+    def joined(self, client_id: str) -> None:
+        self._alive.add(client_id)
+
+    def left(self, client_id: str) -> None:
+        self._alive.discard(client_id)
+        self.owner.pop(client_id, None)
+
+    def claim(self, client_id: str, instance: str) -> bool:
+        """Whether a hello of ``instance`` for ``client_id`` is accepted (and now owns it)."""
+        if not instance:
+            return True
+        known = self.owner.get(client_id)
+        if known is not None and known != instance and client_id in self._alive:
+            return False
+        self.owner[client_id] = instance
+        return True
+
+
 Message = Annotated[Hello | Welcome | Task | Reply | ErrorMsg | Status, Field(discriminator="kind")]
 MESSAGE_TYPES: dict[str, type[_Msg]] = {
     "hello": Hello,
@@ -244,10 +299,12 @@ MESSAGE_TYPES: dict[str, type[_Msg]] = {
 
 __all__ = [
     "ALLOWED_DTYPES",
+    "DUPLICATE_ID",
     "MESSAGE_TYPES",
     "PROTOCOL_VERSION",
     "ErrorMsg",
     "Hello",
+    "InstanceClaims",
     "Message",
     "ModelResult",
     "OpName",

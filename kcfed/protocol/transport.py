@@ -37,7 +37,7 @@ from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode, encode_parts
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.lane import LANE_MAGIC, Lane, LaneReader, check_probe, decode_ref, encode_ref
 from kcfed.protocol.lane import open_lane as _open_lane
-from kcfed.protocol.messages import Hello, Reply, Welcome, first_nonfinite
+from kcfed.protocol.messages import Hello, InstanceClaims, Reply, Welcome, first_nonfinite
 
 log = logging.getLogger(__name__)
 
@@ -458,6 +458,7 @@ class ZenohServerTransport:
         self._session = session
         self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
+        self._claims = InstanceClaims()  # a refused duplicate's hello must not move the lane
         self._declared: list[Any] = []
         self._declared.append(
             session.liveliness().declare_subscriber(keys.alive("*"), self._on_alive, history=True)
@@ -474,6 +475,7 @@ class ZenohServerTransport:
             self.inbox.put(Event("rejected", None, reason="bad_key", key=str(sample.key_expr)))
             return
         kind: EventKind = "joined" if sample.kind == zenoh.SampleKind.PUT else "left"
+        (self._claims.joined if kind == "joined" else self._claims.left)(cid)
         self.inbox.put(Event(kind, cid, key=str(sample.key_expr)))
 
     def _on_message(self, sample: zenoh.Sample) -> None:
@@ -484,6 +486,8 @@ class ZenohServerTransport:
         # a hello on a client's own key offering a lane: read its probe (same tmpfs and user?)
         if self._lanes is None or cid is None or not isinstance(msg, Hello):
             return
+        if msg.client_id == cid and not self._claims.claim(cid, msg.instance):
+            return  # another process with a connected id: the engine refuses it
         if msg.client_id == cid and msg.lane and check_probe(msg.lane, msg.lane_token):
             self._lanes.expected[cid] = msg.lane
         else:

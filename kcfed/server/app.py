@@ -8,11 +8,12 @@ from pathlib import Path
 from typing import Any
 
 from kcfed import malloc
+from kcfed.errors import StateError
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
 from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
 from kcfed.protocol.transport import ZenohServerTransport
-from kcfed.server.engine import RoundEngine
+from kcfed.server.engine import NoFitError, RoundEngine
 from kcfed.server.registry import BaseModelRegistry
 from kcfed.server.state import ServerState
 from kcfed.server.strategy import Strategy, load_strategy
@@ -33,7 +34,8 @@ def run_server(
     join_timeout: float = 300.0,
     state_dir: str | Path | None = None,
     registry_dir: str | Path | None = None,
-    keep_checkpoints: int = 0,
+    keep_checkpoints: int = 3,
+    reset: bool = False,
     listen: Sequence[str] = ("tcp/127.0.0.1:7447",),
     connect: Sequence[str] = (),
     mode: str = "router",
@@ -52,8 +54,13 @@ def run_server(
     """Run a federation and return the final global model(s) by name.
 
     ``strategy`` is a :class:`~kcfed.server.strategy.Strategy`, a built-in name (``fedavg``) or
-    ``package.module:Class`` built with ``strategy_args``. With ``state_dir`` every round is
-    checkpointed and a folder that already holds completed rounds is resumed from. The base-model
+    ``package.module:Class`` built with ``strategy_args`` (checked against its signature first).
+    With ``state_dir`` every round is checkpointed (the last ``keep_checkpoints`` are kept; 0:
+    all) and a folder that already holds completed rounds is resumed from. The folder is locked
+    for this process, and a resume with another strategy, other ``strategy_args`` or fewer
+    ``num_rounds`` than it completed is refused (:class:`~kcfed.errors.StateError`), all before
+    zenoh is opened; ``reset`` starts the folder afresh instead
+    (:meth:`~kcfed.server.state.ServerState.reset`). The base-model
     registry (KCFed's knowledge) is ``registry_dir``, by default ``<state_dir>/base-models``.
     ``lease_ms`` is the zenoh lease this server announces: how soon *clients* see a frozen server
     gone (a frozen client is seen gone after the lease the client announces: its ``--lease-ms``).
@@ -63,47 +70,69 @@ def run_server(
     it, clients hold their answers until pulled); ``shm=False`` turns off zenoh's shared-memory
     transport and kcfed's shared-memory payloads (many local sessions; see the README). The
     process keeps
-    freed model-sized buffers for the next round (:func:`kcfed.malloc.tune`).
+    freed model-sized buffers for the next round (:func:`kcfed.malloc.tune`). A run whose rounds
+    brought not one successful fit raises :class:`~kcfed.server.engine.NoFitError` at its end
+    (the state folder keeps what it recorded).
     """
     malloc.tune()
     strat = load_strategy(strategy, strategy_args)
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
+    args = dict(strategy_args or {}) if isinstance(strategy, str) else None
     state = ServerState(state_dir, keep_checkpoints=keep_checkpoints) if state_dir else None
-    if registry_dir is None and state_dir is not None:
-        registry_dir = Path(state_dir) / "base-models"
-    registry = BaseModelRegistry(registry_dir) if registry_dir is not None else None
-    own = session is None
-    if session is None:
-        conf = build_config(
-            mode=mode,
-            connect=connect,
-            listen=listen,
-            config_file=config_file,
-            lease_ms=lease_ms,
-            overrides={**({} if shm else NO_SHM), **(zenoh_overrides or {})},
-        )
-        session = open_session(conf, what=f"listening on {', '.join(listen)}" if listen else "")
-    transport = ZenohServerTransport(
-        session, Keys(federation), max_message_bytes=max_message_bytes, shm=shm
-    )
+    if reset and state is None:
+        raise StateError("reset needs a state folder (--state)")
+    if state is not None:
+        state.lock()
     try:
-        engine = RoundEngine(
-            strat,
-            transport,
-            num_rounds=num_rounds,
-            min_clients=min_clients,
-            round_timeout=round_timeout,
-            join_timeout=join_timeout,
-            state=state,
-            strategy_spec=spec,
-            on_record=on_record,
-            registry=registry,
-            monitor=monitor,
-            max_parallel=max_parallel,
-            max_inflight_bytes=max_inflight_bytes,
+        if state is not None:
+            if reset:
+                removed = state.reset()
+                if removed:
+                    log.info("state folder %s reset (removed %s)", state.root, ", ".join(removed))
+            state.check_resume(spec, args, num_rounds)
+        if registry_dir is None and state_dir is not None:
+            registry_dir = Path(state_dir) / "base-models"
+        registry = BaseModelRegistry(registry_dir) if registry_dir is not None else None
+        own = session is None
+        if session is None:
+            conf = build_config(
+                mode=mode,
+                connect=connect,
+                listen=listen,
+                config_file=config_file,
+                lease_ms=lease_ms,
+                overrides={**({} if shm else NO_SHM), **(zenoh_overrides or {})},
+            )
+            session = open_session(conf, what=f"listening on {', '.join(listen)}" if listen else "")
+        transport = ZenohServerTransport(
+            session, Keys(federation), max_message_bytes=max_message_bytes, shm=shm
         )
-        return engine.run()
+        try:
+            engine = RoundEngine(
+                strat,
+                transport,
+                num_rounds=num_rounds,
+                min_clients=min_clients,
+                round_timeout=round_timeout,
+                join_timeout=join_timeout,
+                state=state,
+                strategy_spec=spec,
+                strategy_args=args,
+                on_record=on_record,
+                registry=registry,
+                monitor=monitor,
+                max_parallel=max_parallel,
+                max_inflight_bytes=max_inflight_bytes,
+            )
+            models = engine.run()
+            why = engine.no_fit_reason()
+            if why is not None:
+                raise NoFitError(why)
+            return models
+        finally:
+            transport.close()
+            if own:
+                session.close()
     finally:
-        transport.close()
-        if own:
-            session.close()
+        if state is not None:
+            state.unlock()

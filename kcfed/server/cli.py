@@ -44,7 +44,10 @@ app = typer.Typer(
     ),
 )
 
-_FMT_KEYS = ("train_accuracy", "test_accuracy", "received_test_accuracy", "accuracy", "loss")
+_FMT_KEYS = ("train_loss", "train_accuracy", "test_accuracy", "received_test_accuracy",
+             "accuracy", "loss")
+NO_STATE_NOTE = ("no --state: the final model, checkpoints and metrics are not saved"
+                 " (give --state DIR to keep them and to resume)")
 
 
 def _fmt(metrics: dict[str, Any]) -> str:
@@ -56,7 +59,22 @@ def _fmt(metrics: dict[str, Any]) -> str:
     return " ".join(parts)
 
 
+def round_line(record: dict[str, Any]) -> str:
+    """The console line of a ``round`` record: clients, the aggregated fit and evaluate
+    metrics, failures, duration (plain text: print it with markup off)."""
+    fails = sum(record.get("failures", {}).values())
+    return (
+        f"round {record['round']}: clients={record['num_clients']}"
+        f" fit[{_fmt(record.get('fit') or {})}]"
+        f" evaluate[{_fmt(record.get('evaluate') or {})}] failures={fails}"
+        f" ({record['duration_s']:.2f} s)"
+    )
+
+
 class _Display:
+    """The progress bar and the per-round lines; the bar starts with the run's first record,
+    so nothing is drawn when the server stops before (a locked or mismatched state)."""
+
     def __init__(self, num_rounds: int, enabled: bool) -> None:
         self.console = Console(stderr=False)
         self.progress = Progress(
@@ -70,8 +88,17 @@ class _Display:
             transient=False,
         )
         self.task = self.progress.add_task("waiting for clients", total=num_rounds)
+        self.started = False
+
+    def stop(self) -> None:
+        if self.started:
+            self.progress.stop()
+            self.started = False
 
     def __call__(self, record: dict[str, Any]) -> None:
+        if not self.started:
+            self.started = True
+            self.progress.start()
         if record.get("event") == "start":
             done = int(record.get("start_round", 1)) - 1
             self.progress.update(self.task, completed=done)
@@ -79,13 +106,7 @@ class _Display:
         if record.get("event") != "round":
             return
         r = record["round"]
-        fails = sum(record.get("failures", {}).values())
-        line = (
-            f"round {r}: clients={record['num_clients']} fit[{_fmt(record['fit'])}]"
-            f" evaluate[{_fmt(record['evaluate'])}] failures={fails}"
-            f" ({record['duration_s']:.2f} s)"
-        )
-        self.progress.console.print(line, highlight=False)
+        self.progress.console.print(round_line(record), highlight=False, markup=False)
         self.progress.update(self.task, completed=r, description=f"round {r}")
 
 
@@ -96,10 +117,12 @@ def main_command(
         "fedavg",
         "--strategy",
         "-s",
-        help="A built-in (fedavg) or your own as package.module:ClassName.",
+        help="A built-in (fedavg, clustered, kcfed) or your own as package.module:ClassName"
+        " (imported from the current directory, then the Python path).",
     ),
     strategy_arg: list[str] = typer.Option(
-        None, "--strategy-arg", "-a", help="key=value argument of the strategy (repeatable)."
+        None, "--strategy-arg", "-a",
+        help="key=value argument of the strategy (repeatable); checked against its signature.",
     ),
     fit_config: list[str] = typer.Option(
         None, "--fit-config", help="key=value sent to clients with every fit (repeatable)."
@@ -120,13 +143,20 @@ def main_command(
         300.0, "--join-timeout", min=0.001, help="Seconds to wait for --min-clients to connect."
     ),
     state: Path = typer.Option(
-        None, "--state", help="State folder: checkpoints, final model, metrics.jsonl; resumed."
+        None, "--state",
+        help="State folder: checkpoints, final model, metrics.jsonl; resumed, locked while in"
+        " use. Without it nothing is saved.",
+    ),
+    reset: bool = typer.Option(
+        False, "--reset",
+        help="Start the --state folder afresh: remove its state.json, checkpoints/,"
+        " global_model.npz and metrics.jsonl (never base-models/ or other files).",
     ),
     registry: Path = typer.Option(
         None, "--registry", help="Base-model registry folder [default: <state>/base-models]."
     ),
     keep_checkpoints: int = typer.Option(
-        0, "--keep-checkpoints", min=0, help="Keep only the last N checkpoints (0: all)."
+        3, "--keep-checkpoints", min=0, help="Keep only the last N checkpoints (0: all)."
     ),
     listen: list[str] = typer.Option(
         None, "--listen", "-l", help="Zenoh endpoint to listen on [default: tcp/127.0.0.1:7447]."
@@ -195,6 +225,8 @@ def main_command(
     cfg = parse_pairs(fit_config, "--fit-config")
     if cfg:
         args["fit_config"] = cfg
+    if reset and state is None:
+        fail("--reset needs --state DIR (the folder to start afresh)")
     from kcfed.server.app import run_server
 
     with user_errors():
@@ -220,32 +252,38 @@ def main_command(
             display(record)
 
         monitor = live.on_engine
+    if state is None:
+        typer.echo(f"note: {NO_STATE_NOTE}", err=True)
     try:
-        with user_errors(), display.progress:
-            models = run_server(
-                strategy,
-                strategy_args=args,
-                num_rounds=rounds,
-                min_clients=min_clients,
-                round_timeout=round_timeout,
-                join_timeout=join_timeout,
-                state_dir=state,
-                registry_dir=registry,
-                keep_checkpoints=keep_checkpoints,
-                listen=listen or (["tcp/127.0.0.1:7447"] if not connect else []),
-                connect=connect or [],
-                mode=mode,
-                federation=federation,
-                config_file=str(config) if config else None,
-                zenoh_overrides=zenoh_overrides,
-                max_message_bytes=int(max_message_mb * 1024 * 1024),
-                lease_ms=lease_ms,
-                on_record=on_record,
-                monitor=monitor,
-                max_parallel=max_parallel or None,
-                max_inflight_bytes=inflight,
-                shm=shm,
-            )
+        with user_errors():
+            try:
+                models = run_server(
+                    strategy,
+                    strategy_args=args,
+                    num_rounds=rounds,
+                    min_clients=min_clients,
+                    round_timeout=round_timeout,
+                    join_timeout=join_timeout,
+                    state_dir=state,
+                    registry_dir=registry,
+                    keep_checkpoints=keep_checkpoints,
+                    listen=listen or (["tcp/127.0.0.1:7447"] if not connect else []),
+                    connect=connect or [],
+                    mode=mode,
+                    federation=federation,
+                    config_file=str(config) if config else None,
+                    zenoh_overrides=zenoh_overrides,
+                    max_message_bytes=int(max_message_mb * 1024 * 1024),
+                    lease_ms=lease_ms,
+                    on_record=on_record,
+                    monitor=monitor,
+                    max_parallel=max_parallel or None,
+                    max_inflight_bytes=inflight,
+                    reset=reset,
+                    shm=shm,
+                )
+            finally:
+                display.stop()
         if dash is not None and dashboard_linger > 0:
             typer.echo(f"dashboard stays up {dashboard_linger:g} s more (Ctrl-C to stop)")
             with user_errors():
@@ -253,11 +291,13 @@ def main_command(
     finally:
         if dash is not None:
             dash.close()
-    where = f" in {state}" if state else ""
+    where = f" in {state}" if state else " not saved (no --state)"
     sizes = ", ".join(
         f"{m}: {sum(a.size for a in arrs.values())} parameters" for m, arrs in models.items()
     )
     typer.echo(f"federation finished; final model{where} ({sizes})")
+    if state is None:
+        typer.echo(f"note: {NO_STATE_NOTE}", err=True)
 
 
 @app.command("report")

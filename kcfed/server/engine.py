@@ -15,6 +15,19 @@ flood cannot stall the loop), and otherwise ignored. The first reply tied to a p
 settles it: a second answer is a ``duplicate``; a reply to a task that already failed (its
 deadline passed, its client's liveliness token went away) or closed is ``stale``.
 
+**One process per client id** (protocol 4): a hello from another process (``instance``) than
+the one that holds a connected id is refused with an ``error`` of code ``duplicate_id`` naming
+that instance (:class:`~kcfed.protocol.messages.InstanceClaims`); the server logs one warning
+per refused process and counts it in the rejections. The process already connected is not
+disturbed.
+
+:attr:`RoundEngine.rounds_run` and :attr:`RoundEngine.fits_ok` tell whether the run's rounds
+brought any successful fit; :meth:`RoundEngine.no_fit_reason` says why not, with the failed fits
+counted by reason (:func:`kcfed.server.run_server` raises :class:`NoFitError` with it).
+
+Every record the engine emits carries the ``run_id`` of this run; the ``start`` record of a
+resumed run names the run it resumes (``resumes``).
+
 **Replies in flight are bounded in bytes** (``max_inflight_bytes``): when the model-sized
 replies a fit could bring at once would exceed the budget, the tasks past it go out with
 ``hold_reply``. Those clients train at the same time as the others but keep their answer and send
@@ -35,7 +48,7 @@ import math
 import time
 import uuid
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -44,10 +57,20 @@ import numpy as np
 from kcfed.errors import KcfedError
 from kcfed.protocol.codec import encode
 from kcfed.protocol.keys import kind_of
-from kcfed.protocol.messages import ErrorMsg, Hello, Reply, Status, Task, Welcome, all_finite
+from kcfed.protocol.messages import (
+    DUPLICATE_ID,
+    ErrorMsg,
+    Hello,
+    InstanceClaims,
+    Reply,
+    Status,
+    Task,
+    Welcome,
+    all_finite,
+)
 from kcfed.protocol.transport import SHM_MIN_BYTES, Event, ServerTransport
 from kcfed.ratelog import RateLimitedWarnings
-from kcfed.server.state import ServerState
+from kcfed.server.state import ServerState, normal_args
 from kcfed.server.strategy.base import Arrays, ClientRes, Failure, Strategy, TaskIns
 
 log = logging.getLogger(__name__)
@@ -56,6 +79,7 @@ __all__ = [
     "INFLIGHT_MIN_BYTES",
     "INFLIGHT_MODELS",
     "BaseModelStore",
+    "NoFitError",
     "NotEnoughClientsError",
     "RoundEngine",
     "parse_inflight_mb",
@@ -89,6 +113,10 @@ def parse_inflight_mb(text: str) -> int | str | None:
 
 class NotEnoughClientsError(KcfedError):
     """Fewer clients than ``min_clients`` were connected within the join timeout."""
+
+
+class NoFitError(KcfedError):
+    """Rounds ran, but not one fit of any client succeeded in them."""
 
 
 class BaseModelStore(Protocol):
@@ -140,6 +168,9 @@ class RoundEngine:
             :class:`NotEnoughClientsError`.
         state: where checkpoints and the metrics log go; a folder with a completed round is
             resumed from.
+        strategy_args: the arguments the strategy was built with, recorded in ``state.json``
+            (a resume with other ones is refused: :meth:`ServerState.check_resume`).
+        run_id: this run's id in every record (default: a new random one).
         on_record: called with every metrics record (progress display).
         monitor: called, on the engine's thread, with :meth:`snapshot` whenever membership,
             the phase of a round or its deadline change (at most every 0.2 s for rejections):
@@ -169,6 +200,8 @@ class RoundEngine:
         state: ServerState | None = None,
         server_id: str | None = None,
         strategy_spec: str = "",
+        strategy_args: Mapping[str, Any] | None = None,
+        run_id: str | None = None,
         on_record: Callable[[dict[str, Any]], None] | None = None,
         poll_interval: float = 0.25,
         registry: BaseModelStore | None = None,
@@ -205,11 +238,19 @@ class RoundEngine:
         self.state = state
         self.server_id = server_id or f"server-{uuid.uuid4().hex[:8]}"
         self.strategy_spec = strategy_spec or getattr(strategy, "name", type(strategy).__name__)
+        self.strategy_args = None if strategy_args is None else normal_args(strategy_args)
+        self.run_id = run_id or uuid.uuid4().hex[:12]
         self.on_record = on_record
         self.poll_interval = poll_interval
         self.registry = registry
         self.alive: set[str] = set()
         self.greeted: set[str] = set()
+        self.claims = InstanceClaims()  # which process (instance) holds each client id
+        self._refused: set[tuple[str, str]] = set()  # (id, instance) refused and logged
+        self.fits_ok = 0  # successful fit results in this run's rounds
+        self.rounds_run = 0  # rounds this run completed (not those it resumed after)
+        self._fit_failures: Counter[str] = Counter()  # this run's failed fits by reason
+        self._first_fit_failure = ""
         self.rejections: Counter[str] = Counter()
         self.failures: Counter[str] = Counter()
         self.current_round = 0
@@ -292,22 +333,42 @@ class RoundEngine:
     def _welcome(self, cid: str, *, new: bool) -> None:
         lane_for = getattr(self.transport, "lane_for", None)
         msg = Welcome(client_id=cid, server_id=self.server_id, server_round=self.current_round,
-                      lane=lane_for(cid) if callable(lane_for) else "")
+                      lane=lane_for(cid) if callable(lane_for) else "",
+                      instance=self.claims.owner.get(cid, ""))
         self.transport.send(cid, encode(msg))
         if new:
             log.info("client %s connected (%d ready)", cid, len(self.ready))
+
+    def _refuse_duplicate(self, cid: str, instance: str) -> None:
+        """Answer a hello of a second process claiming ``cid`` with ``duplicate_id``."""
+        first = (cid, instance) not in self._refused
+        if first and len(self._refused) < 10_000:
+            self._refused.add((cid, instance))
+        if first:
+            self.rejections[DUPLICATE_ID] += 1
+            self._round_rejections[DUPLICATE_ID] += 1
+            log.warning("refused a second client with id %s (%s): that id is already connected"
+                        " from another process; give each client its own --id", cid, DUPLICATE_ID)
+            self._notify(force=False)
+        msg = ErrorMsg(client_id=cid, code=DUPLICATE_ID, instance=instance,
+                       message=f"client id {cid!r} is already connected from another process;"
+                       " give each client its own --id")
+        self.transport.send(cid, encode(msg))
 
     def _handle(self, ev: Event, results: list[ClientRes], failures: list[Failure]) -> None:
         cid = ev.client_id
         if ev.kind == "joined" and cid:
             was_ready = cid in self.alive and cid in self.greeted
             self.alive.add(cid)
+            self.claims.joined(cid)
             if cid in self.greeted and not was_ready:
                 self._welcome(cid, new=True)
             self._notify()
         elif ev.kind == "left" and cid:
             self.alive.discard(cid)
             self.greeted.discard(cid)
+            self.claims.left(cid)
+            self._refused = {r for r in self._refused if r[0] != cid}
             self._local.discard(cid)
             forget = getattr(self.transport, "forget", None)
             if callable(forget):
@@ -337,6 +398,9 @@ class RoundEngine:
         if isinstance(msg, Hello):
             if msg.client_id != cid:
                 self._reject("client_mismatch", f"hello claims {msg.client_id!r}", cid)
+                return
+            if not self.claims.claim(cid, msg.instance):
+                self._refuse_duplicate(cid, msg.instance)
                 return
             new = cid not in self.greeted
             self.greeted.add(cid)
@@ -680,6 +744,7 @@ class RoundEngine:
 
     # -- the loop ----------------------------------------------------------------------------
     def _emit(self, record: dict[str, Any]) -> None:
+        record = {**record, "run_id": self.run_id}
         if self.state is not None:
             self.state.append_metrics(record)
         if self.on_record is not None:
@@ -689,6 +754,7 @@ class RoundEngine:
         """Run the federation; returns the final global model(s)."""
         start = 1
         final_done = False
+        resumes: str | None = None
         if self.registry is not None:
             models, meta = self.registry.load()
             self.strategy.set_base_models(models, meta)
@@ -699,6 +765,7 @@ class RoundEngine:
             if resume is not None:
                 self.strategy.load_state_dict(resume.strategy_state, resume.models)
                 start = resume.completed_round + 1
+                resumes = str(resume.meta.get("run_id") or "") or None
                 self.state.truncate_metrics(resume.completed_round)
                 log.info("resuming after round %d from %s", resume.completed_round, self.state.root)
         self.current_round = start - 1
@@ -710,8 +777,11 @@ class RoundEngine:
                 "strategy": self.strategy_spec,
                 "start_round": start,
                 "num_rounds": self.num_rounds,
+                "resumes": resumes,
+                **({} if self.strategy_args is None else {"strategy_args": self.strategy_args}),
             }
         )
+        self.rounds_run = 0
         try:
             if start > self.num_rounds and final_done:
                 log.info("all %d rounds are already complete", self.num_rounds)
@@ -727,6 +797,7 @@ class RoundEngine:
                 self.current_round = server_round
                 self.wait_for_clients(self.min_clients, self.join_timeout)
                 record = self._round(server_round)
+                self.rounds_run += 1
                 self._emit(record)
                 if self.strategy.should_stop(server_round):
                     log.info("strategy stopped after round %d", server_round)
@@ -745,6 +816,19 @@ class RoundEngine:
                 }
             )
         return self.strategy.global_models()
+
+    def no_fit_reason(self) -> str | None:
+        """Why this run's rounds brought no successful fit (one line), or ``None`` if some fit
+        succeeded or no round ran."""
+        ran = self.rounds_run
+        if not ran or self.fits_ok:
+            return None
+        rounds = f"{ran} round{'s' if ran != 1 else ''}"
+        if not self._fit_failures:
+            return f"no fit succeeded in {rounds}: the strategy sent no fit task"
+        counts = ", ".join(f"{r} x{n}" for r, n in self._fit_failures.most_common())
+        return (f"no fit succeeded in {rounds} (failures: {counts}; first:"
+                f" {self._first_fit_failure})")
 
     def _persist_knowledge(self) -> list[str]:
         new = self.strategy.pop_base_models()
@@ -788,6 +872,11 @@ class RoundEngine:
         clients = self.ready
         fit_tasks = self.strategy.configure_fit(server_round, clients)
         fit_res, fit_fail = self.exchange(server_round, fit_tasks)
+        self.fits_ok += len(fit_res)
+        self._fit_failures.update(f.reason for f in fit_fail)
+        if fit_fail and not self._first_fit_failure:
+            f = fit_fail[0]
+            self._first_fit_failure = f"{f.client_id}: {f.reason}: {f.detail}"[:300]
         fit_metrics = self.strategy.aggregate_fit(server_round, fit_res, fit_fail)
         eval_tasks = self.strategy.configure_evaluate(server_round, self.ready)
         eval_metrics: dict[str, Any] = {}
@@ -805,8 +894,11 @@ class RoundEngine:
                 self.strategy.state_dict(),
                 {
                     "strategy": self.strategy_spec,
+                    **({} if self.strategy_args is None
+                       else {"strategy_args": self.strategy_args}),
                     "num_rounds": self.num_rounds,
                     "server_id": self.server_id,
+                    "run_id": self.run_id,
                 },
             )
         round_failures = self.failures - failures_before

@@ -33,11 +33,11 @@ class MemoryTransport:
         self.statuses: list[str] = []
         self._events: collections.deque[Event] = collections.deque()
 
-    def add_client(self, client_id: str, handler: Handler) -> None:
-        """A client appears: its liveliness token, then its hello."""
+    def add_client(self, client_id: str, handler: Handler, instance: str = "") -> None:
+        """A client appears: its liveliness token, then its hello (of process ``instance``)."""
         self.handlers[client_id] = handler
         self._events.append(Event("joined", client_id, key=self.keys.alive(client_id)))
-        self.inject(client_id, encode(Hello(client_id=client_id)))
+        self.inject(client_id, encode(Hello(client_id=client_id, instance=instance)))
 
     def remove_client(self, client_id: str) -> None:
         """A client's liveliness token goes away (it crashed or left)."""

@@ -6,7 +6,15 @@
       state.json                 what was completed: round, strategy, its state, checkpoint + sha256
       checkpoints/round_0007.npz the global model(s) after round 7 (keys "<model>/<array>")
       global_model.npz           the latest global model(s) (the final one after the last round)
-      metrics.jsonl              one JSON object per round (and one per run start and end)
+      metrics.jsonl              one JSON object per round (and one per run start and end), each
+                                 with the ``run_id`` of the server run that wrote it
+      kcfed-server.lock          held (``flock``) by the server using the folder; holds its PID
+
+One server at a time uses a folder: :meth:`ServerState.lock` takes the lock or raises
+:class:`~kcfed.errors.StateError` naming the holder's PID. :meth:`ServerState.reset` starts a
+folder afresh, removing only the files above that the server writes (never a base-model registry
+or files it does not know). :meth:`ServerState.check_resume` refuses to continue a folder with
+another strategy, other strategy arguments, or fewer rounds than it completed.
 
 Every file is written atomically (:mod:`kcfed.atomic`). ``state.json`` is written last in a
 round, so it always names a complete checkpoint whose checksum it carries; a restarted server
@@ -16,10 +24,13 @@ refused rather than read.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import logging
 import os
+import shutil
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -30,14 +41,18 @@ import numpy as np
 
 from kcfed.atomic import atomic_open, read_npz, write_json, write_npz
 from kcfed.errors import StateError
+from kcfed.server.strategy import strategy_target
 
 log = logging.getLogger(__name__)
 
 STATE_FORMAT = "kcfed-server-state"
 STATE_VERSION = 1
+LOCK_NAME = "kcfed-server.lock"
+WRITTEN = ("state.json", "checkpoints", "global_model.npz", "metrics.jsonl")
+"""What :meth:`ServerState.reset` removes: every file and folder the server writes itself."""
 Arrays = dict[str, np.ndarray]
 
-__all__ = ["Resume", "ServerState", "flatten_models", "unflatten_models"]
+__all__ = ["Resume", "ServerState", "flatten_models", "normal_args", "unflatten_models"]
 
 
 def flatten_models(models: Mapping[str, Mapping[str, np.ndarray]]) -> Arrays:
@@ -79,6 +94,94 @@ class ServerState:
         self.keep_checkpoints = int(keep_checkpoints)
         self.root.mkdir(parents=True, exist_ok=True)
         (self.root / "checkpoints").mkdir(exist_ok=True)
+        self._lock_fd: int | None = None
+
+    # -- one server per folder -------------------------------------------------------------
+    @property
+    def lock_file(self) -> Path:
+        return self.root / LOCK_NAME
+
+    def lock(self) -> None:
+        """Take the folder's lock for this process (kept until :meth:`unlock` or exit);
+        :class:`~kcfed.errors.StateError` naming the holder's PID if another process has it."""
+        if self._lock_fd is not None:
+            return
+        try:
+            fd = os.open(self.lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise StateError(f"cannot create the lock file {self.lock_file}: {exc}") from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise StateError(
+                f"state folder {self.root} is in use by another kcfed-server (pid {holder});"
+                " stop it first or give another --state"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock_fd = fd
+
+    def unlock(self) -> None:
+        """Release the lock (the lock file stays; a later server reuses it)."""
+        fd, self._lock_fd = self._lock_fd, None
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+            os.close(fd)  # closing the descriptor releases the flock
+
+    def reset(self) -> list[str]:
+        """Start the folder afresh: remove what the server wrote (:data:`WRITTEN`) and nothing
+        else; returns the names removed."""
+        removed = []
+        for name in WRITTEN:
+            path = self.root / name
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            elif path.exists() or path.is_symlink():
+                path.unlink()
+            else:
+                continue
+            removed.append(name)
+        (self.root / "checkpoints").mkdir(exist_ok=True)
+        return removed
+
+    def check_resume(self, strategy: str, strategy_args: Mapping[str, Any] | None,
+                     num_rounds: int) -> None:
+        """Refuse (:class:`~kcfed.errors.StateError`, one line) to resume this folder with
+        another strategy or other strategy arguments than it records, or with ``num_rounds``
+        below its completed rounds. A fresh folder, or one that records no arguments, passes.
+        ``strategy`` is compared as a ``module:Class`` target (a built-in name is its class)."""
+        meta = self.read_meta()
+        if meta is None:
+            return
+        done = int(meta.get("completed_round", 0))
+        how = "use a new --state folder, or --reset to start this one afresh"
+        recorded = meta.get("strategy")
+        if isinstance(recorded, str) and recorded and (
+            strategy_target(recorded) != strategy_target(strategy)
+        ):
+            raise StateError(
+                f"state folder {self.root} holds {done} rounds of strategy {recorded!r}, this run"
+                f" asks for {strategy!r}: resume with --strategy {recorded}, or {how}"
+            )
+        if "strategy_args" in meta and strategy_args is not None:
+            old, new = meta["strategy_args"] or {}, normal_args(strategy_args)
+            if old != new:
+                diff = "; ".join(
+                    f"{k}: {_shown(old, k)} in the state, {_shown(new, k)} now"
+                    for k in sorted(set(old) | set(new)) if old.get(k, _NO) != new.get(k, _NO)
+                )
+                raise StateError(
+                    f"state folder {self.root} was run with other strategy arguments ({diff}):"
+                    f" resume with the same --strategy-arg/--share/--fit-config values, or {how}"
+                )
+        if num_rounds < done:
+            raise StateError(
+                f"state folder {self.root} completed {done} rounds, --rounds asks for"
+                f" {num_rounds}: give --rounds {done} or more, or {how}"
+            )
 
     @property
     def state_file(self) -> Path:
@@ -208,6 +311,18 @@ class ServerState:
         with atomic_open(self.metrics_file, "w") as f:
             for r in kept:
                 f.write(json.dumps(r, sort_keys=True) + "\n")
+
+
+_NO = object()
+
+
+def _shown(args: Mapping[str, Any], key: str) -> str:
+    return json.dumps(args[key], sort_keys=True) if key in args else "not given"
+
+
+def normal_args(args: Mapping[str, Any]) -> dict[str, Any]:
+    """Strategy arguments as ``state.json`` records them (JSON values: compared on resume)."""
+    return dict(json.loads(json.dumps(dict(args), sort_keys=True, default=_json_default)))
 
 
 def _json_default(obj: Any) -> Any:
