@@ -47,8 +47,10 @@ def test_fedavg_with_three_fault_diagnosis_clients(fed: Federation, tmp_path: Pa
     initial = rounds[0]["fit"]["received_test_accuracy"]  # the random initial model
     final = rounds[-1]["evaluate"]["accuracy"]  # the federated model after 4 rounds
     assert final > initial + 0.2, (initial, final)
-    # the server's state folder: a checkpoint per round and the final global model
-    assert len(list((state / "checkpoints").glob("round_*.npz"))) == 4
+    # the server's state folder: the last 3 rounds' checkpoints (--keep-checkpoints' default)
+    # and the final global model
+    assert sorted(p.name for p in (state / "checkpoints").glob("round_*.npz")) == [
+        "round_0002.npz", "round_0003.npz", "round_0004.npz"]
     model = read_npz(state / "global_model.npz")
     assert sum(a.size for a in model.values()) == 633_924
     # each client kept its best model in its own folder, and nothing of the server's
