@@ -20,6 +20,13 @@ client keeps the others as its own. Metrics and config values are scalars (``boo
 :func:`check_fit_return` and :func:`check_evaluate_return`; a wrong shape raises ``TypeError``
 with a correct example, so a mistake shows up in the client, not as a rejected message on the
 server.
+
+``evaluate`` serves two uses. An evaluation round's config has ``server_round`` and no
+``split``: evaluate on your test data, as in Flower. A clustering probe (ClusteredFedAvg's IFCA
+assignment, KCFed's SCM) chooses clusters before training, and its config adds ``purpose``
+(``assign`` or ``scm``) and ``split`` (``train`` unless the strategy's ``probe_split`` or
+``scm_split`` says ``test`` or ``all``): a client with a train/test split should evaluate on the
+split named, so the test data takes no part in the clustering.
 """
 
 from __future__ import annotations

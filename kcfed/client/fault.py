@@ -5,11 +5,14 @@ splits its runs into train/test per state before augmenting (section 4.1.3), bui
 images and the CNN of Table 1, and then answers the server:
 
 - ``fit``: merge the received arrays into the local model (the server may send only some layers;
-  the client keeps the others as its own, the paper's Fig. 3), measure the received model, train,
-  measure again, and keep the fine-tuned model if its test accuracy beats the best so far
-  (the A_max rule of Algorithm 1, lines 13-15) in ``<state_dir>/best_model.npz``.
-- ``evaluate``: test the given arrays on a copy of the local model (used by KCFed's SCM to test
-  every base model); local state is not touched.
+  the client keeps the others as its own, the paper's Fig. 3), train, then test the received
+  model (a copy taken before training) and the fine-tuned one, and keep the fine-tuned model if
+  its test accuracy beats the best so far (the A_max rule of Algorithm 1, lines 13-15) in
+  ``<state_dir>/best_model.npz``. The test split is read only after local training.
+- ``evaluate``: test the given arrays on a copy of the local model, on the split the config
+  names (``test`` when it names none, as a Flower-style evaluation expects); local state is not
+  touched. The clustering probes (IFCA's assignment, KCFed's SCM) name ``split="train"``, so
+  no decision taken before training reads the test split.
 
 Images are always normalised with this client's own training-split statistics, also when it
 evaluates a model trained elsewhere (a base model of another task): a model is judged on how it
@@ -130,6 +133,7 @@ class FaultDiagnosisClient(NumPyClient):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.model = FaultCNN()
+        self._received = copy.deepcopy(self.model)  # fit's copy of the model it was sent
         self._best: float | None = None
         self._fits = 0
         self._load_best()
@@ -235,7 +239,7 @@ class FaultDiagnosisClient(NumPyClient):
             raise ValueError(f"config 'server_round' must be an int >= 0, got {round_!r}")
         set_arrays(self.model, parameters)
         self._fits += 1
-        _, received_acc = self._test(self.model)
+        self._received.load_state_dict(self.model.state_dict())  # tested after training
         ds = self.dataset
         train_seed = int(np.random.SeedSequence([self.seed, round_]).generate_state(1)[0])
         train_epochs(
@@ -248,6 +252,7 @@ class FaultDiagnosisClient(NumPyClient):
             seed=train_seed,
         )
         train_loss, train_acc = evaluate(self.model, ds.x_train, ds.y_train)
+        _, received_acc = self._test(self._received)
         test_loss, test_acc = self._test(self.model)
         improved = self._best is None or test_acc > self._best
         if improved:
@@ -280,8 +285,9 @@ class FaultDiagnosisClient(NumPyClient):
     def evaluate(self, parameters: Arrays, config: Config) -> tuple[float, int, Metrics]:
         """Test ``parameters`` merged onto a copy of the local model; local state is unchanged.
 
-        ``config["split"]``: ``test`` (default), ``train`` or ``all`` (both: what KCFed's SCM
-        uses to judge a base model on all of this factory's labelled data).
+        ``config["split"]``: ``test`` (the default, when the config names none), ``train`` (what
+        the strategies' clustering probes ask for) or ``all`` (both). ``config["purpose"]``, if
+        given (``assign``, ``scm``), is written to the history line with the split.
         """
         split = config.get("split", "test")
         ds = self.dataset
@@ -298,7 +304,9 @@ class FaultDiagnosisClient(NumPyClient):
         loss, acc = evaluate(model, x, y)
         metrics: Metrics = {"accuracy": acc, "num_test_runs": len(ds.test_keys), "split": split}
         server_round = config.get("server_round")
-        self._record("evaluate", server_round if isinstance(server_round, int) else None, metrics)
+        purpose = config.get("purpose")
+        self._record("evaluate", server_round if isinstance(server_round, int) else None,
+                     {**metrics, "purpose": purpose} if isinstance(purpose, str) else metrics)
         return loss, len(y), metrics
 
 

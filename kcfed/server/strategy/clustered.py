@@ -12,13 +12,19 @@ As FedJAX's ``hyp_cluster`` does, the two steps are separate and testable alone:
 Cluster models start from given models or at random (``init="random"``): the first from one
 client's ``get_parameters``, the others re-drawn from it with PyTorch's default uniform
 initialisation (bound ``1/sqrt(fan_in)``), seeded by ``(seed, cluster index)``.
+
+The assignment probe is a decision made before training, so it is measured on the clients'
+**training** data, as IFCA does (its loss is the empirical loss on each client's training
+samples): the probe's config says ``split="train"`` (``probe_split`` chooses ``test`` or
+``all`` instead) and ``purpose="assign"``. Ordinary evaluation rounds send no ``split``, so a
+client evaluates on its own default (kcfed's fault client: its test split).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Literal, cast, get_args
 
 import numpy as np
 
@@ -38,7 +44,18 @@ from kcfed.server.strategy.fedavg import build_fit_config, parse_share, shared_n
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ClusteredFedAvg", "random_like"]
+__all__ = ["PROBE_SPLITS", "ClusteredFedAvg", "ProbeSplit", "check_probe_split", "random_like"]
+
+ProbeSplit = Literal["train", "test", "all"]
+PROBE_SPLITS: tuple[str, ...] = get_args(ProbeSplit)
+
+
+def check_probe_split(argument: str, value: object) -> ProbeSplit:
+    """``value`` if it names a client data split (``train``, ``test``, ``all``), else a
+    ``ValueError`` naming ``argument``."""
+    if not isinstance(value, str) or value not in PROBE_SPLITS:
+        raise ValueError(f"{argument} must be one of {', '.join(PROBE_SPLITS)}, got {value!r}")
+    return cast(ProbeSplit, value)
 
 
 def random_like(template: Mapping[str, np.ndarray], rng: np.random.Generator) -> Arrays:
@@ -73,6 +90,8 @@ class ClusteredFedAvg(Strategy):
         init: ``random`` (from one client's parameters, re-drawn per cluster) when no
             initial models are given, or ``registry``: one cluster per model of the server's
             base-model registry, starting from it.
+        probe_split: the client data the IFCA assignment probe is evaluated on: ``train``
+            (the default, as IFCA), ``test`` or ``all`` (both).
         server_lr, share, evaluate_every, local_epochs, lr, batch_size, fit_config, seed: as
             in :class:`~kcfed.server.strategy.fedavg.FedAvg`.
     """
@@ -88,6 +107,7 @@ class ClusteredFedAvg(Strategy):
         ifca: bool | None = None,
         initial_models: Mapping[str, Mapping[str, np.ndarray]] | None = None,
         init: str = "random",
+        probe_split: ProbeSplit = "train",
         server_lr: float = 1.0,
         share: str | Sequence[str] = "all",
         evaluate_every: int = 1,
@@ -106,6 +126,7 @@ class ClusteredFedAvg(Strategy):
         if init not in ("random", "registry"):
             raise ValueError(f"init must be 'random' or 'registry', got {init!r}")
         self.init = init
+        self.probe_split = check_probe_split("probe_split", probe_split)
         if initial_models:
             self.clusters = list(initial_models)
         else:
@@ -147,6 +168,10 @@ class ClusteredFedAvg(Strategy):
         """Clusters that still train."""
         return [c for c in self.clusters if c in self.models]
 
+    def probe_config(self, server_round: int, purpose: str) -> dict[str, Scalar]:
+        """The config of a decision probe: an evaluate whose results choose clusters."""
+        return {"server_round": server_round, "split": self.probe_split, "purpose": purpose}
+
     # -- Strategy API ----------------------------------------------------------------------
     def set_base_models(
         self, models: Mapping[str, Mapping[str, np.ndarray]], meta: Mapping[str, Mapping[str, Any]]
@@ -172,7 +197,7 @@ class ClusteredFedAvg(Strategy):
             return []
         models = {c: self._shared(c) for c in self.active_clusters()}
         return [TaskIns("evaluate", tuple(sorted(clients)), models,
-                        {"server_round": server_round, "purpose": "assign"})]
+                        self.probe_config(server_round, "assign"))]
 
     def aggregate_assign(
         self, server_round: int, results: Sequence[ClientRes], failures: Sequence[Failure]

@@ -4,7 +4,9 @@ Xiao, Wang, Lin, Hao, Chen, Xie, "Knowledge-based Clustering Federated Learning 
 diagnosis in robotic assembly" — sections 4.2 and 5, Algorithms 1 and 2, Eq. 1 and 2.
 
 1. **SCM** (Algorithm 2, :mod:`kcfed.server.strategy.scm`): every client evaluates every base
-   model on its local data and returns only the accuracies; ``Cluster_i = argmax_j Acc_ij``
+   model on its local training data (``scm_split="train"``, the default, so clustering reads no
+   test data; ``test`` or ``all`` on request) and returns only the accuracies;
+   ``Cluster_i = argmax_j Acc_ij``
    (Eq. 1), per cluster ``Threshold_j = Mean_j - 2 Std_j`` (Eq. 2), ``Tag_i = ACC_i >= Threshold``.
    Clients that join a running federation are clustered in the round they join, and the Tags of
    their cluster's members are recomputed with them in it (so the Tags never depend on the order
@@ -36,7 +38,12 @@ import numpy as np
 
 from kcfed.errors import StrategyError
 from kcfed.server.strategy.base import Arrays, ClientRes, Failure, Metrics, Scalar, TaskIns
-from kcfed.server.strategy.clustered import ClusteredFedAvg, random_like
+from kcfed.server.strategy.clustered import (
+    ClusteredFedAvg,
+    ProbeSplit,
+    check_probe_split,
+    random_like,
+)
 from kcfed.server.strategy.scm import RULES, assign_clusters, scm, tag_clients
 
 log = logging.getLogger(__name__)
@@ -57,7 +64,8 @@ class KCFed(ClusteredFedAvg):
         init: ``base`` (each cluster starts from its base model, as the paper) or ``scratch``.
         patience, min_delta: the per-cluster stopping rule.
         kam: upload Tag=0 clients' best models as new base models after training.
-        scm_split: the data clients test base models on (``all``, ``test`` or ``train``).
+        scm_split: the client data the SCM probe tests base models on: ``train`` (the
+            default), ``test`` or ``all`` (both).
         server_lr, share, evaluate_every, local_epochs, lr, batch_size, fit_config, seed: as
             in :class:`~kcfed.server.strategy.fedavg.FedAvg`.
     """
@@ -76,7 +84,7 @@ class KCFed(ClusteredFedAvg):
         patience: int = 5,
         min_delta: float = 0.0,
         kam: bool = True,
-        scm_split: str = "all",
+        scm_split: ProbeSplit = "train",
         server_lr: float = 1.0,
         share: str | Sequence[str] = "all",
         evaluate_every: int = 0,
@@ -87,7 +95,8 @@ class KCFed(ClusteredFedAvg):
         seed: int = 0,
     ) -> None:
         super().__init__(
-            num_clusters=1, ifca=False, server_lr=server_lr, share=share,
+            num_clusters=1, ifca=False, probe_split=check_probe_split("scm_split", scm_split),
+            server_lr=server_lr, share=share,
             evaluate_every=evaluate_every, local_epochs=local_epochs, lr=lr,
             batch_size=batch_size, fit_config=fit_config, seed=seed,
         )  # fmt: skip
@@ -99,8 +108,6 @@ class KCFed(ClusteredFedAvg):
             raise ValueError(f"init must be 'base' or 'scratch', got {init!r}")
         if patience < 1:
             raise ValueError(f"patience must be >= 1, got {patience}")
-        if scm_split not in ("all", "test", "train"):
-            raise ValueError(f"scm_split must be all, test or train, got {scm_split!r}")
         self.threshold_rule = threshold_rule
         self.z = float(z)
         self.accuracy_floor = None if accuracy_floor is None else float(accuracy_floor)
@@ -109,7 +116,7 @@ class KCFed(ClusteredFedAvg):
         self.patience = int(patience)
         self.min_delta = float(min_delta)
         self.kam = bool(kam)
-        self.scm_split = scm_split
+        self.scm_split = self.probe_split
         self.clusters = []
         self.models = {}
         self.base: dict[str, Arrays] = {}
@@ -174,8 +181,7 @@ class KCFed(ClusteredFedAvg):
         if not new:
             return []
         return [TaskIns("evaluate", tuple(new), dict(self.base),
-                        {"server_round": server_round, "split": self.scm_split,
-                         "purpose": "scm"})]
+                        self.probe_config(server_round, "scm"))]
 
     def aggregate_assign(
         self, server_round: int, results: Sequence[ClientRes], failures: Sequence[Failure]
