@@ -1,4 +1,11 @@
-"""What the command-line tools share: logging set-up, ``key=value`` options, clean errors."""
+"""What the command-line tools share: logging set-up, ``key=value`` options, clean errors, signals.
+
+Stopping: :func:`terminate_as_interrupt` makes SIGTERM and SIGINT raise :class:`Interrupted` (a
+``KeyboardInterrupt`` that knows its signal) in the main thread, so ``finally`` blocks close the
+zenoh session; :func:`user_errors` and :func:`run_app` turn it into one line on stderr
+(``interrupted by SIGTERM``) and the shell's exit code for that signal: 128 + its number, 143
+for SIGTERM and 130 for SIGINT (Ctrl-C).
+"""
 
 from __future__ import annotations
 
@@ -15,7 +22,10 @@ import typer
 from kcfed.errors import KcfedError
 
 __all__ = [
+    "Interrupted",
+    "check_endpoints",
     "fail",
+    "interrupt_exit_code",
     "parse_pairs",
     "parse_value",
     "run_app",
@@ -47,6 +57,17 @@ def fail(message: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
+def check_endpoints(endpoints: Sequence[str], flag: str, *, listen: bool = False) -> list[str]:
+    """The endpoints, each checked by :func:`kcfed.protocol.link.check_endpoint`; a bad one is a
+    one-line usage error naming ``flag``, before anything connects."""
+    from kcfed.protocol.link import check_endpoint  # imports zenoh: not at --help
+
+    try:
+        return [check_endpoint(e, listen=listen) for e in endpoints]
+    except ValueError as exc:
+        fail(f"{flag}: {exc}")
+
+
 def parse_value(text: str) -> Any:
     """``"3"`` → 3, ``"0.5"`` → 0.5, ``"true"`` → True, ``"null"`` → None, else the string."""
     try:
@@ -75,9 +96,8 @@ def run_app(app: typer.Typer, prog: str) -> None:
         rv = app(standalone_mode=False, prog_name=prog)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
-    except (typer.Abort, KeyboardInterrupt):
-        typer.echo("interrupted", err=True)
-        sys.exit(130)
+    except (typer.Abort, KeyboardInterrupt) as exc:
+        sys.exit(_interrupted(exc))
     except typer.TyperException as exc:  # typer's (vendored click) usage errors
         fmt = getattr(exc, "format_message", None)
         message = fmt() if callable(fmt) else str(exc)
@@ -87,23 +107,55 @@ def run_app(app: typer.Typer, prog: str) -> None:
     sys.exit(rv if isinstance(rv, int) else 0)
 
 
+class Interrupted(KeyboardInterrupt):
+    """Raised in the main thread by SIGTERM or SIGINT once :func:`terminate_as_interrupt` ran."""
+
+    def __init__(self, signum: int = signal.SIGINT) -> None:
+        super().__init__(signum)
+        self.signum = int(signum)
+
+    @property
+    def signame(self) -> str:
+        try:
+            return signal.Signals(self.signum).name
+        except ValueError:
+            return f"signal {self.signum}"
+
+
+def interrupt_exit_code(exc: BaseException | None = None) -> int:
+    """128 + the signal's number (143 for SIGTERM); 130 for a plain Ctrl-C or ``typer.Abort``."""
+    return 128 + (exc.signum if isinstance(exc, Interrupted) else int(signal.SIGINT))
+
+
+def _interrupted(exc: BaseException) -> int:
+    """Print the one line of a stop by signal; return its exit code."""
+    name = exc.signame if isinstance(exc, Interrupted) else "SIGINT"
+    typer.echo(f"interrupted by {name}", err=True)
+    return interrupt_exit_code(exc)
+
+
 def terminate_as_interrupt() -> None:
-    """Make SIGTERM behave like Ctrl-C, so ``finally`` blocks close the zenoh session."""
+    """Make SIGTERM and SIGINT raise :class:`Interrupted`, so ``finally`` blocks close sessions.
+
+    A SIGINT that is ignored (``nohup``, a background job of a script) stays ignored. Only the
+    main thread can set handlers; elsewhere this does nothing.
+    """
 
     def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
+        raise Interrupted(signum)
 
     with contextlib.suppress(ValueError):  # not the main thread
         signal.signal(signal.SIGTERM, handler)
+        if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+            signal.signal(signal.SIGINT, handler)
 
 
 @contextlib.contextmanager
 def user_errors() -> Iterator[None]:
-    """Turn kcfed's errors into one-line messages and Ctrl-C into exit code 130."""
+    """Turn kcfed's errors into one-line messages, and a stop by signal into its exit code."""
     try:
         yield
     except KcfedError as exc:
         fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1)
-    except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
-        raise typer.Exit(130) from None
+    except KeyboardInterrupt as exc:
+        raise typer.Exit(_interrupted(exc)) from None

@@ -15,7 +15,14 @@ from pathlib import Path
 
 import typer
 
-from kcfed.cli_common import fail, run_app, setup_logging, terminate_as_interrupt, user_errors
+from kcfed.cli_common import (
+    check_endpoints,
+    fail,
+    run_app,
+    setup_logging,
+    terminate_as_interrupt,
+    user_errors,
+)
 from kcfed.cli_security import (
     ACL,
     MTLS,
@@ -31,6 +38,7 @@ log = logging.getLogger("kcfed.router")
 
 app = typer.Typer(
     add_completion=False,
+    rich_markup_mode=None,  # plain help: rich markup would drop "[default: ...]" from it
     help=(
         "Run a zenoh router that links the sites of a federation (hub and spokes).\n\n"
         "Example: kcfed-router -l tcp/0.0.0.0:7447   (hub);"
@@ -43,7 +51,8 @@ app = typer.Typer(
 def main_command(
     ctx: typer.Context,
     listen: list[str] = typer.Option(
-        None, "--listen", "-l", help="Endpoint to listen on (default tcp/127.0.0.1:7447)."
+        None, "--listen", "-l",
+        help="Endpoint to listen on [default: tcp/127.0.0.1:7447, unless --connect or --config].",
     ),
     connect: list[str] = typer.Option(
         None, "--connect", "-e", help="Another router to connect to (retried until it is up)."
@@ -62,12 +71,18 @@ def main_command(
         "warn", "--zenoh-log", help="zenoh's own log level on stderr (error, warn, info, off)."
     ),
 ) -> None:
-    """Route between the servers, clients and routers connected to it, until SIGINT/SIGTERM."""
+    """Route between the servers, clients and routers connected to it, until SIGINT/SIGTERM.
+
+    Stopped by SIGTERM it exits 143, by SIGINT (Ctrl-C) 130, as every kcfed command does.
+    """
     if ctx.invoked_subcommand is not None:
         return
     setup_logging(log_level)
     if zenoh_log.lower() not in ("error", "warn", "info", "debug", "trace", "off"):
         fail(f"--zenoh-log must be error, warn, info, debug, trace or off, got {zenoh_log!r}")
+    listen = check_endpoints(listen or ([] if connect or config else ["tcp/127.0.0.1:7447"]),
+                             "--listen", listen=True)
+    connect = check_endpoints(connect or [], "--connect")
     terminate_as_interrupt()
     from kcfed.protocol.router import run_router
 
@@ -76,16 +91,13 @@ def main_command(
             "router", tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, mtls=mtls,
             user=user, password=password, usrpwd_file=usrpwd_file, acl=acl,
         )  # fmt: skip
-        try:
-            run_router(
-                listen=listen or ([] if connect or config else ["tcp/127.0.0.1:7447"]),
-                connect=connect or [],
-                config_file=config,
-                zenoh_overrides=zenoh_overrides,
-                zenoh_log=None if zenoh_log.lower() == "off" else zenoh_log.lower(),
-            )
-        except KeyboardInterrupt:  # SIGINT/SIGTERM is how a router is stopped: exit 0
-            pass
+        run_router(
+            listen=listen,
+            connect=connect,
+            config_file=config,
+            zenoh_overrides=zenoh_overrides,
+            zenoh_log=None if zenoh_log.lower() == "off" else zenoh_log.lower(),
+        )
 
 
 @app.command("acl")
@@ -100,7 +112,7 @@ def acl_command(
         None,
         "--server",
         help="Name of the server's session (and of site routers) when it connects to the router"
-        " enforcing this; full access (default: server). Repeatable.",
+        " enforcing this; full access (repeatable) [default: server].",
     ),
     federation: str = typer.Option("default", "--federation", help="Federation name."),
     out: Path = typer.Option(None, "--out", "-o", help="Write here [default: stdout]."),

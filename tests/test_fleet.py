@@ -73,7 +73,7 @@ def test_stopping_the_fleet_by_its_pid_stops_every_client(fed: Federation,
     children = psutil.Process(fleet.pid).children()
     assert len(children) == 3
     fleet.signal(signal.SIGTERM)
-    assert fleet.wait(timeout=30) == 1  # the parent reports its interrupted clients
+    assert fleet.wait(timeout=30) == 143  # stopped by SIGTERM, once its clients are gone
     _, alive = psutil.wait_procs(children, timeout=30)
     assert not alive, [p.pid for p in alive]
     assert not fleet.alive()

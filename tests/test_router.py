@@ -46,9 +46,9 @@ def _run(fed: Federation, tmp_path: Path, server_flags: list[str],
 
 
 def _stop_router(router: Proc) -> str:
-    """SIGTERM is the normal way to stop a router: exit code 0, and its log."""
+    """SIGTERM is the normal way to stop a router: exit code 143, and its log."""
     router.signal(signal.SIGTERM)
-    assert router.wait(15) == 0, router.output()[-2000:]
+    assert router.wait(15) == 143, router.output()[-2000:]
     return router.output()
 
 

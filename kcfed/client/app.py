@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 import socket
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from kcfed import malloc
@@ -19,11 +22,21 @@ log = logging.getLogger(__name__)
 __all__ = ["default_client_id", "run_client"]
 
 
-def default_client_id(hint: str = "") -> str:
-    """``<host>-<hint>`` cut to a valid id (ids must be stable across restarts)."""
+def default_client_id(hint: str = "", *, folder: str | os.PathLike[str] | None = None) -> str:
+    """``<host>-<hint>``, or ``<host>-<folder name>-<hash>`` for a data folder, as a valid id.
+
+    With ``folder`` the id ends in 6 hex digits of the SHA-256 of its resolved path, so
+    ``siteA/f`` and ``siteB/f`` on one host get different ids while each keeps its own from one
+    start to the next (moving or renaming the folder changes it: give ``--id`` to keep one).
+    """
+    suffix = ""
+    if folder is not None:
+        path = Path(folder).resolve()
+        hint = hint or path.name
+        suffix = "-" + hashlib.sha256(os.fsencode(path)).hexdigest()[:6]
     raw = f"{socket.gethostname()}-{hint}" if hint else socket.gethostname()
     clean = "".join(c if c.isalnum() or c in "_.-" else "-" for c in raw).strip("-.") or "client"
-    return check_id(clean[:64])
+    return check_id(clean[: 64 - len(suffix)].rstrip("-.") + suffix)
 
 
 def run_client(

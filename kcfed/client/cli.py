@@ -5,6 +5,9 @@ from __future__ import annotations
 import importlib
 import inspect
 import logging
+import os
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -12,6 +15,7 @@ from typing import Any
 import typer
 
 from kcfed.cli_common import (
+    check_endpoints,
     fail,
     parse_pairs,
     run_app,
@@ -25,6 +29,7 @@ log = logging.getLogger("kcfed.client")
 
 app = typer.Typer(
     add_completion=False,
+    rich_markup_mode=None,  # plain help: rich markup would drop "[default: ...]" from it
     help=(
         "Join a kcfed federation with one factory's data folder.\n\n"
         "Example: kcfed-client --connect tcp/127.0.0.1:7447 --data ./factory1\n\n"
@@ -34,15 +39,31 @@ app = typer.Typer(
 )
 
 
-def load_app(spec: str, data: Path | None, app_args: dict[str, Any]) -> Any:
-    """Import ``package.module:factory`` and call it (with ``data_dir`` if it takes one)."""
+def import_app(spec: str) -> Callable[..., Any]:
+    """Import the factory of ``package.module:factory``, from the current directory too.
+
+    As uvicorn and Flower do, the current directory comes first on ``sys.path``: ``--app
+    mypkg.mod:make`` finds ``./mypkg/mod.py``.
+    """
     module_name, _, attr = spec.partition(":")
     if not module_name or not attr:
         fail(f"--app {spec!r}: use package.module:function")
+    cwd = os.getcwd()
+    if cwd not in sys.path and "" not in sys.path:
+        sys.path.insert(0, cwd)
     try:
         factory = getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError) as exc:
         fail(f"--app {spec!r}: cannot import it ({exc})")
+    if not callable(factory):
+        fail(f"--app {spec!r}: {attr} is a {type(factory).__name__}, not a function or class")
+    return factory
+
+
+def build_app_client(
+    factory: Callable[..., Any], spec: str, data: Path | None, app_args: dict[str, Any]
+) -> Any:
+    """Call an ``--app`` factory (with ``data_dir`` if it takes one); check the client's shape."""
     kwargs = dict(app_args)
     if data is not None:
         try:
@@ -64,6 +85,37 @@ def load_app(spec: str, data: Path | None, app_args: dict[str, Any]) -> Any:
     return client
 
 
+def load_app(spec: str, data: Path | None, app_args: dict[str, Any]) -> Any:
+    """Import ``package.module:factory`` and call it (with ``data_dir`` if it takes one)."""
+    return build_app_client(import_app(spec), spec, data, app_args)
+
+
+def _ids(folders: list[Path], given: list[str]) -> list[str]:
+    """One distinct, valid client id per folder (or one for an ``--app`` without ``--data``)."""
+    from kcfed.client.app import default_client_id
+    from kcfed.protocol.messages import check_id
+
+    ids = list(given)
+    if not ids:
+        ids = [default_client_id(folder=f) for f in folders] or [default_client_id("client")]
+    if len(folders) > 1 and len(ids) != len(folders):
+        fail(f"--id: give one per --data ({len(folders)}), or none")
+    if len(folders) <= 1 and len(ids) > 1:
+        fail("--id: one client id per --data folder")
+    for cid in ids:
+        try:
+            check_id(cid)
+        except ValueError as exc:
+            fail(f"--id: {exc}")
+    seen: dict[str, Path] = {}
+    for cid, folder in zip(ids, folders, strict=False):
+        if cid in seen:
+            how = "--data given twice" if seen[cid].resolve() == folder.resolve() else "--id"
+            fail(f"client ids must be distinct: {cid!r} for both {seen[cid]} and {folder} ({how})")
+        seen[cid] = folder
+    return ids
+
+
 @app.callback(invoke_without_command=True)
 def main_command(
     ctx: typer.Context,
@@ -72,14 +124,16 @@ def main_command(
         help="This factory's data folder; repeat it to fork one client process per folder.",
     ),
     connect: list[str] = typer.Option(
-        None, "--connect", "-e", help="Server endpoint [default: tcp/127.0.0.1:7447]."
+        None, "--connect", "-e", help="Server endpoint [default: tcp/127.0.0.1:7447, unless"
+        " --listen]."
     ),
     listen: list[str] = typer.Option(None, "--listen", "-l", help="Zenoh endpoint to listen on."),
     mode: str = typer.Option("client", "--mode", "-m", help="Zenoh mode: client, peer, router."),
     config: Path = typer.Option(None, "--config", "-c", help="A zenoh JSON5 config file."),
     client_id: list[str] = typer.Option(
         None, "--id",
-        help="This client's id (stable across restarts; one per --data) [default: host-folder].",
+        help="This client's id (stable across restarts; one per --data) [default:"
+        " <host>-<folder>-<6 hex digits of the folder's path>].",
     ),
     federation: str = typer.Option("default", "--federation", help="Federation name."),
     tls_ca: Path = TLS_CA,
@@ -91,7 +145,7 @@ def main_command(
     app_spec: str = typer.Option(None, "--app", help="Your own client: package.module:factory."),
     app_arg: list[str] = typer.Option(None, "--app-arg", help="key=value for --app (repeatable)."),
     join_timeout: float = typer.Option(
-        60.0, "--join-timeout", help="Seconds to wait for the server (0: forever)."
+        60.0, "--join-timeout", min=0, help="Seconds to wait for the server (0: forever)."
     ),
     lease_ms: int = typer.Option(
         None, "--lease-ms", min=100,
@@ -123,30 +177,23 @@ def main_command(
     if ctx.invoked_subcommand is not None:
         return
     setup_logging(log_level)
-    terminate_as_interrupt()
-    from kcfed.client.app import default_client_id, run_client
-    from kcfed.protocol.messages import check_id
-
     folders = list(data or [])
     if app_spec is None and not folders:
         fail("give --data FOLDER (the factory's recordings), or --app for your own client")
-    ids = list(client_id or [])
-    if not ids:
-        ids = [default_client_id(f.resolve().name) for f in folders]
-        ids = ids or [default_client_id("client")]
-    if len(folders) > 1 and len(ids) != len(folders):
-        fail(f"--id: give one per --data ({len(folders)}), or none")
-    if len(folders) <= 1 and len(ids) > 1:
-        fail("--id: one client id per --data folder")
-    for cid in ids:
-        try:
-            check_id(cid)
-        except ValueError as exc:
-            fail(f"--id: {exc}")
+    ids = _ids(folders, list(client_id or []))
+    connect = check_endpoints(connect or (["tcp/127.0.0.1:7447"] if not listen else []),
+                              "--connect")
+    listen = check_endpoints(listen or [], "--listen", listen=True)
+    terminate_as_interrupt()
+    from kcfed.client.app import run_client
+
+    # an --app's module (and torch, if it uses it) is imported once, before any fork
+    factory = import_app(app_spec) if app_spec is not None else None
+    app_args = parse_pairs(app_arg, "--app-arg")
 
     def make_client(folder: Path | None) -> Any:
-        if app_spec is not None:
-            return load_app(app_spec, folder, parse_pairs(app_arg, "--app-arg"))
+        if factory is not None:
+            return build_app_client(factory, str(app_spec), folder, app_args)
         from kcfed.client.fault import FaultDiagnosisClient
 
         return FaultDiagnosisClient(
@@ -167,8 +214,8 @@ def main_command(
             user=user, password=password,
         )  # fmt: skip
         run_kwargs: dict[str, Any] = dict(
-            connect=connect or (["tcp/127.0.0.1:7447"] if not listen else []),
-            listen=listen or [],
+            connect=connect,
+            listen=listen,
             mode=mode,
             federation=federation,
             config_file=str(config) if config else None,
@@ -178,7 +225,8 @@ def main_command(
             lease_ms=lease_ms,
             shm=shm,
         )
-        where = ", ".join(connect or ["tcp/127.0.0.1:7447"])
+        where = (f"connecting to {', '.join(connect)}" if connect
+                 else f"listening on {', '.join(listen)}")
         if len(folders) > 1:
             from kcfed.client.fleet import run_fleet
 
@@ -196,7 +244,7 @@ def main_command(
 
                     log.info("warm-up in the parent: %.2f s", warm_up())
 
-            log.info("forking %d clients (%s); connecting to %s", len(ids), ", ".join(ids), where)
+            log.info("forking %d clients (%s); %s", len(ids), ", ".join(ids), where)
             status = run_fleet(folders, ids, make_client, run_kwargs=run_kwargs, slots=slots)
             bad = {cid: code for cid, code in status.items() if code != 0}
             if bad:
@@ -205,7 +253,7 @@ def main_command(
             typer.echo(f"{len(ids)} clients: federation finished")
             return
         client = make_client(folders[0] if folders else None)
-        log.info("client %s ready; connecting to %s", ids[0], where)
+        log.info("client %s ready; %s", ids[0], where)
         n = run_client(client, client_id=ids[0], **run_kwargs)
     typer.echo(f"client {ids[0]}: federation finished after {n} tasks")
 

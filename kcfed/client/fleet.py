@@ -16,7 +16,9 @@ gives it back: the kernel drops its locks.
 
 The parent forwards SIGTERM/SIGINT to its children, and each child asks the kernel to send it
 SIGTERM when the parent dies (``PR_SET_PDEATHSIG``), so stopping the parent by its PID stops the
-fleet. The parent's exit status is 0 when every child's was. Linux only (``fork``).
+fleet: once every child is gone :func:`run_fleet` raises
+:class:`~kcfed.cli_common.Interrupted` with the signal (``kcfed-client`` exits 143 for SIGTERM,
+130 for SIGINT). The parent's exit status is 0 when every child's was. Linux only (``fork``).
 """
 
 from __future__ import annotations
@@ -272,7 +274,9 @@ def _child(
 ) -> int:
     _die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_DFL)
-    from kcfed.cli_common import terminate_as_interrupt
+    import typer
+
+    from kcfed.cli_common import interrupt_exit_code, terminate_as_interrupt
 
     terminate_as_interrupt()
     for h in logging.getLogger().handlers:
@@ -287,10 +291,12 @@ def _child(
         n = run_client(client, client_id=client_id, **run_kwargs)
         print(f"client {client_id}: federation finished after {n} tasks", flush=True)
         return 0
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:
+        return interrupt_exit_code(exc)
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 1
+    except typer.Exit as exc:  # a CLI's usage error (a bad --app), said on stderr already
+        return exc.exit_code
     except BaseException as exc:  # report and exit non-zero, never return into the parent's code
         print(f"client {client_id}: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         log.debug("client %s failed", client_id, exc_info=True)
@@ -312,7 +318,8 @@ def run_fleet(
     ``run_kwargs`` (connect, federation, join_timeout, ...). At most ``slots`` children run
     ``fit``/``evaluate`` at once (``None``: :func:`default_slots`, the cores; ``0``: no limit).
     Start nothing that owns threads (a zenoh session, a torch thread pool in use) in the parent
-    before calling this.
+    before calling this. SIGTERM or SIGINT to the parent is passed on to every child; when the
+    last is gone this raises :class:`~kcfed.cli_common.Interrupted` with that signal.
     """
     paths = [Path(f) for f in folders]
     if len(paths) != len(client_ids):
@@ -356,7 +363,10 @@ def _fork_all(
                 os._exit(code)
         children[pid] = cid
 
+    stopped_by: list[int] = []
+
     def forward(signum: int, frame: Any) -> None:
+        stopped_by.append(signum)
         for pid in list(children):
             try:
                 os.kill(pid, signal.SIGTERM)
@@ -387,4 +397,8 @@ def _fork_all(
                     time.sleep(0.05)
             except (ProcessLookupError, ChildProcessError):
                 pass
+    if stopped_by:
+        from kcfed.cli_common import Interrupted
+
+        raise Interrupted(stopped_by[0])
     return status

@@ -28,7 +28,8 @@ from kcfed.cli_common import (
     user_errors,
 )
 
-app = typer.Typer(add_completion=False, help=__doc__)
+app = typer.Typer(add_completion=False, help=__doc__,
+                  rich_markup_mode=None)  # plain help: rich markup would drop "[default: ...]"
 
 
 @app.command()
@@ -39,8 +40,10 @@ def main_command(
     seed: int = typer.Option(0, "--seed", help="Seed of the simulation, splits and training."),
     workers: int = typer.Option(1, "--workers", min=1, help="Simulation worker processes."),
     set_: list[str] = typer.Option(None, "--set", help="Size knob key=value (JSON), repeatable."),
-    cache: Path = typer.Option(None, "--cache", help="Simulated-run cache [<out>/sim-cache]."),
-    timeout: float = typer.Option(7200.0, "--timeout", help="Seconds allowed per federation."),
+    cache: Path = typer.Option(
+        None, "--cache", help="Simulated-run cache [default: <out>/sim-cache]."),
+    timeout: float = typer.Option(
+        7200.0, "--timeout", min=0.001, help="Seconds allowed per federation."),
     log_level: str = typer.Option("WARNING", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
 ) -> None:
     """Run one experiment (or ``all``) and print its tables beside the paper's."""

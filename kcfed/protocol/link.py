@@ -1,15 +1,18 @@
 """Zenoh configuration and sessions: the flags of zenoh's own tools turned into a ``zenoh.Config``.
 
 ``build_config`` is the one place where kcfed's command-line options meet zenoh's config tree;
-``open_session`` opens a session and maps zenoh's errors onto :class:`~kcfed.errors.TransportError`.
+``open_session`` opens a session and maps zenoh's errors onto :class:`~kcfed.errors.TransportError`;
+``check_endpoint`` refuses an endpoint zenoh could not use before anything connects.
 Library classes never open sessions: the CLI or ``run_*`` entry point does, once, and passes it
 down (``with open_session(cfg) as session: ...``).
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -23,7 +26,54 @@ log = logging.getLogger(__name__)
 Session = zenoh.Session
 """The zenoh session type, for annotations outside this package (which never import zenoh)."""
 
-__all__ = ["NO_SHM", "Session", "build_config", "open_session"]
+__all__ = ["LINK_PROTOCOLS", "NO_SHM", "Session", "build_config", "check_endpoint", "open_session"]
+
+LINK_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+"""The link protocols this zenoh build opens (``unixsock-stream/PATH``; the others
+``PROTO/HOST:PORT``)."""
+
+
+def check_endpoint(endpoint: str, *, listen: bool = False) -> str:
+    """``endpoint`` if zenoh can use it, else ``ValueError`` with a one-line reason.
+
+    ``PROTO/HOST:PORT`` (``tcp``, ``udp``, ``tls``, ``quic``, ``ws``) with a host name, an IPv4
+    address or a ``[bracketed]`` IPv6 one and a port from 1 to 65535 (0 too when listening: any
+    free port), or ``unixsock-stream/PATH``. zenoh's ``?metadata`` and ``#config`` suffixes are
+    kept as they are.
+    """
+    text = endpoint.strip()
+    hint = "use PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+    proto, sep, address = text.partition("/")
+    if not sep or not proto:
+        raise ValueError(f"endpoint {endpoint!r} has no protocol: {hint}")
+    if proto.endswith(":"):
+        raise ValueError(f"endpoint {endpoint!r} is a URL, not a zenoh endpoint: {hint}")
+    if proto not in LINK_PROTOCOLS:
+        raise ValueError(
+            f"endpoint {endpoint!r}: unknown protocol {proto!r} (one of"
+            f" {', '.join(LINK_PROTOCOLS)}): {hint}"
+        )
+    address = address.split("#", 1)[0].split("?", 1)[0]
+    if proto == "unixsock-stream":
+        if not address:
+            raise ValueError(f"endpoint {endpoint!r}: give a socket path, unixsock-stream/PATH")
+        return text
+    host, colon, port = address.rpartition(":")
+    if not colon or not port:
+        raise ValueError(f"endpoint {endpoint!r} has no port: {hint}")
+    low = 0 if listen else 1
+    if not port.isdigit() or not low <= int(port) <= 65535:
+        raise ValueError(f"endpoint {endpoint!r}: port must be {low}-65535, got {port!r}")
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            raise ValueError(f"endpoint {endpoint!r}: {host} is not an IPv6 address") from None
+    elif not host or not all(
+        part and all(c.isalnum() or c in "-_" for c in part) for part in host.split(".")
+    ):
+        raise ValueError(f"endpoint {endpoint!r}: {host!r} is not a host name or address: {hint}")
+    return text
 
 
 NO_SHM: dict[str, Any] = {"transport/shared_memory/enabled": False}
@@ -72,6 +122,11 @@ def build_config(
         if mode not in ("router", "peer", "client"):
             raise TransportError(f"mode must be router, peer or client, got {mode!r}")
         put("mode", mode)
+    try:
+        connect = [check_endpoint(e) for e in connect]
+        listen = [check_endpoint(e, listen=True) for e in listen]
+    except ValueError as exc:
+        raise TransportError(str(exc)) from None
     if connect:
         put("connect/endpoints", list(connect))
         put("connect/exit_on_failure", False)
@@ -89,7 +144,48 @@ def build_config(
 
 
 def open_session(conf: zenoh.Config, *, what: str = "") -> zenoh.Session:
-    """Open a zenoh session; an unreachable endpoint becomes a one-line ``TransportError``."""
+    """Open a zenoh session; an unreachable endpoint becomes a one-line ``TransportError``.
+
+    In the main thread zenoh opens the session on another one while this one waits, so a
+    signal handler (SIGTERM, Ctrl-C) still runs: ``zenoh.open`` waiting for an endpoint (a
+    connect timeout of -1 waits forever) does not return to Python until it connects. A session
+    that opens after the wait was interrupted is closed.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return _open(conf, what)
+    box: dict[str, Any] = {}
+    lock = threading.Lock()
+
+    def opener() -> None:
+        try:
+            session = _open(conf, what)
+        except BaseException as exc:
+            box["error"] = exc
+            return
+        with lock:
+            if box.get("abandoned"):
+                session.close()
+            else:
+                box["session"] = session
+
+    thread = threading.Thread(target=opener, name="kcfed-zenoh-open", daemon=True)
+    thread.start()
+    try:
+        while thread.is_alive():
+            thread.join(0.05)
+    except BaseException:
+        with lock:
+            box["abandoned"] = True
+            session = box.pop("session", None)
+        if session is not None:
+            session.close()
+        raise
+    if "error" in box:
+        raise box["error"]
+    return box["session"]
+
+
+def _open(conf: zenoh.Config, what: str) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:

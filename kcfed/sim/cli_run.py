@@ -30,12 +30,20 @@ def _print_table(rows: list[dict[str, Any]], title: str) -> None:
     Console().print(table)
 
 
-def _on_round(record: dict[str, Any]) -> None:
-    fit = record.get("fit", {})
-    acc = fit.get("test_accuracy")
+def _round_line(record: dict[str, Any]) -> str:
+    acc = record.get("fit", {}).get("test_accuracy")
     acc_s = f"{acc:.4f}" if isinstance(acc, float) else "-"
-    typer.echo(f"round {record['round']}: {record['num_clients']} clients,"
-               f" mean fine-tuned test accuracy {acc_s} ({record['duration_s']:.1f} s)")
+    return (f"round {record['round']}: {record['num_clients']} clients,"
+            f" mean fine-tuned test accuracy {acc_s} ({record['duration_s']:.1f} s)")
+
+
+def _on_round(record: dict[str, Any]) -> None:
+    typer.echo(_round_line(record))
+
+
+_STEPS = {"simulate": "simulating factories (runs)",
+          "base-models": "training base models (epochs)",
+          "federation": "federated rounds"}
 
 
 def demo(
@@ -52,6 +60,8 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of simulation, splits and training.")] = 0,
 ) -> None:
     """The whole federation in one command: simulate, train base models, federate, report."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     from kcfed.cli_common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
     from kcfed.sim.demo import run_demo
 
@@ -60,14 +70,38 @@ def demo(
     args = parse_pairs(strategy_arg, "--strategy-arg")
     kw: dict[str, Any] = {"rounds": rounds, "runs": runs}
     if quick:
-        kw = {"rounds": 3, "runs": 12, "train_runs": 3, "test_runs": 3, "base_epochs": 5,
-              "augment": 4}
-    typer.echo(f"kcfed demo: simulating factories into {out / 'factories'} (cached) ...")
-    with user_errors():
+        kw = {"rounds": 3, "runs": 12, "train_runs": 3, "test_runs": 3, "reference_runs": 6,
+              "base_epochs": 5, "augment": 4}
+        typer.echo("kcfed demo --quick: a smoke-sized run (3 runs per state, 3 rounds); it may"
+                   " be too small to show the clustering and knowledge accumulation the full"
+                   " demo shows, and says so at the end")
+    typer.echo(f"kcfed demo: factories, logs and results in {out}")
+    bars = Progress(TextColumn("{task.description:<32}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), transient=False)
+    ids: dict[str, Any] = {}
+
+    def progress(step: str, done: int, total: int) -> None:
+        if step not in ids:
+            ids[step] = bars.add_task(_STEPS.get(step, step), total=total)
+        bars.update(ids[step], completed=done, total=total)
+
+    def on_round(record: dict[str, Any]) -> None:
+        bars.console.print(_round_line(record), highlight=False, markup=False)
+
+    with user_errors(), bars:
         res = run_demo(out, strategy=strategy, strategy_args=args or None, workers=workers,
-                       seed=seed, on_round=_on_round, **kw)
+                       seed=seed, progress=progress, on_round=on_round, **kw)
+    if res.cleared:
+        typer.echo(f"started afresh: removed the kept models an earlier demo run left for"
+                   f" {', '.join(res.cleared)} (image caches kept)")
     _print_table(res.table, f"{strategy}: per-client accuracy after {len(res.result.rounds)}"
                             " rounds")
+    for ok, sentence in res.checks:
+        typer.echo(f"  {'ok  ' if ok else 'NOT '} {sentence}")
+    if not all(ok for ok, _ in res.checks):
+        typer.echo("this run does not show the whole story"
+                   + (": --quick is too small for it; run without --quick" if quick else
+                      "; see docs/RESULTS.md for what decides it"))
     if res.new_base_models:
         typer.echo(f"knowledge accumulation: new base models {', '.join(res.new_base_models)}"
                    f" in {out / 'registry'}")
@@ -89,7 +123,8 @@ def federation(
     client_arg: Annotated[list[str] | None, typer.Option(
         "--client-arg", help="An extra kcfed-client flag, e.g. --client-arg=--augment=5.")]
     = None,
-    timeout: Annotated[float, typer.Option(help="Bound on the whole run, seconds.")] = 3600.0,
+    timeout: Annotated[float, typer.Option(min=0.001, help="Bound on the whole run, seconds.")]
+    = 3600.0,
     launch: Annotated[str, typer.Option(
         help="fork: one kcfed-client forks a process per folder; process: one kcfed-client each."
     )] = "fork",
