@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -195,6 +196,15 @@ def plot_rounds(result: FederationResult, path: str | Path, *, title: str = "") 
     return path
 
 
+_EPOCH_LINE = re.compile(r"epoch (\d+)/\d+: test accuracy")
+
+
+def _epochs_done(output: str) -> int:
+    """The last epoch a ``kcfed-client train-base`` log reports as done (0: none yet)."""
+    found = _EPOCH_LINE.findall(output)
+    return int(found[-1]) if found else 0
+
+
 def train_base_models(
     references: Mapping[str, str | Path],
     registry: str | Path,
@@ -204,12 +214,15 @@ def train_base_models(
     augment: int = 10,
     seed: int = 0,
     timeout: float = 1800.0,
+    progress: Callable[[int, int], None] | None = None,
+    poll: float = 0.5,
 ) -> dict[str, Path]:
     """Train one base model per reference factory and add it to ``registry`` under its name.
 
     Runs ``kcfed-client train-base`` for every reference at once (separate processes, one torch
     thread each), then ``kcfed-server base add``. A name already in the registry is skipped.
-    Returns name → model file.
+    ``progress(done, total)`` is called as epochs complete (read from the processes' logs; total
+    is epochs times the models to train). Returns name → model file.
     """
 
     from kcfed.server.registry import BaseModelRegistry
@@ -231,8 +244,16 @@ def train_base_models(
                 "--out", str(model.resolve()), "--epochs", str(epochs),
                 "--augment", str(augment), "--seed", str(seed)])
         deadline = time.monotonic() + timeout
+        total = epochs * len(procs)
+        while progress is not None and any(p.alive() for p in procs.values()):
+            if time.monotonic() > deadline:
+                break  # the bounded waits below report it
+            progress(sum(_epochs_done(p.output()) for p in procs.values()), total)
+            time.sleep(poll)
         for name, proc in procs.items():
             rc = proc.wait(max(1.0, deadline - time.monotonic()))
+            if progress is not None:
+                progress(sum(_epochs_done(p.output()) for p in procs.values()), total)
             if rc != 0:
                 raise LaunchError(f"train-base for {name} failed:\n{proc.output()[-2000:]}")
         for name, model in out.items():

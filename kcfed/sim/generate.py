@@ -193,57 +193,73 @@ def _take(pool: Sequence[int], start: int, n: int) -> tuple[int, ...]:
     return tuple(sorted(pool[(start + i) % len(pool)] for i in range(n)))
 
 
+def _per_copy(train_runs: int | Sequence[int], copies: int) -> list[int]:
+    """``train_runs`` as one count per copy (an int is the same count for every copy)."""
+    sizes = [int(train_runs)] * copies if isinstance(train_runs, int) else [
+        int(n) for n in train_runs]
+    if len(sizes) != copies:
+        raise ValueError(f"train_runs gives {len(sizes)} counts for {copies} copies")
+    return sizes
+
+
 def plan_factories(
-    task: str, *, runs: int, copies: int, train_runs: int, test_runs: int, test_pool: int,
-    seed: int,
+    task: str, *, runs: int, copies: int, train_runs: int | Sequence[int], test_runs: int,
+    test_pool: int, seed: int,
 ) -> list[FactoryPlan]:
     """Split each state's runs once into a train and a test pool, then give each copy its runs.
 
     The pools are drawn with a generator seeded by ``(seed, task, state)``; copies take
     consecutive slices of a shuffled pool (disjoint while the pool lasts, then wrapping round).
+    ``train_runs`` is one count for every copy or one count per copy (a reference factory that
+    holds more runs than the few-shot clients beside it: copy 0 takes the first slice, copy 1
+    the next, and so on).
     """
     if not 1 <= test_pool < runs:
         raise ValueError(f"test_pool must be in 1..{runs - 1}, got {test_pool}")
-    if not 1 <= train_runs <= runs - test_pool:
-        raise ValueError(f"train_runs must be in 1..{runs - test_pool} (runs - test_pool), "
-                         f"got {train_runs}")
-    if not 1 <= test_runs <= test_pool:
-        raise ValueError(f"test_runs must be in 1..{test_pool} (test_pool), got {test_runs}")
     if not 1 <= copies <= 26:
         raise ValueError(f"copies must be in 1..26, got {copies}")
-    _warn_overlap(task, runs - test_pool, test_pool, copies, train_runs, test_runs)
+    sizes = _per_copy(train_runs, copies)
+    for n in sizes:
+        if not 1 <= n <= runs - test_pool:
+            raise ValueError(f"train_runs must be in 1..{runs - test_pool} (runs - test_pool), "
+                             f"got {n}")
+    if not 1 <= test_runs <= test_pool:
+        raise ValueError(f"test_runs must be in 1..{test_pool} (test_pool), got {test_runs}")
+    starts = [sum(sizes[:k]) for k in range(copies)]
+    _warn_overlap(task, runs - test_pool, test_pool, starts, sizes, test_runs)
     plans = [FactoryPlan(task, k, {}, {}) for k in range(copies)]
     for s in STATES:
         rng = np.random.default_rng([seed, zlib.crc32(task.encode()), STATES.index(s), 7])
         order = [int(i) for i in rng.permutation(runs)]
         test_ids, train_ids = order[:test_pool], order[test_pool:]
         for k, plan in enumerate(plans):
-            plan.train[s] = _take(train_ids, k * train_runs, train_runs)
+            plan.train[s] = _take(train_ids, starts[k], sizes[k])
             plan.test[s] = _take(test_ids, k * test_runs, test_runs)
     return plans
 
 
-def _warn_overlap(task: str, train_pool: int, test_pool: int, copies: int, train_runs: int,
-                  test_runs: int) -> None:
+def _warn_overlap(task: str, train_pool: int, test_pool: int, starts: Sequence[int],
+                  sizes: Sequence[int], test_runs: int) -> None:
     """Warn when copies wrap round the train pool: they then share training runs, and two
     copies with the same train and test slices are the same factory twice (an experiment's
     "independent" clients would not be)."""
-    if copies * train_runs <= train_pool:
+    need = sum(sizes)
+    if need <= train_pool:
         return
-    slices: dict[tuple[int, int], int] = {}
+    slices: dict[tuple[int, int, int], int] = {}
     same: list[str] = []
-    for k in range(copies):
-        key = (k * train_runs % train_pool, k * test_runs % test_pool)
+    for k, (start, size) in enumerate(zip(starts, sizes, strict=True)):
+        key = (start % train_pool, size, k * test_runs % test_pool)
         if key in slices:
             same.append(f"{string.ascii_lowercase[slices[key]]}={string.ascii_lowercase[k]}")
         else:
             slices[key] = k
     log.warning(
-        "%s: %d copies of %d training runs per state need %d, but the train pool has %d "
+        "%s: %d copies of %s training runs per state need %d, but the train pool has %d "
         "(runs - test_pool): copies share training runs%s; raise runs to at least %d",
-        task, copies, train_runs, copies * train_runs, train_pool,
+        task, len(sizes), "/".join(map(str, sorted(set(sizes)))), need, train_pool,
         f", and copies {', '.join(same)} are identical" if same else "",
-        copies * train_runs + test_pool,
+        need + test_pool,
     )
 
 
@@ -299,7 +315,7 @@ def generate(
     *,
     runs: int = 30,
     copies: int = 1,
-    train_runs: int = 5,
+    train_runs: int | Sequence[int] = 5,
     test_runs: int = 5,
     test_pool: int | None = None,
     seed: int = 0,
@@ -311,8 +327,9 @@ def generate(
 ) -> list[Path]:
     """Simulate (or read from the cache) and write ``copies`` factory folders per task.
 
-    ``test_pool`` (default ``runs // 3``) runs per state are held out for testing. Returns the
-    factory folders, ``<out>/<task>-<letter>``.
+    ``test_pool`` (default ``runs // 3``) runs per state are held out for testing;
+    ``train_runs`` is one count for all copies or one per copy (:func:`plan_factories`). Returns
+    the factory folders, ``<out>/<task>-<letter>``.
     """
     params = params or SimParams()
     if fmt not in ("npz", "csv"):
