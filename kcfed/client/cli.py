@@ -149,7 +149,8 @@ def main_command(
     ),
     lease_ms: int = typer.Option(
         None, "--lease-ms", min=100,
-        help="Zenoh lease, ms: how soon the server sees this client gone if frozen [10000].",
+        help="Zenoh lease, ms: how soon the server sees this client gone if frozen"
+        " [default: zenoh's, 10000].",
     ),
     stay: bool = typer.Option(False, "--stay", help="Keep serving after the federation ends."),
     slots: int = typer.Option(
@@ -161,7 +162,8 @@ def main_command(
         True, "--shm/--no-shm", help="Zenoh shared memory with peers on this host."
     ),
     test_fraction: float = typer.Option(0.25, "--test-fraction", help="Runs held out per state."),
-    train_runs: int = typer.Option(None, "--train-runs", help="Use at most N train runs/state."),
+    train_runs: int = typer.Option(
+        None, "--train-runs", help="Use at most N train runs/state [default: all]."),
     augment: int = typer.Option(10, "--augment", min=1, help="Augmented images per run."),
     local_epochs: int = typer.Option(1, "--local-epochs", min=1, help="Local epochs per round."),
     lr: float = typer.Option(1e-3, "--lr", help="Local learning rate (Adam)."),

@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import os
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +46,7 @@ __all__ = [
     "Run",
     "load_factory",
     "load_run",
+    "npz_problem",
     "read_manifest",
     "read_run",
     "write_manifest",
@@ -203,6 +205,21 @@ def _check_time(t: Any, num_samples: int, where: str) -> np.ndarray:
 # ----------------------------------------------------------------------------------- reading
 
 
+def npz_problem(exc: BaseException) -> str:
+    """What was wrong with a file ``np.load(..., allow_pickle=False)`` refused, for a user.
+
+    numpy says a file that is neither ``.npy`` nor a zip "contains pickled (object) data" and
+    advises loading it with ``allow_pickle``, which kcfed never does: this says what the file is
+    not instead, on one line.
+    """
+    text = str(exc)
+    if isinstance(exc, ValueError) and "pickle" in text:
+        return "not a NumPy .npz/.npy file of plain arrays (kcfed never loads pickled data)"
+    if isinstance(exc, zipfile.BadZipFile):
+        return "not a NumPy .npz file (a damaged or foreign zip archive)"
+    return " ".join(text.split()) or type(exc).__name__
+
+
 def _read_npz(path: Path) -> np.ndarray:
     try:
         with np.load(path, allow_pickle=False) as npz:
@@ -215,7 +232,7 @@ def _read_npz(path: Path) -> np.ndarray:
     except DataError:
         raise
     except Exception as exc:  # zipfile/pickle/OS errors: an unreadable file
-        raise DataError(f"{path}: cannot read NPZ file: {exc}") from exc
+        raise DataError(f"{path}: cannot read NPZ file: {npz_problem(exc)}") from exc
     out = _check_array(data, str(path))
     if t is not None:
         _check_time(t, out.shape[0], str(path))

@@ -23,6 +23,7 @@ import numpy as np
 
 from kcfed.atomic import atomic_open
 from kcfed.data import ChannelStats
+from kcfed.data.format import npz_problem
 from kcfed.errors import DataError
 
 __all__ = ["MODEL_FORMAT", "MODEL_VERSION", "load_model", "save_model"]
@@ -72,7 +73,7 @@ def load_model(
         with np.load(p, allow_pickle=False) as npz:
             files = {k: npz[k] for k in npz.files}
     except Exception as exc:  # OS, zip and format errors: an unreadable file
-        raise DataError(f"{p}: cannot read model file: {exc}") from exc
+        raise DataError(f"{p}: cannot read model file: {npz_problem(exc)}") from exc
     try:
         header = json.loads(str(files["header"][()]))
         if header.get("format") != MODEL_FORMAT:

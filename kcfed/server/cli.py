@@ -36,6 +36,7 @@ log = logging.getLogger("kcfed.server")
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=False,
+    rich_markup_mode=None,  # plain help: rich markup would drop "[default: ...]" from it
     help=(
         "Run a kcfed federation server.\n\n"
         "Example: kcfed-server --strategy fedavg --listen tcp/127.0.0.1:7447 --rounds 30"
@@ -320,6 +321,7 @@ def report_command(
 base_app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
+    rich_markup_mode=None,
     help="Manage the base-model registry (KCFed's prior and accumulated knowledge).",
 )
 app.add_typer(base_app, name="base")

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from rich.progress import Progress
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  rich_markup_mode=None,  # plain help: rich markup would drop "[default: ...]"
                   help="pybullet simulator of robotic assembly faults for kcfed.")
 
 _KNOBS = ", ".join(f.name for f in dataclasses.fields(SimParams))
@@ -79,12 +80,14 @@ def generate(
     = 5,
     test_runs: Annotated[int, typer.Option(min=1, help="Test runs per state per factory.")] = 5,
     test_pool: Annotated[int | None, typer.Option(
-        help="Runs per state held out as the task's test pool (default: runs // 3).")] = None,
+        help="Runs per state held out as the task's test pool [default: runs // 3].")] = None,
     seed: SeedOpt = 0,
     fmt: Annotated[str, typer.Option("--format", help="npz or csv.")] = "npz",
     workers: WorkersOpt = 1,
     param: ParamOpt = None,
-    no_cache: Annotated[bool, typer.Option(help="Do not read or write the run cache.")] = False,
+    cache: Annotated[bool, typer.Option(
+        "--cache/--no-cache", help="Read and write the simulated-run cache (<out>/.cache/).")]
+    = True,
     plot: Annotated[bool, typer.Option(help="Also draw each task's runs to <out>/<task>.png.")]
     = False,
 ) -> None:
@@ -103,7 +106,7 @@ def generate(
                 out, names, runs=runs, copies=copies, train_runs=train_runs,
                 test_runs=test_runs, test_pool=test_pool, seed=seed, params=params,
                 fmt=fmt,  # type: ignore[arg-type]
-                workers=workers, use_cache=not no_cache,
+                workers=workers, use_cache=cache,
                 progress=lambda done, total: bar.update(job, completed=done, total=total))
         except (ValueError, FileExistsError) as exc:
             typer.echo(f"error: {exc}", err=True)
@@ -113,9 +116,9 @@ def generate(
     if plot:
         from kcfed.sim.generate import cache_root, simulate_runs
 
-        cache = None if no_cache else cache_root(out, params, seed)
+        run_cache = cache_root(out, params, seed) if cache else None
         for name in names:
-            store = simulate_runs([name], 1, params, seed, cache=cache)
+            store = simulate_runs([name], 1, params, seed, cache=run_cache)
             png = plot_states({s: v[0] for (_, s), v in store.items()}, Path(out) / f"{name}.png",
                               title=f"{name} run 0 (seed {seed})")
             typer.echo(str(png))
@@ -195,3 +198,7 @@ def main() -> None:
     from kcfed.cli_common import run_app
 
     run_app(app, "kcfed-sim")
+
+
+if __name__ == "__main__":
+    main()

@@ -37,10 +37,14 @@ import zlib
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
-import pybullet_data
 
 from kcfed.sim.params import RECORD_EVERY, SOLVER, SimParams
+from kcfed.sim.quiet import c_output_to_null
+
+with c_output_to_null():  # pybullet prints its build time on stderr at import
+    import pybullet as p
+    import pybullet_data
+
 from kcfed.sim.tasks import GEAR_SHOULDER_HEIGHT, STATES, TaskSpec
 
 __all__ = ["SAMPLE_RATE_HZ", "Simulator", "run_seed", "simulate_run"]
