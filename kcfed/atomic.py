@@ -12,13 +12,14 @@ import json
 import logging
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["atomic_open", "read_npz", "write_bytes", "write_json", "write_npz"]
+__all__ = ["atomic_open", "npz_problem", "read_npz", "write_bytes", "write_json", "write_npz"]
 
 
 @contextlib.contextmanager
@@ -81,10 +82,29 @@ def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> bytes:
     return data
 
 
+def npz_problem(exc: BaseException) -> str:
+    """What was wrong with a file ``np.load(..., allow_pickle=False)`` refused, for a user.
+
+    numpy says a file that is neither ``.npy`` nor a zip "contains pickled (object) data" and
+    advises loading it with ``allow_pickle``, which kcfed never does: this says what the file is
+    not instead, on one line.
+    """
+    text = str(exc)
+    if isinstance(exc, ValueError) and "pickle" in text:
+        return "not a NumPy .npz/.npy file of plain arrays (kcfed never loads pickled data)"
+    if isinstance(exc, zipfile.BadZipFile):
+        return "not a NumPy .npz file (a damaged or foreign zip archive)"
+    return " ".join(text.split()) or type(exc).__name__
+
+
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
-    """Read an ``.npz`` without pickle."""
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    """Read an ``.npz`` without pickle; a file that is not one raises ``ValueError`` with
+    :func:`npz_problem`'s one-line reason (``OSError`` for a missing or unreadable file)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(npz_problem(exc)) from exc
 
 
 def json_lines(text: str, source: str | os.PathLike[str]) -> Iterator[dict[str, Any]]:

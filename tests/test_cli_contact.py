@@ -194,3 +194,33 @@ def test_the_cli_says_one_line_for_a_garbage_model(tmp_path: Path) -> None:
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: cannot read model file: ")
     assert "allow_pickle" not in r.stderr
+
+
+def test_base_add_of_a_garbage_model_is_one_line_without_allow_pickle(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from kcfed.server.cli import app
+
+    bad = _garbage(tmp_path / "model.npz")
+    r = CliRunner().invoke(app, ["base", "add", "P2", str(bad), "--registry",
+                                 str(tmp_path / "reg")])
+    assert r.exit_code == 1
+    out = r.output.strip().splitlines()
+    assert out == [f"error: cannot read model file {bad}: not a NumPy .npz/.npy file of plain"
+                   " arrays (kcfed never loads pickled data)"], out
+
+
+@pytest.mark.parametrize(("flag", "value", "why"), [
+    ("--listen", "127.0.0.1:7447", "has no protocol"),
+    ("--connect", "http://127.0.0.1:7447", "is a URL"),
+])
+def test_the_server_checks_its_endpoints_before_opening_zenoh(flag: str, value: str,
+                                                               why: str) -> None:
+    from typer.testing import CliRunner
+
+    from kcfed.server.cli import app
+
+    r = CliRunner().invoke(app, [flag, value, "--rounds", "1", "--no-progress"])
+    assert r.exit_code == 2
+    (line,) = r.output.strip().splitlines()
+    assert line.startswith(f"error: {flag}: endpoint {value!r} {why}")

@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import os
-import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from kcfed.atomic import atomic_open
+from kcfed.atomic import atomic_open, npz_problem
 from kcfed.errors import DataError
 
 __all__ = [
@@ -203,21 +202,6 @@ def _check_time(t: Any, num_samples: int, where: str) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------- reading
-
-
-def npz_problem(exc: BaseException) -> str:
-    """What was wrong with a file ``np.load(..., allow_pickle=False)`` refused, for a user.
-
-    numpy says a file that is neither ``.npy`` nor a zip "contains pickled (object) data" and
-    advises loading it with ``allow_pickle``, which kcfed never does: this says what the file is
-    not instead, on one line.
-    """
-    text = str(exc)
-    if isinstance(exc, ValueError) and "pickle" in text:
-        return "not a NumPy .npz/.npy file of plain arrays (kcfed never loads pickled data)"
-    if isinstance(exc, zipfile.BadZipFile):
-        return "not a NumPy .npz file (a damaged or foreign zip archive)"
-    return " ".join(text.split()) or type(exc).__name__
 
 
 def _read_npz(path: Path) -> np.ndarray:

@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from kcfed.cli_common import (
+    check_endpoints,
     fail,
     parse_pairs,
     run_app,
@@ -181,7 +182,8 @@ def main_command(
     ),
     lease_ms: int = typer.Option(
         None, "--lease-ms", min=100,
-        help="Zenoh lease, ms: how soon clients see this server gone if frozen [10000].",
+        help="Zenoh lease, ms: how soon clients see this server gone if frozen (zenoh's default:"
+        " 10000).",
     ),
     max_parallel: int = typer.Option(
         0, "--max-parallel", min=0,
@@ -214,6 +216,9 @@ def main_command(
         return
     setup_logging(log_level)
     terminate_as_interrupt()
+    listen = check_endpoints(listen or (["tcp/127.0.0.1:7447"] if not connect else []),
+                             "--listen", listen=True)
+    connect = check_endpoints(connect or [], "--connect")
     from kcfed.server.engine import parse_inflight_mb
 
     try:
@@ -268,8 +273,8 @@ def main_command(
                     state_dir=state,
                     registry_dir=registry,
                     keep_checkpoints=keep_checkpoints,
-                    listen=listen or (["tcp/127.0.0.1:7447"] if not connect else []),
-                    connect=connect or [],
+                    listen=listen,
+                    connect=connect,
                     mode=mode,
                     federation=federation,
                     config_file=str(config) if config else None,
