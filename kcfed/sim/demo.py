@@ -4,7 +4,7 @@
    P1, P2, G1, G2 (peg and gear families) and R1 (a ring task, new to the federation), each with
    a few runs per state (the few-shot problem), and a second, disjoint copy of P2 and G2 as the
    reference factories that hold the prior knowledge. A reference factory holds more runs
-   (``reference_runs`` per state, 15 by default): the paper's base models are trained on
+   (``reference_runs`` per state, 25 by default): the paper's base models are trained on
    datasets "selected by prior knowledge", not on a few-shot client's handful, and a base model
    trained on 5 runs per state is too weak and too variable to tell the families apart (its
    accuracy on a client of the other family can come within a few points of its own family's,
@@ -129,7 +129,7 @@ def run_demo(
     runs: int = 20,
     train_runs: int = 5,
     test_runs: int = 5,
-    reference_runs: int = 15,
+    reference_runs: int = 25,
     rounds: int = 10,
     base_epochs: int = 20,
     augment: int = 10,
