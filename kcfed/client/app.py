@@ -61,7 +61,7 @@ def run_client(
     server (first to connect, then to be welcomed) and raises
     :class:`~kcfed.errors.TransportError` with a one-line reason if it does not come.
     ``shm=False`` turns off zenoh's shared-memory transport and kcfed's shared-memory payloads
-    (for many sessions on one host: see the README). The process keeps freed model-sized
+    (for many sessions on one host: see docs/cli.md). The process keeps freed model-sized
     buffers for the next round (:func:`kcfed.malloc.tune`).
     """
     check_id(client_id)

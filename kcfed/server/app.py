@@ -68,7 +68,7 @@ def run_server(
     (:meth:`RoundEngine.snapshot`; what the dashboard shows). ``max_parallel`` caps the tasks
     out at once and ``max_inflight_bytes`` the replies in flight (:class:`RoundEngine`: past
     it, clients hold their answers until pulled); ``shm=False`` turns off zenoh's shared-memory
-    transport and kcfed's shared-memory payloads (many local sessions; see the README). The
+    transport and kcfed's shared-memory payloads (many local sessions; see docs/cli.md). The
     process keeps
     freed model-sized buffers for the next round (:func:`kcfed.malloc.tune`). A run whose rounds
     brought not one successful fit raises :class:`~kcfed.server.engine.NoFitError` at its end
