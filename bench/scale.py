@@ -15,8 +15,7 @@ should grow by a few model sizes, not by one model per client. ``joined MB`` is 
 ``RssAnon`` when the last client has connected, before the first round: what the sessions
 cost by themselves; ``after MB`` its ``RssAnon`` when the last round has ended (what stays, as
 against the peak within a round). ``--max-inflight-mb`` is the server's budget of replies in
-flight (default ``auto``; ``0``: none, every reply at once, as before protocol 2's held
-replies).
+flight (default ``auto``; ``0``: none, every reply at once, no held replies).
 
 ``--router`` puts a zenoh router between them (``kcfed-router``, its own process, as in
 ``deploy/``): the server and every client connect to it, so the server has one session whatever

@@ -246,7 +246,7 @@ class _PssSampler:
     """Peak of the summed PSS of some processes and all their descendants.
 
     Every 2 s: reading ``smaps_rollup`` walks each process's page tables, and at 0.25 s it took
-    about 13 % of the two cores' time from a 17-process federation (perf, session 3), so it
+    about 13 % of the two cores' time from a 17-process federation (``perf``), so it
     slowed the systems with many processes more than the others. The peak is a plateau reached
     in the first round (every client holds its data, model and optimiser from then on).
     """

@@ -6,8 +6,8 @@ its mmap threshold (128 KiB at first, raised up to 32 MiB as large blocks are fr
 ``mmap`` and returns it with ``munmap`` when freed, and it trims the top of its heap once more
 than twice that threshold is free. Either way the next model-sized buffer comes back as new pages
 that the kernel must fault in and zero, one 4 KiB page at a time. Measured on loopback with 16
-echo clients (``bench/RESULTS.md``, session 3), that kernel work was 113 ms of system CPU per
-2.5 MB round and 276 ms per 22 MB round, about half and a third of the round's CPU time.
+echo clients (``bench/RESULTS.md``, "The malloc setting"), a 2.5 MB round spends 57.5 ms of
+system CPU with glibc's defaults and 8.2 ms tuned, and its period drops from 90 to 69 ms.
 
 :func:`tune` sets both thresholds once (``mallopt``) so that buffers up to
 :data:`MMAP_THRESHOLD` come from the heap and up to :data:`TRIM_THRESHOLD` of free heap stays

@@ -61,10 +61,10 @@ class Slots:
     passes the head on once it has one. A holder that lets go writes a byte into a FIFO in the
     folder, which wakes the head at once (``select``); a holder that died without a word (its
     lock is released by the kernel) is noticed by the head's own look every
-    :data:`_POLL_MAX` seconds. So a slot never stays idle while anyone waits for another (session
-    3 tied each waiter to one slot, and a round ended with one core idle behind an uneven
-    queue), no slot can leak, and nobody spins: session 4's head polled every 0.5-2 ms, which
-    took about 6 % off a 16-client training round on 2 cores (``bench/RESULTS.md``, session 5).
+    :data:`_POLL_MAX` seconds. So a slot never stays idle while anyone waits for another (a
+    waiter tied to one slot could leave a core idle behind an uneven queue), no slot can leak,
+    and nobody spins (a head that polls every 0.5-2 ms takes about 6 % off a 16-client training
+    round on 2 cores).
     """
 
     def __init__(self, folder: str | Path, n: int) -> None:

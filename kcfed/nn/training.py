@@ -94,10 +94,11 @@ def train_epochs(
 
 EVAL_BATCH = 64
 """Images per forward pass when evaluating. Against 512, a client's peak memory (which the process
-keeps for the next round) is about 150 MB lower (bench/RESULTS.md, session 3). Evaluation alone was
-1.5-1.7x faster on one thread (the whole fit: no measurable change). The logits were bit for bit
-the same for full batches of 64 to 1000 on the machine measured; a ragged last batch may round
-differently (tests/test_nn.py checks that accuracy and loss do not move)."""
+keeps for the next round) is about 150 MB lower (measured in a 16-client training fleet).
+Evaluation alone was 1.5-1.7x faster on one thread (the whole fit: no measurable change). The
+logits were bit for bit the same for full batches of 64 to 1000 on the machine measured; a
+ragged last batch may round differently (tests/test_nn.py checks that accuracy and loss do not
+move)."""
 
 
 def _logits(model: nn.Module, xt: torch.Tensor, batch_size: int) -> torch.Tensor:

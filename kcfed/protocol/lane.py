@@ -16,7 +16,7 @@ Protocol 3 negotiates it:
    So the two share a ``/dev/shm`` and a user. The ``welcome`` then carries ``lane`` (the
    server's own lane id).
 3. From then on, frames of :data:`~kcfed.protocol.transport.SHM_MIN_BYTES` and up between them
-   go by lane ref; everything else, and every other peer, goes through zenoh as before.
+   go by lane ref; everything else, and every other peer, goes through zenoh.
 
 A receiver only maps regular files owned by its own user, mode ``0600``, whose names match
 :data:`NAME_RE` and belong to the lane it expects (the server's, for a client; the client's own

@@ -509,8 +509,8 @@ class ZenohServerTransport:
         return self.inbox.get(timeout)
 
     def _put(self, client_id: str, payload: Any) -> None:
-        # Session.put, not a publisher declared per client: a declared publisher costs the
-        # session 2-3 kB of zenoh state per key (and the router's subscriber declarations it
+        # Session.put, not a publisher declared per client: a declared publisher costs
+        # 2-3 kB of the session's zenoh state per key (and the router's subscriber declarations it
         # asks for), i.e. per client of a swarm. Same QoS: put's reliability is RELIABLE.
         self._session.put(self.keys.task(client_id), payload,
                           congestion_control=zenoh.CongestionControl.BLOCK)

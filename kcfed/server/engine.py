@@ -34,7 +34,7 @@ replies a fit could bring at once would exceed the budget, the tasks past it go 
 a short ``held`` reply; the engine pulls each answer (a task with ``upload=True``) as soon as the
 replies in flight leave room. Without this, every client's reply arrives at once and the
 transport holds them all while the strategy folds them in one by one: the server's memory grew by
-one model per client (bench/RESULTS.md, session 4). A held reply's client that leaves, or whose
+one model per client (bench/RESULTS.md, "Held replies"). A held reply's client that leaves, or whose
 answer is not pulled in before the deadline, fails as any other. A client whose last large reply
 came through zenoh's shared memory (it runs on the server's host) is left out of the budget:
 until the server reads such a reply it lies in the client's memory, not the server's, and

@@ -20,7 +20,7 @@
    log and a plot, and check the result against the story the demo tells (:func:`headline`).
 
 Each run starts afresh: the registry, the server state and the clients' kept models and
-histories from an earlier run in the same folder are removed first (the simulation cache and
+histories that a demo run left in the same folder are removed first (the simulation cache and
 the clients' image caches are kept, so a second run is faster and gives the same table).
 Every process is stopped by PID at the end, on an error, and on Ctrl-C.
 """
@@ -60,7 +60,7 @@ class DemoResult:
     plot: Path
     new_base_models: list[str]
     seconds: float
-    #: client folders whose kept models (from an earlier run in the same folder) were removed
+    #: client folders whose kept models (left by a demo run in the same folder) were removed
     cleared: list[str] = field(default_factory=list)
     #: (holds, sentence) for each part of the demo's story; see :func:`headline`
     checks: list[tuple[bool, str]] = field(default_factory=list)
