@@ -85,7 +85,7 @@ def _main(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], p
     ("kcfed-router", "kcfed.router", ["-e", "tcp/hub"],
      2, "error: --connect: endpoint 'tcp/hub' has no port"),
     ("kcfed-server", "kcfed.server.cli", ["--listen", "127.0.0.1:7447", "--no-progress"],
-     1, "error: endpoint '127.0.0.1:7447' has no protocol"),
+     2, "error: --listen: endpoint '127.0.0.1:7447' has no protocol"),
     ("kcfed-client", "kcfed.client.cli", ["--app", "apps:make_client", "--join-timeout", "-1"],
      2, "error: Invalid value for '--join-timeout'"),
     ("kcfed-server", "kcfed.server.cli", ["--join-timeout", "-1"],
