@@ -12,10 +12,11 @@ from kcfed.sim.demo import run_demo
 pytestmark = pytest.mark.slow
 
 
+@pytest.mark.timeout(1500)  # simulation and base models included, on a loaded 2-core machine
 def test_kcfed_clusters_families_and_accumulates_the_ring_task(tmp_path: Path) -> None:
     res = run_demo(tmp_path, tasks=("P1", "P2", "G1", "G2", "R1"), references=("P2", "G2"),
-                   runs=16, train_runs=5, test_runs=5, rounds=3, base_epochs=20, augment=8,
-                   workers=2)
+                   runs=16, train_runs=5, test_runs=5, reference_runs=15, rounds=3,
+                   base_epochs=20, augment=8, workers=2)
     rows = {r["client"]: r for r in res.table}
     assert set(rows) == {"P1-a", "P2-a", "G1-a", "G2-a", "R1-a"}
     # SCM put each peg and gear factory with its family's base model, similar (Tag=1)...
