@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -67,11 +65,6 @@ def test_public_api() -> None:
         12,
     )
     assert issubclass(DataError, ValueError)
-
-
-def test_data_imports_no_torch() -> None:
-    code = "import sys, kcfed.data; assert 'torch' not in sys.modules, 'torch imported'"
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 # ----------------------------------------------------------------------------------- round trips

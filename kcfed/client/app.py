@@ -1,4 +1,7 @@
-"""``run_client``: open one zenoh session and serve a client until the federation finishes."""
+"""``run_client``: open one zenoh session and serve a client until the federation finishes.
+
+zenoh is imported when :func:`run_client` is called, not with this module.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +11,15 @@ import os
 import socket
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from kcfed import malloc
 from kcfed.client.runtime import ClientLoop
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
-from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
 from kcfed.protocol.messages import check_id
-from kcfed.protocol.transport import ZenohClientTransport
+
+if TYPE_CHECKING:
+    from kcfed.protocol.link import Session
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +68,9 @@ def run_client(
     (for many sessions on one host: see the README). The process keeps freed model-sized
     buffers for the next round (:func:`kcfed.malloc.tune`).
     """
+    from kcfed.protocol.link import NO_SHM, build_config, open_session
+    from kcfed.protocol.transport import ZenohClientTransport
+
     check_id(client_id)
     malloc.tune()
     keys = Keys(federation)

@@ -30,7 +30,7 @@ import secrets
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,8 +48,10 @@ from kcfed.protocol.messages import (
     Task,
     Welcome,
 )
-from kcfed.protocol.transport import ClientTransport
 from kcfed.ratelog import RateLimitedWarnings
+
+if TYPE_CHECKING:
+    from kcfed.protocol.transport import ClientTransport
 
 log = logging.getLogger(__name__)
 

@@ -26,7 +26,6 @@ code (``too_large``, ``not_msgpack``, ``bad_array``, ``dtype``, ``length_mismatc
 
 from __future__ import annotations
 
-import ctypes
 import struct
 from collections.abc import Callable
 from typing import Any
@@ -35,6 +34,7 @@ import msgpack
 import numpy as np
 import pydantic
 
+from kcfed.buffers import buffer_owner, new_bytearray
 from kcfed.errors import DecodeError, ValidationError, VersionError
 from kcfed.protocol.messages import (
     ALLOWED_DTYPES,
@@ -54,9 +54,7 @@ _HEADER = struct.Struct("<4sI")
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
     "MAGIC",
-    "buffer_owner",
     "decode",
-    "empty_backed",
     "encode",
     "encode_parts",
     "encode_reserved",
@@ -113,40 +111,7 @@ def join_parts(parts: list[tuple[int, Chunk]]) -> bytes:
                     for _, c in parts)
 
 
-_new_bytearray = ctypes.pythonapi.PyByteArray_FromStringAndSize
-_new_bytearray.restype = ctypes.py_object
-_new_bytearray.argtypes = [ctypes.c_void_p, ctypes.c_ssize_t]
-
 Chunk = bytes | bytearray | np.ndarray
-
-
-def empty_backed(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
-    """An uninitialised, writable C-ordered array whose memory is a ``bytearray`` of exactly its
-    bytes. :func:`encode_parts` hands such an array's ``bytearray`` over as it is, so a result
-    computed into one (the server's new parameters) reaches zenoh's shared memory in one copy,
-    not two. Fill every element before use."""
-    dt = np.dtype(dtype)
-    count = 1
-    for d in shape:
-        count *= int(d)
-    if count == 0:
-        return np.empty(shape, dt)
-    return np.frombuffer(_new_bytearray(None, count * dt.itemsize), dtype=dt).reshape(shape)
-
-
-def buffer_owner(a: np.ndarray) -> tuple[Any, bool]:
-    """The object that owns ``a``'s memory, down the chain of its bases (through the
-    ``memoryview`` numpy keeps of a ``bytes``/``bytearray``), and whether ``a`` and every array
-    on the way are read-only."""
-    root: Any = a
-    readonly = True
-    while isinstance(root, np.ndarray):
-        readonly = readonly and not root.flags.writeable
-        root = root.base
-    if isinstance(root, memoryview):
-        readonly = readonly and root.readonly
-        root = root.obj
-    return root, readonly
 
 
 def _backing(a: np.ndarray) -> bytes | bytearray | None:
@@ -165,8 +130,9 @@ def encode_parts(msg: pydantic.BaseModel) -> tuple[int, list[tuple[int, Chunk]]]
     """The frame :func:`encode` would build, as ``(size, [(offset, chunk), ...])``, uncopied.
 
     The chunks cover the frame in order: header and head, zero padding, and each array as the
-    ``bytes``/``bytearray`` that holds exactly its bytes (an array from :func:`empty_backed`, or
-    one decoded alone from a frame), else the array itself (C-ordered). Writing every chunk at
+    ``bytes``/``bytearray`` that holds exactly its bytes (an array from
+    :func:`kcfed.buffers.empty_backed`, or one decoded alone from a frame), else the array itself
+    (C-ordered). Writing every chunk at
     its offset into a buffer of ``size`` bytes gives ``encode(msg)`` bit for bit (tested): a
     transport writes them straight into shared memory, one copy instead of ``encode``'s join and
     then a copy of the frame.
@@ -213,7 +179,7 @@ def encode_reserved(
     base = _align(len(head))
     total = base + end if arrays else len(head)
     given = into(total) if into is not None else None
-    frame: bytearray | memoryview = given if given is not None else _new_bytearray(None, total)
+    frame: bytearray | memoryview = given if given is not None else new_bytearray(total)
     frame[: len(head)] = head
     views: dict[int, np.ndarray] = {}
     pos = len(head)

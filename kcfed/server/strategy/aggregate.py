@@ -33,7 +33,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from kcfed.protocol.codec import buffer_owner, empty_backed
+from kcfed.buffers import buffer_owner, empty_backed
 
 Arrays = dict[str, np.ndarray]
 
