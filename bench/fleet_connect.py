@@ -77,7 +77,7 @@ def _listening(port: int) -> bool:
 
 def time_fleet(workdir: Path, folders: list[Path], arm: str, timeout: float = 300.0) -> float:
     """Seconds from launching the fleet until the server has welcomed every folder's client."""
-    from kcfed.sim.launcher import Federation, LaunchError
+    from kcfed.launch import Federation, LaunchError
 
     n = len(folders)
     workdir.mkdir(parents=True)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from kcfed.data import write_synthetic_factory
-from kcfed.sim.launcher import Federation
+from kcfed.launch import Federation
 
 TESTS = Path(__file__).resolve().parent
 

@@ -10,8 +10,8 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from kcfed.client.cli import app as client_app
+from kcfed.launch import free_port
 from kcfed.server.cli import app as server_app
-from kcfed.sim.launcher import free_port
 
 TESTS = Path(__file__).resolve().parent
 runner = CliRunner()

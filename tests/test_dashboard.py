@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from test_report import silent, toy
 
+from kcfed.launch import Federation, free_port
 from kcfed.server import MemoryTransport, RoundEngine
 from kcfed.server.dashboard import LiveStatus, parse_address, start_dashboard
 from kcfed.server.registry import BaseModelRegistry
 from kcfed.server.report import build_report
 from kcfed.server.strategy import FedAvg, KCFed
-from kcfed.sim.launcher import Federation, free_port
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 SCREENSHOTS = os.environ.get("KCFED_SCREENSHOTS")  # e.g. docs/screenshots: keep the PNGs

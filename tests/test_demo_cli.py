@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+pytest.importorskip("pybullet")  # the simulator's tests
+
 pytestmark = pytest.mark.slow
 
 

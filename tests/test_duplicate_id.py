@@ -16,6 +16,7 @@ from conftest import read_metrics
 
 from kcfed.client import NumPyClient, handle_task
 from kcfed.client.runtime import ClientLoop, RefusedError
+from kcfed.launch import Federation
 from kcfed.protocol import decode, encode
 from kcfed.protocol.messages import (
     DUPLICATE_ID,
@@ -28,7 +29,6 @@ from kcfed.protocol.messages import (
 )
 from kcfed.protocol.transport import Event
 from kcfed.server import FedAvg, MemoryTransport, RoundEngine
-from kcfed.sim.launcher import Federation
 
 I1, I2, I3 = "1111aaaa1111aaaa", "2222bbbb2222bbbb", "3333cccc3333cccc"
 

@@ -15,6 +15,8 @@ from typing import Any
 
 import pytest
 
+pytest.importorskip("pybullet")  # the simulator's tests
+
 # Each quick experiment takes about a minute alone (a few federations of 2 clients); a busy
 # machine can make it several.
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]

@@ -21,10 +21,10 @@ import zenoh
 from conftest import read_metrics
 
 from kcfed.atomic import read_npz
+from kcfed.launch import Federation, Proc
 from kcfed.protocol.codec import decode
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.link import build_config
-from kcfed.sim.launcher import Federation, Proc
 
 pytestmark = pytest.mark.slow
 

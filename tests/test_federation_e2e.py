@@ -12,7 +12,7 @@ from conftest import read_metrics
 
 from kcfed.atomic import read_npz
 from kcfed.data import write_synthetic_factory
-from kcfed.sim.launcher import Federation
+from kcfed.launch import Federation
 
 pytestmark = pytest.mark.slow
 

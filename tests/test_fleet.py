@@ -15,8 +15,7 @@ from conftest import read_metrics
 
 from kcfed.atomic import read_npz
 from kcfed.data import write_synthetic_factory
-from kcfed.sim.federation import run_federation
-from kcfed.sim.launcher import Federation
+from kcfed.launch import Federation, run_federation
 
 pytestmark = pytest.mark.slow
 

@@ -33,11 +33,11 @@ from test_faults import toy, wait_for
 
 from kcfed.atomic import read_npz
 from kcfed.errors import ProtocolError
+from kcfed.launch import Federation
 from kcfed.protocol.codec import decode, decode_head, encode
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.link import build_config
 from kcfed.protocol.messages import ErrorMsg, Hello, ModelResult, Reply, Status, Task, Welcome
-from kcfed.sim.launcher import Federation
 
 pytestmark = pytest.mark.slow
 

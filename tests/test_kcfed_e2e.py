@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+pytest.importorskip("pybullet")  # the simulator's tests
+
 from kcfed.server.registry import BaseModelRegistry
 from kcfed.sim.demo import run_demo
 

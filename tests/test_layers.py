@@ -11,6 +11,8 @@ from __future__ import annotations
 import ast
 import importlib
 import json
+import os
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -60,9 +62,14 @@ FRESH: dict[str, tuple[set[str], set[str]]] = {
     "kcfed.client.runtime": ({"client", "protocol"} | UTILITIES, set()),
     "kcfed.client.app": ({"client", "protocol"} | UTILITIES, set()),
     "kcfed.client.fault": ({"client", "protocol", "nn", "data"} | UTILITIES, {"torch"}),
+    "kcfed.launch": ({"errors"}, set()),
+    "kcfed.sim": (set(), set()),
+    "kcfed.sim.demo": ({"launch", "errors"}, set()),
+    "kcfed.sim.cli": (set(), set()),
 }
 """What a ``from kcfed.x import name`` costs: ``kcfed.server.strategy`` is numpy only (no zenoh,
-no engine), ``kcfed.client.app`` loads zenoh when ``run_client`` is called, not at import."""
+no engine), ``kcfed.client.app`` loads zenoh when ``run_client`` is called, not at import;
+``kcfed-sim --help`` needs no pybullet."""
 
 _LOADED = (
     "import importlib, json, sys; importlib.import_module(sys.argv[1]); "
@@ -102,7 +109,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     "client": {"protocol", "nn", "data", "cli"} | UTILITIES,
     "cli": {"protocol"} | UTILITIES,
     "launch": {"server", "data"} | UTILITIES,
-    "sim": {"launch", "server", "data", "nn", "cli"} | UTILITIES,
+    "sim": {"launch", "data", "nn", "cli"} | UTILITIES,
     "experiments": {"launch", "sim", "server", "data", "cli"} | UTILITIES,
 }
 """Down the list, never up: ``protocol`` imports no other kcfed package but the utilities;
@@ -182,16 +189,22 @@ def _lazy_packages() -> list[str]:
                   if p.name == "__init__.py" and "lazy_exports(" in p.read_text())
 
 
-def _type_checking_names(path: Path) -> dict[str, str]:
-    """``name -> module`` of the imports under ``if TYPE_CHECKING:`` in ``path``."""
+def _exported(path: Path) -> tuple[dict[str, str], set[str]]:
+    """``name -> module`` of the kcfed imports at the top of ``path`` (eager or under
+    ``if TYPE_CHECKING:``), and the names under ``TYPE_CHECKING`` (served on first use)."""
     names: dict[str, str] = {}
+    lazy: set[str] = set()
     for node in ast.parse(path.read_text()).body:
-        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) \
-                and node.test.id == "TYPE_CHECKING":
-            for imp in node.body:
-                assert isinstance(imp, ast.ImportFrom) and imp.module
-                names.update({a.asname or a.name: imp.module for a in imp.names})
-    return names
+        deferred = isinstance(node, ast.If) and isinstance(node.test, ast.Name) \
+            and node.test.id == "TYPE_CHECKING"
+        for imp in node.body if isinstance(node, ast.If) else [node]:
+            if isinstance(imp, ast.ImportFrom) and imp.module and imp.module != "kcfed._lazy" \
+                    and imp.module.startswith("kcfed."):
+                got = {a.asname or a.name: imp.module for a in imp.names}
+                names.update(got)
+                if deferred:
+                    lazy |= set(got)
+    return names, lazy
 
 
 def test_lazy_packages_are_the_ones_that_need_it() -> None:
@@ -200,10 +213,15 @@ def test_lazy_packages_are_the_ones_that_need_it() -> None:
 
 @pytest.mark.parametrize("package", _lazy_packages())
 def test_a_lazy_package_exports_what_it_declares(package: str) -> None:
-    """``__all__``, the ``TYPE_CHECKING`` imports (what mypy and readers see) and the names
-    served on first use are one list, each the object of its module."""
+    """``__all__`` and the package's imports (eager, or under ``TYPE_CHECKING`` for mypy and
+    readers and served on first use) are one list, each the object of its module."""
+    if package == "kcfed.sim":
+        pytest.importorskip("pybullet")
     path = ROOT.joinpath(*package.split(".")) / "__init__.py"
-    declared = _type_checking_names(path)
+    declared, lazy = _exported(path)
+    # a name served on first use must not be a submodule's too: once the submodule is imported,
+    # the import system binds its name in the package and the object is never served
+    assert not [n for n in lazy if _is_module(f"{package}.{n}")]
     mod = importlib.import_module(package)
     assert sorted(declared) == sorted(mod.__all__)
     assert set(mod.__all__) <= set(dir(mod))
@@ -211,3 +229,45 @@ def test_a_lazy_package_exports_what_it_declares(package: str) -> None:
         assert getattr(mod, name) is getattr(importlib.import_module(source), name), name
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         mod.nope  # noqa: B018
+
+
+# ------------------------------------------------------------------------ without pybullet
+
+SIMULATOR_TESTS = {"test_sim.py", "test_demo_cli.py", "test_experiments.py", "test_kcfed_e2e.py"}
+"""The test modules that need pybullet (``pytest.importorskip("pybullet")`` at their top)."""
+
+_BLOCK = '''
+import sys
+
+class _NoPybullet:
+    """Makes pybullet unimportable, as on a machine without it."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in ("pybullet", "pybullet_data"):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return None
+
+sys.meta_path.insert(0, _NoPybullet())
+'''
+
+
+def test_without_pybullet_only_the_simulator_tests_are_skipped(tmp_path: Path) -> None:
+    block = tmp_path / "block"
+    block.mkdir()
+    (block / "sitecustomize.py").write_text(_BLOCK)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [
+        str(block), str(ROOT), os.environ.get("PYTHONPATH", "")]))}
+    check = subprocess.run([sys.executable, "-c", "import pybullet"], env=env, cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+    assert "No module named 'pybullet'" in check.stderr  # the blocker works
+    out = subprocess.run(
+        [sys.executable, "-m", "pytest", "--collect-only", "-q", "-rs", "-p", "no:cacheprovider",
+         "-m", "not slow", "tests/"],
+        env=env, cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "error" not in out.stdout.lower().split("short test summary")[-1], out.stdout[-3000:]
+    skipped = set(re.findall(r"^SKIPPED \[\d+\] tests/(test_\w+\.py):\d+: could not import "
+                             r"'pybullet'", out.stdout, re.M))
+    assert skipped == SIMULATOR_TESTS, out.stdout[-3000:]
+    assert "tests/test_layers.py::" in out.stdout  # the rest is collected

@@ -55,7 +55,7 @@ import typer
 import typer.main
 
 from kcfed.data import write_synthetic_factory
-from kcfed.sim.launcher import Federation, free_port
+from kcfed.launch import Federation, free_port
 
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"

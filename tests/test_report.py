@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from kcfed.launch import Federation
 from kcfed.protocol import ModelResult, Reply, Task
 from kcfed.server import MemoryTransport, RoundEngine, ServerState
 from kcfed.server.cli import app
 from kcfed.server.registry import BaseModelRegistry
 from kcfed.server.report import FederationView, build_report, read_records, round_summary
 from kcfed.server.strategy import KCFed
-from kcfed.sim.launcher import Federation
 
 runner = CliRunner()
 

@@ -11,8 +11,8 @@ from conftest import read_metrics
 from secutil import client_args, client_tls, make_certs, server_args, server_tls
 from typer.testing import CliRunner
 
+from kcfed.launch import Federation, Proc, free_port
 from kcfed.router import app as router_app
-from kcfed.sim.launcher import Federation, Proc, free_port
 
 pytestmark = pytest.mark.slow
 

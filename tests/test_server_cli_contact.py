@@ -17,10 +17,10 @@ import typer
 
 from kcfed.client import NumPyClient, handle_task
 from kcfed.errors import StrategyError
+from kcfed.launch import free_port
 from kcfed.server import FedAvg, MemoryTransport, RoundEngine, run_server
 from kcfed.server.cli import _Display, app, round_line
 from kcfed.server.strategy import BUILTINS, load_strategy
-from kcfed.sim.launcher import free_port
 
 TESTS = Path(__file__).resolve().parent
 KCFED_SERVER = Path(sys.executable).with_name("kcfed-server")

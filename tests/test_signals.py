@@ -18,7 +18,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from kcfed.sim.launcher import Federation, Proc
+from kcfed.launch import Federation, Proc
 
 pytestmark = pytest.mark.slow
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+pytest.importorskip("pybullet")  # the simulator's tests
 from typer.testing import CliRunner
 
 from kcfed.data import CHANNELS, load_factory, split_runs

@@ -13,9 +13,9 @@ import pytest
 
 from kcfed.client import NumPyClient, handle_task
 from kcfed.errors import StateError
+from kcfed.launch import free_port
 from kcfed.server import FedAvg, MemoryTransport, RoundEngine, ServerState
 from kcfed.server.report import FederationView, read_records
-from kcfed.sim.launcher import free_port
 
 TESTS = Path(__file__).resolve().parent
 

@@ -4,7 +4,7 @@ An experiment is a function ``run(ctx) -> Report`` over a :class:`Context` (outp
 simulation workers, and its size: a dict of knobs, the quick or the default preset with the
 user's ``--set`` overrides). It drives kcfed only through the public API a user has:
 :func:`kcfed.sim.generate.generate` for the factory folders and
-:func:`kcfed.sim.federation.run_federation` (a real ``kcfed-server`` and one ``kcfed-client``
+:func:`kcfed.launch.run_federation` (a real ``kcfed-server`` and one ``kcfed-client``
 process per factory, over zenoh on loopback) for every training run, local training included.
 
 Every experiment's simulated runs share one cache (``ctx.cache``, default
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from kcfed.sim.federation import FederationResult
+from kcfed.launch import FederationResult
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +154,7 @@ def federate(
     the size's ``augment``, ``local_epochs`` and ``lr``, and ``seed`` (default ``ctx.seed``).
     """
     from kcfed.data import CLIENT_DIR_NAME
-    from kcfed.sim.federation import run_federation
+    from kcfed.launch import run_federation
 
     seed = ctx.seed if seed is None else seed
     client_args = [
@@ -253,7 +253,7 @@ def find_run(runs: Path, key: str) -> Path | None:
 
 def found_result(run_file: Path) -> FederationResult:
     """The :class:`FederationResult` of a finished run, read back from its folder."""
-    from kcfed.sim.federation import _read_metrics
+    from kcfed.launch.federation import _read_metrics
 
     run = run_file.parent
     info = json.loads(run_file.read_text())
@@ -280,8 +280,8 @@ def train_references(
 
     Returns name → the base model's own test accuracy on its reference factory.
     """
+    from kcfed.launch import train_base_models
     from kcfed.server.registry import BaseModelRegistry
-    from kcfed.sim.federation import train_base_models
 
     shutil.rmtree(registry, ignore_errors=True)
     ctx.say(f"base models {', '.join(references)} ({ctx['base_epochs']} epochs)")

@@ -3,7 +3,7 @@
 The sixteen small-data clients of Fig. 3 (two per task over P1–P4, G1–G4). Two base models — the
 prior knowledge — are trained by reference factories of P2 and G2 (a third copy of each task,
 whose training runs no client has) with ``kcfed-client train-base`` and registered with
-``kcfed-server base add`` (:func:`kcfed.sim.federation.train_base_models`). Then:
+``kcfed-server base add`` (:func:`kcfed.launch.train_base_models`). Then:
 
 - **KCFed** (``--strategy kcfed``): SCM clusters the clients by which base model does best on
   their data, each cluster starts from its base model and averages its Tag=1 clients' deltas.

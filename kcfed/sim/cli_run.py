@@ -134,7 +134,7 @@ def federation(
 ) -> None:
     """Run kcfed-server and a client process per factory folder on loopback, to the end."""
     from kcfed.cli_common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
-    from kcfed.sim.federation import accuracy_table, plot_rounds, run_federation
+    from kcfed.launch import accuracy_table, plot_rounds, run_federation
 
     setup_logging("WARNING")
     terminate_as_interrupt()

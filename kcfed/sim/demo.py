@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from kcfed.sim.federation import (
+from kcfed.launch import (
     FederationResult,
     accuracy_table,
     plot_rounds,

@@ -25,14 +25,16 @@ import zlib
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 import kcfed
-from kcfed.sim.params import SimParams, params_digest
-from kcfed.sim.physics import SAMPLE_RATE_HZ, Simulator, run_seed
+from kcfed.sim.params import SAMPLE_RATE_HZ, SimParams, params_digest
 from kcfed.sim.tasks import STATES, TASKS, get_task
+
+if TYPE_CHECKING:
+    from kcfed.sim.physics import Simulator
 
 __all__ = [
     "CACHE_DIR_NAME",
@@ -72,11 +74,15 @@ _worker_sim: Simulator | None = None
 
 
 def _worker_init() -> None:
+    from kcfed.sim.physics import Simulator  # pybullet, in the processes that simulate
+
     global _worker_sim
     _worker_sim = Simulator()
 
 
 def _simulate_job(job: tuple[str, str, int, SimParams, int]) -> tuple[str, str, int, np.ndarray]:
+    from kcfed.sim.physics import Simulator, run_seed
+
     task, state, run, params, seed = job
     global _worker_sim
     if _worker_sim is None:

@@ -17,7 +17,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["SIM_VERSION", "SOLVER", "SimParams", "params_digest"]
+__all__ = ["SAMPLE_RATE_HZ", "SIM_VERSION", "SOLVER", "SimParams", "params_digest"]
 
 #: Bump when a change to the simulator changes recordings (invalidates caches).
 SIM_VERSION = "1"
@@ -35,6 +35,8 @@ SOLVER: dict[str, Any] = {
 }
 #: Physics steps per recorded sample: 240 Hz physics, ~120 Hz recording.
 RECORD_EVERY = 2
+#: Recorded samples per second of simulated time.
+SAMPLE_RATE_HZ = 1.0 / (SOLVER["fixedTimeStep"] * RECORD_EVERY)
 
 
 @dataclass(frozen=True)

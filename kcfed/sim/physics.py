@@ -47,9 +47,8 @@ with c_output_to_null():  # pybullet prints its build time on stderr at import
 
 from kcfed.sim.tasks import GEAR_SHOULDER_HEIGHT, STATES, TaskSpec
 
-__all__ = ["SAMPLE_RATE_HZ", "Simulator", "run_seed", "simulate_run"]
+__all__ = ["Simulator", "run_seed", "simulate_run"]
 
-SAMPLE_RATE_HZ = 1.0 / (SOLVER["fixedTimeStep"] * RECORD_EVERY)
 _DT = SOLVER["fixedTimeStep"]
 _ROBOT_URDF = "xarm/xarm6_robot.urdf"
 _EE_LINK = 6

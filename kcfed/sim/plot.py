@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kcfed.sim.physics import SAMPLE_RATE_HZ
+from kcfed.sim.params import SAMPLE_RATE_HZ
 from kcfed.sim.tasks import STATES
 
 __all__ = ["plot_states"]

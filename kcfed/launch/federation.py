@@ -1,8 +1,8 @@
 """Run a whole federation on factory folders: the launcher the demo, experiments and tests share.
 
 :func:`run_federation` starts ``kcfed-server`` and one ``kcfed-client`` per factory folder through
-:class:`~kcfed.sim.launcher.Federation`, waits (bounded) for the server to finish, and returns the
-metrics log; it ends every process it started, also on Ctrl-C. :func:`train_base_models` trains
+:class:`~kcfed.launch.launcher.Federation`, waits (bounded) for the server to finish, and returns
+the metrics log; it ends every process it started, also on Ctrl-C. :func:`train_base_models` trains
 base models on reference factories with ``kcfed-client train-base`` (in parallel processes) and
 registers them with ``kcfed-server base add``.
 """
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from kcfed.sim.launcher import Federation, LaunchError
+from kcfed.launch.launcher import Federation, LaunchError
 
 log = logging.getLogger(__name__)
 
