@@ -248,7 +248,7 @@ def run_swarm(n: int, hosts: int, size: int, rounds: int, workdir: Path,
     try:
         if router:
             rproc = procs.start("router", [
-                sys.executable, "-c", "from kcfed.router import main; main()",
+                sys.executable, "-c", "from kcfed.cli.router import main; main()",
                 "-l", f"tcp/127.0.0.1:{port}",
             ])  # fmt: skip
             _wait_port(port, rproc, 60)

@@ -17,12 +17,12 @@ import typer
 import typer.main
 from typer.testing import CliRunner
 
+from kcfed.cli.router import app as router_app
 from kcfed.client.app import default_client_id
 from kcfed.client.cli import app as client_app
 from kcfed.client.cli import import_app
 from kcfed.errors import DataError
 from kcfed.experiments.cli import app as experiment_app
-from kcfed.router import app as router_app
 from kcfed.server.cli import app as server_app
 from kcfed.sim.cli import app as sim_app
 

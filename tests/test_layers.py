@@ -26,8 +26,6 @@ HEAVY = ("zenoh", "torch", "pybullet", "matplotlib")
 
 UTILITIES = frozenset({"errors", "buffers", "atomic", "malloc", "ratelog", "_lazy"})
 """Top-level modules any layer may import; they import only each other and numpy."""
-CLI = frozenset({"cli_common", "cli_security", "router"})
-"""The CLIs' shared helpers and ``kcfed-router``: typer, flags, security options."""
 
 
 def layer(module: str) -> str:
@@ -37,8 +35,6 @@ def layer(module: str) -> str:
     parts = module.split(".")[1:]
     if not parts:
         return "kcfed"
-    if parts[0] in CLI:
-        return "cli"
     if parts[:2] == ["server", "strategy"]:
         return "server.strategy"
     return parts[0]
@@ -65,6 +61,7 @@ FRESH: dict[str, tuple[set[str], set[str]]] = {
     "kcfed.launch": ({"errors"}, set()),
     "kcfed.sim": (set(), set()),
     "kcfed.sim.demo": ({"launch", "errors"}, set()),
+    "kcfed.cli.router": ({"cli", "errors"}, set()),
     "kcfed.sim.cli": (set(), set()),
 }
 """What a ``from kcfed.x import name`` costs: ``kcfed.server.strategy`` is numpy only (no zenoh,

@@ -298,7 +298,7 @@ class _Plain:
 def exercise(blocks: list[Block], where: Path) -> list[str]:
     """Build every client and strategy a README command names from a file block and run two
     rounds with it in-process; returns what was exercised."""
-    from kcfed.cli_common import parse_pairs
+    from kcfed.cli.common import parse_pairs
     from kcfed.client.cli import load_app
     from kcfed.server import FedAvg
     from kcfed.server.strategy import load_strategy

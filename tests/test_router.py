@@ -11,15 +11,15 @@ from conftest import read_metrics
 from secutil import client_args, client_tls, make_certs, server_args, server_tls
 from typer.testing import CliRunner
 
+from kcfed.cli.router import app as router_app
 from kcfed.launch import Federation, Proc, free_port
-from kcfed.router import app as router_app
 
 pytestmark = pytest.mark.slow
 
 
 def _router(fed: Federation, name: str, listen: str, *extra: str, ready: bool = True) -> Proc:
     """Start ``kcfed-router``; with ``ready``, wait (bounded) until it says it is up."""
-    proc = fed.spawn(name, ["-m", "kcfed.router", "--listen", listen, *extra])
+    proc = fed.spawn(name, ["-m", "kcfed.cli.router", "--listen", listen, *extra])
     deadline = time.monotonic() + 30
     while ready and " up; listening on " not in proc.output():
         assert proc.alive(), proc.output()

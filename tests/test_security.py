@@ -12,11 +12,11 @@ from conftest import read_metrics
 from secutil import client_args, client_tls, make_certs, server_args, server_tls
 from typer.testing import CliRunner
 
+from kcfed.cli.router import app as router_app
 from kcfed.errors import TransportError
 from kcfed.launch import Federation
 from kcfed.protocol.acl import ALL_MESSAGES, acl_config
 from kcfed.protocol.security import check_acl, load_acl_file, security_overrides
-from kcfed.router import app as router_app
 
 TLS = "transport/link/tls"
 

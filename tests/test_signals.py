@@ -85,7 +85,7 @@ def test_a_server_waiting_for_its_clients(fed: Federation, tmp_path: Path, sig: 
 
 @pytest.mark.parametrize(("sig", "code", "line"), SIGNALS)
 def test_a_router(fed: Federation, sig: int, code: int, line: str) -> None:
-    router = fed.spawn("router", ["-m", "kcfed.router", "--listen", fed.endpoint,
+    router = fed.spawn("router", ["-m", "kcfed.cli.router", "--listen", fed.endpoint,
                                   "--connect", "tcp/127.0.0.1:1"])  # a peer router never up
     _until("start", router, lambda: " up; listening on " in router.output())
     _stop(router, sig, code, line)

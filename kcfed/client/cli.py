@@ -14,7 +14,7 @@ from typing import Any
 
 import typer
 
-from kcfed.cli_common import (
+from kcfed.cli.common import (
     check_endpoints,
     fail,
     parse_pairs,
@@ -23,7 +23,7 @@ from kcfed.cli_common import (
     terminate_as_interrupt,
     user_errors,
 )
-from kcfed.cli_security import MTLS, PASSWORD, TLS_CA, TLS_CERT, TLS_KEY, USER, overrides
+from kcfed.cli.security import MTLS, PASSWORD, TLS_CA, TLS_CERT, TLS_KEY, USER, overrides
 
 log = logging.getLogger("kcfed.client")
 

@@ -17,7 +17,7 @@ gives it back: the kernel drops its locks.
 The parent forwards SIGTERM/SIGINT to its children, and each child asks the kernel to send it
 SIGTERM when the parent dies (``PR_SET_PDEATHSIG``), so stopping the parent by its PID stops the
 fleet: once every child is gone :func:`run_fleet` raises
-:class:`~kcfed.cli_common.Interrupted` with the signal (``kcfed-client`` exits 143 for SIGTERM,
+:class:`~kcfed.cli.common.Interrupted` with the signal (``kcfed-client`` exits 143 for SIGTERM,
 130 for SIGINT). The parent's exit status is 0 when every child's was. Linux only (``fork``).
 """
 
@@ -276,7 +276,7 @@ def _child(
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     import typer
 
-    from kcfed.cli_common import interrupt_exit_code, terminate_as_interrupt
+    from kcfed.cli.common import interrupt_exit_code, terminate_as_interrupt
 
     terminate_as_interrupt()
     for h in logging.getLogger().handlers:
@@ -319,7 +319,7 @@ def run_fleet(
     ``fit``/``evaluate`` at once (``None``: :func:`default_slots`, the cores; ``0``: no limit).
     Start nothing that owns threads (a zenoh session, a torch thread pool in use) in the parent
     before calling this. SIGTERM or SIGINT to the parent is passed on to every child; when the
-    last is gone this raises :class:`~kcfed.cli_common.Interrupted` with that signal.
+    last is gone this raises :class:`~kcfed.cli.common.Interrupted` with that signal.
     """
     paths = [Path(f) for f in folders]
     if len(paths) != len(client_ids):
@@ -398,7 +398,7 @@ def _fork_all(
             except (ProcessLookupError, ChildProcessError):
                 pass
     if stopped_by:
-        from kcfed.cli_common import Interrupted
+        from kcfed.cli.common import Interrupted
 
         raise Interrupted(stopped_by[0])
     return status

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import typer
 
-from kcfed.cli_common import (
+from kcfed.cli.common import (
     fail,
     parse_pairs,
     run_app,

@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from kcfed.cli_common import (
+from kcfed.cli.common import (
     check_endpoints,
     fail,
     parse_pairs,
@@ -20,7 +20,7 @@ from kcfed.cli_common import (
     terminate_as_interrupt,
     user_errors,
 )
-from kcfed.cli_security import (
+from kcfed.cli.security import (
     ACL,
     MTLS,
     PASSWORD,

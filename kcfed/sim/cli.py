@@ -195,7 +195,7 @@ _register_run_commands(app)
 
 def main() -> None:
     """Entry point of the ``kcfed-sim`` script."""
-    from kcfed.cli_common import run_app
+    from kcfed.cli.common import run_app
 
     run_app(app, "kcfed-sim")
 

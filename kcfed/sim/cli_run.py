@@ -62,7 +62,7 @@ def demo(
     """The whole federation in one command: simulate, train base models, federate, report."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from kcfed.cli_common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
+    from kcfed.cli.common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
     from kcfed.sim.demo import run_demo
 
     setup_logging("WARNING")
@@ -133,7 +133,7 @@ def federation(
     = None,
 ) -> None:
     """Run kcfed-server and a client process per factory folder on loopback, to the end."""
-    from kcfed.cli_common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
+    from kcfed.cli.common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
     from kcfed.launch import accuracy_table, plot_rounds, run_federation
 
     setup_logging("WARNING")
@@ -145,11 +145,11 @@ def federation(
         elif f.is_dir():
             folders += sorted(p for p in f.iterdir() if (p / "kcfed-data.json").exists())
     if not folders:
-        from kcfed.cli_common import fail
+        from kcfed.cli.common import fail
 
         fail("no factory folders found in --factories")
     if launch not in ("fork", "process"):
-        from kcfed.cli_common import fail
+        from kcfed.cli.common import fail
 
         fail(f"--launch must be fork or process, got {launch!r}")
     server_args = ["--registry", str(registry.resolve())] if registry else []

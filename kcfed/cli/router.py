@@ -15,7 +15,7 @@ from pathlib import Path
 
 import typer
 
-from kcfed.cli_common import (
+from kcfed.cli.common import (
     check_endpoints,
     fail,
     run_app,
@@ -23,7 +23,7 @@ from kcfed.cli_common import (
     terminate_as_interrupt,
     user_errors,
 )
-from kcfed.cli_security import (
+from kcfed.cli.security import (
     ACL,
     MTLS,
     PASSWORD,
@@ -34,7 +34,7 @@ from kcfed.cli_security import (
     overrides,
 )
 
-log = logging.getLogger("kcfed.router")
+log = logging.getLogger(__name__)
 
 app = typer.Typer(
     add_completion=False,
