@@ -94,16 +94,17 @@ def headline(
 
     A client whose task family has a reference (a base model) should join that family's base
     model with Tag=1; a client of a family with none should be flagged new (Tag=0) and its
-    model become the base model ``kam-<client>``.
+    model become the base model ``kam-<client>``. A client that is no simulated task (a
+    ``newcomers`` folder of :func:`run_demo`) counts as a family with none.
     """
-    from kcfed.sim.tasks import get_task
+    from kcfed.sim.tasks import TASKS
 
-    family_base = {get_task(r).family: r for r in references}
+    family_base = {TASKS[r].family: r for r in references}
     checks = []
     for row in table:
         cid = str(row["client"])
-        task = cid.split("-")[0]
-        fam = get_task(task).family
+        spec = TASKS.get(cid.split("-")[0])
+        fam = spec.family if spec is not None else "foreign"  # a folder from elsewhere
         cluster, tag = row.get("cluster"), row.get("tag")
         if fam in family_base:
             want = family_base[fam]
@@ -130,6 +131,7 @@ def run_demo(
     train_runs: int = 5,
     test_runs: int = 5,
     reference_runs: int = 25,
+    newcomers: Sequence[str | Path] = (),
     rounds: int = 10,
     base_epochs: int = 20,
     augment: int = 10,
@@ -143,7 +145,9 @@ def run_demo(
     ``runs`` runs per task and state are simulated for the client tasks (a third held out as
     the test pool), ``train_runs`` of them train each client; a reference task gets as many
     more runs as its reference factory's ``reference_runs`` need, disjoint from its client
-    copy's.
+    copy's. ``newcomers`` are factory folders from elsewhere (real recordings, or another
+    robot's) that join the federation as clients beside the simulated ones, ids their folder
+    names.
     """
     from kcfed.sim.generate import factory_name, generate
 
@@ -176,7 +180,7 @@ def run_demo(
                           test_pool=test_pool, test_runs=test_runs, seed=seed, workers=workers,
                           progress=sim):
             folders[p.name] = p
-    clients = [folders[factory_name(t, 0)] for t in tasks]
+    clients = [folders[factory_name(t, 0)] for t in tasks] + [Path(f) for f in newcomers]
     cleared = _clear_kept_state(clients)
     if cleared:
         log.info("starting afresh: removed the kept models of an earlier run for %s",
