@@ -12,8 +12,9 @@ floating-point kernels. What decides it here, measured on this set-up across see
   synthetic factory) scores 0.0-0.25 on both base models, and ``accuracy_floor=0.5`` sits 0.2
   from both sides, so the Tag (and so KAM) is decided by a wide margin too. A ring client is
   not decidable at this size (0.40-0.76 on its nearest base model, overlapping the in-family
-  clients' 0.70-0.95), nor is any threshold rule that compares a client with one or two few-shot peers
-  (the demo's ``loo``); the threshold rules' maths are unit-tested in ``test_kcfed.py``.
+  clients' 0.70-0.95), nor is any threshold rule that compares a client with one or two
+  few-shot peers (the demo's ``loo``); the threshold rules' maths are unit-tested in
+  ``test_kcfed.py``.
 """
 
 from __future__ import annotations
