@@ -83,3 +83,22 @@ def test_bad_flags_are_one_line_errors() -> None:
         assert r.returncode == 2
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(text), r.stderr
+
+
+def test_the_network_flags_default_per_command(tmp_path: Path) -> None:
+    from kcfed.cli.network import ENDPOINT, session_args
+
+    far = "tcp/10.0.0.1:7447"
+    config = tmp_path / "zenoh.json5"
+    server = session_args("server", {"mode": "router", "lease_ms": None})
+    assert (server["listen"], server["connect"]) == ([ENDPOINT], [])
+    assert (server["mode"], server["lease_ms"], server["zenoh_overrides"]) == ("router", None, {})
+    assert session_args("server", {"connect": [far]})["listen"] == []
+    assert session_args("server", {"config": config})["listen"] == [ENDPOINT]
+    client = session_args("client", {"mode": "client", "lease_ms": 500})
+    assert (client["listen"], client["connect"], client["lease_ms"]) == ([], [ENDPOINT], 500)
+    assert session_args("client", {"listen": [far]})["connect"] == []
+    router = session_args("router", {"config": config})
+    assert (router["listen"], router["config_file"]) == ([], str(config))
+    assert "mode" not in router and "lease_ms" not in router
+    assert session_args("router", {})["listen"] == [ENDPOINT]

@@ -15,23 +15,13 @@ from pathlib import Path
 
 import typer
 
+from kcfed.cli import network as net
 from kcfed.cli.common import (
-    check_endpoints,
     fail,
     run_app,
     setup_logging,
     terminate_as_interrupt,
     user_errors,
-)
-from kcfed.cli.security import (
-    ACL,
-    MTLS,
-    PASSWORD,
-    TLS_CA,
-    TLS_CERT,
-    TLS_KEY,
-    USRPWD_FILE,
-    overrides,
 )
 
 log = logging.getLogger(__name__)
@@ -50,22 +40,17 @@ app = typer.Typer(
 @app.callback(invoke_without_command=True)
 def main_command(
     ctx: typer.Context,
-    listen: list[str] = typer.Option(
-        None, "--listen", "-l",
-        help="Endpoint to listen on [default: tcp/127.0.0.1:7447, unless --connect or --config].",
-    ),
-    connect: list[str] = typer.Option(
-        None, "--connect", "-e", help="Another router to connect to (retried until it is up)."
-    ),
-    config: Path = typer.Option(None, "--config", "-c", help="A zenoh JSON5 config file."),
-    tls_ca: Path = TLS_CA,
-    tls_cert: Path = TLS_CERT,
-    tls_key: Path = TLS_KEY,
-    mtls: bool = MTLS,
-    user: str = typer.Option(None, "--user", help="User name when connecting to another router."),
-    password: str = PASSWORD,
-    usrpwd_file: Path = USRPWD_FILE,
-    acl: Path = ACL,
+    listen: list[str] = net.ROUTER_LISTEN,
+    connect: list[str] = net.ROUTER_CONNECT,
+    config: Path = net.CONFIG,
+    tls_ca: Path = net.TLS_CA,
+    tls_cert: Path = net.TLS_CERT,
+    tls_key: Path = net.TLS_KEY,
+    mtls: bool = net.MTLS,
+    user: str = net.ROUTER_USER,
+    password: str = net.PASSWORD,
+    usrpwd_file: Path = net.USRPWD_FILE,
+    acl: Path = net.ACL,
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
     zenoh_log: str = typer.Option(
         "warn", "--zenoh-log", help="zenoh's own log level on stderr (error, warn, info, off)."
@@ -80,23 +65,13 @@ def main_command(
     setup_logging(log_level)
     if zenoh_log.lower() not in ("error", "warn", "info", "debug", "trace", "off"):
         fail(f"--zenoh-log must be error, warn, info, debug, trace or off, got {zenoh_log!r}")
-    listen = check_endpoints(listen or ([] if connect or config else ["tcp/127.0.0.1:7447"]),
-                             "--listen", listen=True)
-    connect = check_endpoints(connect or [], "--connect")
+    network = net.session_args("router", ctx.params)  # the net.* flags above
     terminate_as_interrupt()
     from kcfed.protocol.router import run_router
 
     with user_errors():
-        zenoh_overrides = overrides(
-            "router", tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, mtls=mtls,
-            user=user, password=password, usrpwd_file=usrpwd_file, acl=acl,
-        )  # fmt: skip
         run_router(
-            listen=listen,
-            connect=connect,
-            config_file=config,
-            zenoh_overrides=zenoh_overrides,
-            zenoh_log=None if zenoh_log.lower() == "off" else zenoh_log.lower(),
+            zenoh_log=None if zenoh_log.lower() == "off" else zenoh_log.lower(), **network
         )
 
 

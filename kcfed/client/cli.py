@@ -14,8 +14,8 @@ from typing import Any
 
 import typer
 
+from kcfed.cli import network as net
 from kcfed.cli.common import (
-    check_endpoints,
     fail,
     parse_pairs,
     run_app,
@@ -23,7 +23,6 @@ from kcfed.cli.common import (
     terminate_as_interrupt,
     user_errors,
 )
-from kcfed.cli.security import MTLS, PASSWORD, TLS_CA, TLS_CERT, TLS_KEY, USER, overrides
 
 log = logging.getLogger("kcfed.client")
 
@@ -123,35 +122,28 @@ def main_command(
         None, "--data", "-d",
         help="This factory's data folder; repeat it to fork one client process per folder.",
     ),
-    connect: list[str] = typer.Option(
-        None, "--connect", "-e", help="Server endpoint [default: tcp/127.0.0.1:7447, unless"
-        " --listen]."
-    ),
-    listen: list[str] = typer.Option(None, "--listen", "-l", help="Zenoh endpoint to listen on."),
-    mode: str = typer.Option("client", "--mode", "-m", help="Zenoh mode: client, peer, router."),
-    config: Path = typer.Option(None, "--config", "-c", help="A zenoh JSON5 config file."),
+    connect: list[str] = net.CLIENT_CONNECT,
+    listen: list[str] = net.CLIENT_LISTEN,
+    mode: str = net.CLIENT_MODE,
+    config: Path = net.CONFIG,
     client_id: list[str] = typer.Option(
         None, "--id",
         help="This client's id (stable across restarts; one per --data) [default:"
         " <host>-<folder>-<6 hex digits of the folder's path>].",
     ),
     federation: str = typer.Option("default", "--federation", help="Federation name."),
-    tls_ca: Path = TLS_CA,
-    tls_cert: Path = TLS_CERT,
-    tls_key: Path = TLS_KEY,
-    mtls: bool = MTLS,
-    user: str = USER,
-    password: str = PASSWORD,
+    tls_ca: Path = net.TLS_CA,
+    tls_cert: Path = net.TLS_CERT,
+    tls_key: Path = net.TLS_KEY,
+    mtls: bool = net.MTLS,
+    user: str = net.USER,
+    password: str = net.PASSWORD,
     app_spec: str = typer.Option(None, "--app", help="Your own client: package.module:factory."),
     app_arg: list[str] = typer.Option(None, "--app-arg", help="key=value for --app (repeatable)."),
     join_timeout: float = typer.Option(
         60.0, "--join-timeout", min=0, help="Seconds to wait for the server (0: forever)."
     ),
-    lease_ms: int = typer.Option(
-        None, "--lease-ms", min=100,
-        help="Zenoh lease, ms: how soon the server sees this client gone if frozen"
-        " [default: zenoh's, 10000].",
-    ),
+    lease_ms: int = net.CLIENT_LEASE_MS,
     stay: bool = typer.Option(False, "--stay", help="Keep serving after the federation ends."),
     slots: int = typer.Option(
         None, "--slots", min=0,
@@ -183,9 +175,7 @@ def main_command(
     if app_spec is None and not folders:
         fail("give --data FOLDER (the factory's recordings), or --app for your own client")
     ids = _ids(folders, list(client_id or []))
-    connect = check_endpoints(connect or (["tcp/127.0.0.1:7447"] if not listen else []),
-                              "--connect")
-    listen = check_endpoints(listen or [], "--listen", listen=True)
+    network = net.session_args("client", ctx.params)  # the net.* flags above
     terminate_as_interrupt()
     from kcfed.client.app import run_client
 
@@ -211,22 +201,14 @@ def main_command(
         )
 
     with user_errors():
-        zenoh_overrides = overrides(
-            "client", tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, mtls=mtls,
-            user=user, password=password,
-        )  # fmt: skip
         run_kwargs: dict[str, Any] = dict(
-            connect=connect,
-            listen=listen,
-            mode=mode,
             federation=federation,
-            config_file=str(config) if config else None,
-            zenoh_overrides=zenoh_overrides,
             join_timeout=None if join_timeout <= 0 else join_timeout,
             exit_on_finish=not stay,
-            lease_ms=lease_ms,
             shm=shm,
+            **network,
         )
+        connect, listen = network["connect"], network["listen"]
         where = (f"connecting to {', '.join(connect)}" if connect
                  else f"listening on {', '.join(listen)}")
         if len(folders) > 1:

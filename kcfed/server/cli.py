@@ -11,25 +11,14 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from kcfed.cli import network as net
 from kcfed.cli.common import (
-    check_endpoints,
     fail,
     parse_pairs,
     run_app,
     setup_logging,
     terminate_as_interrupt,
     user_errors,
-)
-from kcfed.cli.security import (
-    ACL,
-    MTLS,
-    PASSWORD,
-    TLS_CA,
-    TLS_CERT,
-    TLS_KEY,
-    USER,
-    USRPWD_FILE,
-    overrides,
 )
 
 log = logging.getLogger("kcfed.server")
@@ -160,31 +149,23 @@ def main_command(
     keep_checkpoints: int = typer.Option(
         3, "--keep-checkpoints", min=0, help="Keep only the last N checkpoints (0: all)."
     ),
-    listen: list[str] = typer.Option(
-        None, "--listen", "-l", help="Zenoh endpoint to listen on [default: tcp/127.0.0.1:7447]."
-    ),
-    connect: list[str] = typer.Option(
-        None, "--connect", "-e", help="Zenoh endpoint to connect to (e.g. a router)."
-    ),
-    mode: str = typer.Option("router", "--mode", "-m", help="Zenoh mode: router, peer, client."),
-    config: Path = typer.Option(None, "--config", "-c", help="A zenoh JSON5 config file."),
+    listen: list[str] = net.SERVER_LISTEN,
+    connect: list[str] = net.SERVER_CONNECT,
+    mode: str = net.SERVER_MODE,
+    config: Path = net.CONFIG,
     federation: str = typer.Option("default", "--federation", help="Federation name."),
-    tls_ca: Path = TLS_CA,
-    tls_cert: Path = TLS_CERT,
-    tls_key: Path = TLS_KEY,
-    mtls: bool = MTLS,
-    usrpwd_file: Path = USRPWD_FILE,
-    acl: Path = ACL,
-    user: str = USER,
-    password: str = PASSWORD,
+    tls_ca: Path = net.TLS_CA,
+    tls_cert: Path = net.TLS_CERT,
+    tls_key: Path = net.TLS_KEY,
+    mtls: bool = net.MTLS,
+    usrpwd_file: Path = net.USRPWD_FILE,
+    acl: Path = net.ACL,
+    user: str = net.USER,
+    password: str = net.PASSWORD,
     max_message_mb: float = typer.Option(
         512.0, "--max-message-mb", min=0.001, help="Largest message accepted, in MiB."
     ),
-    lease_ms: int = typer.Option(
-        None, "--lease-ms", min=100,
-        help="Zenoh lease, ms: how soon clients see this server gone if frozen (zenoh's default:"
-        " 10000).",
-    ),
+    lease_ms: int = net.SERVER_LEASE_MS,
     max_parallel: int = typer.Option(
         0, "--max-parallel", min=0,
         help="At most N tasks out at once (clients take turns; 0: all at once).",
@@ -216,9 +197,7 @@ def main_command(
         return
     setup_logging(log_level)
     terminate_as_interrupt()
-    listen = check_endpoints(listen or (["tcp/127.0.0.1:7447"] if not connect else []),
-                             "--listen", listen=True)
-    connect = check_endpoints(connect or [], "--connect")
+    network = net.session_args("server", ctx.params)  # the net.* flags above
     from kcfed.server.engine import parse_inflight_mb
 
     try:
@@ -235,11 +214,6 @@ def main_command(
         fail("--reset needs --state DIR (the folder to start afresh)")
     from kcfed.server.app import run_server
 
-    with user_errors():
-        zenoh_overrides = overrides(
-            "server", tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, mtls=mtls,
-            usrpwd_file=usrpwd_file, acl=acl, user=user, password=password,
-        )  # fmt: skip
     display = _Display(rounds, progress)
     on_record: Any = display
     monitor = dash = None
@@ -273,20 +247,15 @@ def main_command(
                     state_dir=state,
                     registry_dir=registry,
                     keep_checkpoints=keep_checkpoints,
-                    listen=listen,
-                    connect=connect,
-                    mode=mode,
                     federation=federation,
-                    config_file=str(config) if config else None,
-                    zenoh_overrides=zenoh_overrides,
                     max_message_bytes=int(max_message_mb * 1024 * 1024),
-                    lease_ms=lease_ms,
                     on_record=on_record,
                     monitor=monitor,
                     max_parallel=max_parallel or None,
                     max_inflight_bytes=inflight,
                     reset=reset,
                     shm=shm,
+                    **network,
                 )
             finally:
                 display.stop()
