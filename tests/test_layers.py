@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 KCFED = ROOT / "kcfed"
 HEAVY = ("zenoh", "torch", "pybullet", "matplotlib")
 
-UTILITIES = frozenset({"errors", "buffers", "atomic", "malloc", "ratelog", "_lazy"})
+UTILITIES = frozenset({"errors", "buffers", "atomic", "malloc", "ratelog", "_lazy", "_plot"})
 """Top-level modules any layer may import; they import only each other and numpy."""
 
 

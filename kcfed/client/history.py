@@ -158,10 +158,9 @@ def client_history(
 
 def plot_history(h: ClientHistory, out: str | os.PathLike[str]) -> Path:
     """Accuracy per round (left) and the kept model's confusion matrix (right), as a PNG."""
-    import matplotlib
+    from kcfed._plot import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw={"width_ratios": [3, 2]})

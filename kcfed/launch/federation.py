@@ -159,11 +159,9 @@ def accuracy_table(result: FederationResult) -> list[dict[str, Any]]:
 
 def plot_rounds(result: FederationResult, path: str | Path, *, title: str = "") -> Path:
     """Accuracy over rounds: the mean and each client's local test accuracy, and the global's."""
-    import matplotlib
+    from kcfed._plot import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     rounds = result.rounds
     fig, ax = plt.subplots(figsize=(8, 4.5))
     xs = [r["round"] for r in rounds]

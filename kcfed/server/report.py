@@ -31,6 +31,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from kcfed._plot import pyplot
 from kcfed.atomic import atomic_open, json_lines
 from kcfed.errors import StateError
 
@@ -256,17 +257,8 @@ def _png(fig: Any) -> str:
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _colors(names: Sequence[str]) -> dict[str, Any]:
-    plt = _pyplot()
+    plt = pyplot()
     cmap = plt.get_cmap("tab10")
     return {n: cmap(i % 10) for i, n in enumerate(names)}
 
@@ -276,7 +268,7 @@ def plot_accuracy(view: FederationView) -> str | None:
     clusters, clients = view.cluster_series(), view.client_series()
     if not clusters:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
     colors = _colors(list(clusters))
@@ -306,7 +298,7 @@ def plot_scm(view: FederationView) -> str | None:
     scm, bases = view.scm(), view.base_order()
     if len(bases) < 2 or not scm:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     bx, by = bases[0], bases[1]
     clusters = sorted({str(r.get("cluster")) for r in scm.values()})
     colors = _colors(clusters)
@@ -336,7 +328,7 @@ def plot_failures(view: FederationView) -> str | None:
     reasons = sorted({k for r in view.rounds for k in (*r["failures"], *r["rejections"])})
     if not reasons:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     import numpy as np
 
     rounds = [r["round"] for r in view.rounds]

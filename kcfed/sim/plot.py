@@ -35,11 +35,9 @@ def plot_states(runs: dict[str, np.ndarray], out: str | os.PathLike[str], *,
 
     Writes a PNG to ``out`` and returns its path. matplotlib's Agg backend; no display needed.
     """
-    import matplotlib
+    from kcfed._plot import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     states = [s for s in STATES if s in runs]
     images = _images({s: runs[s] for s in states})
     fig = plt.figure(figsize=(16, 11), layout="constrained")
