@@ -11,6 +11,7 @@ import io
 import json
 import logging
 import os
+import secrets
 import tempfile
 import zipfile
 from collections.abc import Iterator, Mapping
@@ -24,16 +25,18 @@ __all__ = ["atomic_open", "npz_problem", "read_npz", "write_bytes", "write_json"
 
 @contextlib.contextmanager
 def atomic_open(
-    path: str | os.PathLike[str], mode: str = "wb", *, durable: bool = True
+    path: str | os.PathLike[str], mode: str = "wb", *, durable: bool = True, shared: bool = False
 ) -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
 
     ``durable=False`` skips the fsyncs: still never half a file, but a crash may lose the write
-    (for caches, which are checked when read and rebuilt).
+    (for caches, which are checked when read and rebuilt). The file is readable by its owner
+    only, unless ``shared=True``: then it gets the permissions a plain ``open()`` gives (0666
+    less the umask), for files other users or services read (a data set, an ACL).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = _temporary(path, shared)
     try:
         with os.fdopen(fd, mode) as f:
             yield f
@@ -47,6 +50,14 @@ def atomic_open(
         raise
     if durable:
         _fsync_dir(path.parent)
+
+
+def _temporary(path: Path, shared: bool) -> tuple[int, str]:
+    """A new temporary file beside ``path``, open for writing: ``(fd, its path)``."""
+    if not shared:
+        return tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = str(path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp"))
+    return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), tmp
 
 
 def _fsync_dir(folder: Path) -> None:

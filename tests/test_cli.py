@@ -102,3 +102,22 @@ def test_the_network_flags_default_per_command(tmp_path: Path) -> None:
     assert (router["listen"], router["config_file"]) == ([], str(config))
     assert "mode" not in router and "lease_ms" not in router
     assert session_args("router", {})["listen"] == [ENDPOINT]
+
+
+def test_router_acl_out_is_written_whole_for_the_router_to_read(tmp_path: Path) -> None:
+    import stat
+
+    from kcfed.cli.router import app as router_app
+
+    out = tmp_path / "etc" / "acl.json5"
+    r = runner.invoke(router_app, ["acl", "--clients", "factory1,factory2", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "factory2" in out.read_text()
+    assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~_umask()
+    assert [p.name for p in out.parent.iterdir()] == ["acl.json5"]
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

@@ -457,3 +457,27 @@ def test_synthetic_factory_loads(tmp_path: Path) -> None:
     assert len(fd.runs) == 12 and fd.manifest.source == "kcfed.data.synthetic"
     assert {r.path.suffix for r in fd.runs} == {".npz", ".csv"}
     json.loads((root / "kcfed-data.json").read_text())
+
+
+def test_atomic_writes_are_private_unless_shared(tmp_path: Path) -> None:
+    import os
+    import stat
+
+    from kcfed.atomic import atomic_open
+
+    shared, private = tmp_path / "new" / "runs.npz", tmp_path / "state.json"
+    old = os.umask(0o022)
+    try:
+        with atomic_open(shared, "w", durable=False, shared=True) as f:
+            f.write("one")
+        with atomic_open(private, "w") as f:
+            f.write("{}")
+        with pytest.raises(RuntimeError), atomic_open(shared, "w", shared=True) as f:
+            f.write("half")
+            raise RuntimeError("killed mid-write")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(shared.stat().st_mode) == 0o644  # as a plain open() under umask 022
+    assert stat.S_IMODE(private.stat().st_mode) == 0o600
+    assert shared.read_text() == "one"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["new", "runs.npz", "state.json"]

@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import typer
@@ -114,9 +113,10 @@ def acl_command(
     if out is None:
         typer.echo(text, nl=False)
         return
-    tmp = out.with_name(out.name + f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    tmp.replace(out)
+    from kcfed.atomic import atomic_open
+
+    with atomic_open(out, "w", shared=True) as f:
+        f.write(text)
     typer.echo(f"wrote {out}: {len(ids)} clients, {len(section['rules'])} rules", err=True)
 
 

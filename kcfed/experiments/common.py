@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -26,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from kcfed._plot import pyplot
+from kcfed.atomic import atomic_open
 from kcfed.launch import FederationResult
 
 log = logging.getLogger(__name__)
@@ -404,9 +404,7 @@ def save_figure(fig: Any, path: Path) -> Path:
 
 
 def write_json(path: Path, data: Any) -> Path:
-    """Write JSON atomically (temporary file, rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=False, default=str))
-    os.replace(tmp, path)
+    """Write JSON atomically (:func:`kcfed.atomic.atomic_open`), keys in their given order."""
+    with atomic_open(path, "w", shared=True) as f:
+        f.write(json.dumps(data, indent=1, sort_keys=False, default=str))
     return path

@@ -92,11 +92,10 @@ def _simulate_job(job: tuple[str, str, int, SimParams, int]) -> tuple[str, str, 
 
 
 def _save(path: Path, data: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
+    from kcfed.atomic import atomic_open
+
+    with atomic_open(path, "wb", durable=False, shared=True) as f:  # a torn file is re-run
         np.savez(f, data=data)
-    os.replace(tmp, path)
 
 
 def _load(path: Path) -> np.ndarray | None:
