@@ -1,8 +1,9 @@
-"""Array memory: arrays over a ``bytearray`` of exactly their bytes, and who owns an array's memory.
+"""Named arrays and their memory: the :data:`Arrays` type, arrays over a ``bytearray`` of exactly
+their bytes, and who owns an array's memory.
 
 numpy only. The codec (:mod:`kcfed.protocol.codec`) hands a ``bytearray``-backed array to zenoh
 as it is, so a result computed into one (the server's new parameters, by
-:mod:`kcfed.server.strategy.aggregate`) reaches shared memory in one copy, not two; and an array
+:mod:`kcfed.server.strategy.fused`) reaches shared memory in one copy, not two; and an array
 whose memory is a ``bytes`` object (one decoded from a received frame) can never change.
 """
 
@@ -13,7 +14,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["buffer_owner", "empty_backed", "new_bytearray"]
+__all__ = ["Arrays", "buffer_owner", "empty_backed", "new_bytearray"]
+
+Arrays = dict[str, np.ndarray]
+"""Named arrays, a model's ``state_dict``: what clients and the server exchange and store."""
 
 _new_bytearray = ctypes.pythonapi.PyByteArray_FromStringAndSize
 _new_bytearray.restype = ctypes.py_object

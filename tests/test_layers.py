@@ -54,7 +54,7 @@ FRESH: dict[str, tuple[set[str], set[str]]] = {
     "kcfed.data": ({"data", "errors", "atomic"}, set()),
     "kcfed.nn": ({"nn", "data", "errors", "atomic"}, {"torch"}),
     "kcfed.client": ({"client"}, set()),
-    "kcfed.client.api": ({"client"}, set()),
+    "kcfed.client.api": ({"client", "buffers"}, set()),
     "kcfed.client.runtime": ({"client", "protocol"} | UTILITIES, set()),
     "kcfed.client.app": ({"client", "protocol"} | UTILITIES, set()),
     "kcfed.client.fault": ({"client", "protocol", "nn", "data"} | UTILITIES, {"torch"}),

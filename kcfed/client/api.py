@@ -36,8 +36,9 @@ from typing import Any
 
 import numpy as np
 
+from kcfed.buffers import Arrays
+
 Scalar = bool | int | float | str
-Arrays = dict[str, np.ndarray]
 Config = dict[str, Scalar]
 Metrics = dict[str, Scalar]
 

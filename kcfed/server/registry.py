@@ -31,12 +31,12 @@ from typing import Any
 import numpy as np
 
 from kcfed.atomic import read_npz, write_json, write_npz
+from kcfed.buffers import Arrays
 from kcfed.errors import StateError
 
 FORMAT = "kcfed-base-models"
 VERSION = 1
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
-Arrays = dict[str, np.ndarray]
 
 __all__ = ["BaseModelRegistry", "read_model_file"]
 

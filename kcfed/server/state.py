@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from kcfed.atomic import atomic_open, read_npz, write_json, write_npz
+from kcfed.buffers import Arrays
 from kcfed.errors import StateError
 from kcfed.server.strategy import strategy_target
 
@@ -50,7 +51,6 @@ STATE_VERSION = 1
 LOCK_NAME = "kcfed-server.lock"
 WRITTEN = ("state.json", "checkpoints", "global_model.npz", "metrics.jsonl")
 """What :meth:`ServerState.reset` removes: every file and folder the server writes itself."""
-Arrays = dict[str, np.ndarray]
 
 __all__ = ["Resume", "ServerState", "flatten_models", "normal_args", "unflatten_models"]
 
