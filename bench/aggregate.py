@@ -8,11 +8,12 @@ One round's work on the server for N float32 deltas, three ways, measured altern
 
 - "plain": the numpy expressions (``s += np.multiply(d, w, dtype=float64)``,
   ``(s * (1 / W)).astype``, ``(p64 + lr·d64).astype``: a model-sized temporary per step);
-- "blocked": N × ``WeightedMeanAccumulator.add`` of writable arrays (each folded in at once), one
-  ``mean`` and one ``apply_delta``, on one thread (``THREADS = 1``);
+- "blocked": N × ``FusedMeanAccumulator.add`` of writable arrays (each folded in at once), one
+  ``mean`` and one ``apply_delta``, on one thread (no pool);
 - "server": what FedAvg does with received deltas (read-only views of a ``bytes`` frame, so the
-  accumulator keeps up to ``WINDOW`` and folds them together) and ``apply_mean``, on
-  :data:`~kcfed.server.strategy.aggregate.THREADS` threads.
+  accumulator keeps up to ``WINDOW`` and folds them together) and ``apply_mean``, on a
+  :class:`~kcfed.server.strategy.fused.BlockPool` of
+  :func:`~kcfed.server.strategy.fused.default_threads` threads.
 
 All three give the same bits, which this script checks.
 """
@@ -31,8 +32,8 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import cnn_arrays, machine, median, save_json
-from kcfed.server.strategy import aggregate
-from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta
+from kcfed.server.strategy import fused
+from kcfed.server.strategy.fused import BlockPool, FusedMeanAccumulator, apply_delta
 
 __all__ = ["main", "plain_round", "received", "server_round"]
 
@@ -57,19 +58,16 @@ def plain_round(params: dict[str, np.ndarray], deltas: list[dict[str, np.ndarray
 
 def blocked_round(params: dict[str, np.ndarray], deltas: list[dict[str, np.ndarray]],
                   weights: list[float], lr: float = 1.0) -> dict[str, np.ndarray]:
-    threads, aggregate.THREADS = aggregate.THREADS, 1
-    try:
-        acc = WeightedMeanAccumulator()
-        for d, w in zip(deltas, weights, strict=True):
-            acc.add(d, w)
-        return apply_delta(params, acc.mean(), lr)
-    finally:
-        aggregate.THREADS = threads
+    acc = FusedMeanAccumulator()
+    for d, w in zip(deltas, weights, strict=True):
+        acc.add(d, w)
+    return apply_delta(params, acc.mean(), lr)
 
 
 def server_round(params: dict[str, np.ndarray], deltas: list[dict[str, np.ndarray]],
-                 weights: list[float], lr: float = 1.0) -> dict[str, np.ndarray]:
-    acc = WeightedMeanAccumulator()
+                 weights: list[float], lr: float = 1.0,
+                 pool: BlockPool | None = None) -> dict[str, np.ndarray]:
+    acc = FusedMeanAccumulator(pool)
     for d, w in zip(deltas, weights, strict=True):
         acc.add(d, w)
     return acc.apply_mean(params, lr)
@@ -85,7 +83,7 @@ def received(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
-def run_size(name: str, n: int, repeats: int) -> dict[str, Any]:
+def run_size(name: str, n: int, repeats: int, pool: BlockPool) -> dict[str, Any]:
     params = cnn_arrays(SIZES[name])
     rng = np.random.default_rng(1)
     deltas = [{k: (rng.standard_normal(v.shape) * 1e-3).astype(np.float32)
@@ -94,12 +92,16 @@ def run_size(name: str, n: int, repeats: int) -> dict[str, Any]:
     nbytes = sum(a.nbytes for a in params.values())
     frames = [received(d) for d in deltas]
     a = plain_round(params, deltas, weights)
-    b, c = blocked_round(params, deltas, weights), server_round(params, frames, weights)
+    def served(params: dict[str, np.ndarray], ds: list[dict[str, np.ndarray]],
+               weights: list[float]) -> dict[str, np.ndarray]:
+        return server_round(params, ds, weights, pool=pool)
+
+    b, c = blocked_round(params, deltas, weights), served(params, frames, weights)
     same = all(np.array_equal(a[k].view(np.uint8), r[k].view(np.uint8)) for k in a for r in (b, c))
     times: dict[str, list[float]] = {"plain": [], "blocked": [], "server": [], "memcpy": []}
     for _ in range(repeats):
         for label, fn, ds in (("plain", plain_round, deltas), ("blocked", blocked_round, deltas),
-                              ("server", server_round, frames)):
+                              ("server", served, frames)):
             t0 = time.perf_counter()
             fn(params, ds, weights)
             times[label].append(time.perf_counter() - t0)
@@ -112,8 +114,8 @@ def run_size(name: str, n: int, repeats: int) -> dict[str, Any]:
     return {"model": name, "model_mb": nbytes / 1e6, "clients": n, "bit_identical": same,
             "plain_s": med["plain"], "blocked_s": med["blocked"], "server_s": med["server"],
             "memcpy_s": med["memcpy"], "speedup": med["plain"] / med["blocked"],
-            "server_speedup": med["plain"] / med["server"], "threads": aggregate.THREADS,
-            "window": aggregate.WINDOW, "repeats": repeats}
+            "server_speedup": med["plain"] / med["server"], "threads": pool.threads,
+            "window": fused.WINDOW, "repeats": repeats}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -132,16 +134,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         pass
     result: dict[str, Any] = {"machine": machine(), "rows": []}
     print(f"# {result['machine']}")
-    print(f"# server: {aggregate.THREADS} threads, window {aggregate.WINDOW}")
+    pool = BlockPool()
+    print(f"# server: {pool.threads} threads, window {fused.WINDOW}")
     print(f"{'model':<6}{'MB':>7}{'N':>4}{'plain s':>10}{'blocked s':>11}{'server s':>10}"
           f"{'× plain':>9}{'memcpy s':>10}  same bits")
-    for name in [s for s in args.sizes.split(",") if s]:
-        row = run_size(name, args.clients, args.repeats)
-        result["rows"].append(row)
-        print(f"{name:<6}{row['model_mb']:>7.2f}{row['clients']:>4}{row['plain_s']:>10.4f}"
-              f"{row['blocked_s']:>11.4f}{row['server_s']:>10.4f}{row['server_speedup']:>9.2f}"
-              f"{row['memcpy_s']:>10.4f}"
-              f"  {row['bit_identical']}", flush=True)
+    try:
+        for name in [s for s in args.sizes.split(",") if s]:
+            row = run_size(name, args.clients, args.repeats, pool)
+            result["rows"].append(row)
+            print(f"{name:<6}{row['model_mb']:>7.2f}{row['clients']:>4}{row['plain_s']:>10.4f}"
+                  f"{row['blocked_s']:>11.4f}{row['server_s']:>10.4f}"
+                  f"{row['server_speedup']:>9.2f}{row['memcpy_s']:>10.4f}"
+                  f"  {row['bit_identical']}", flush=True)
+    finally:
+        pool.close()
     return save_json(result, args.json)
 
 

@@ -1,14 +1,15 @@
-"""The block-wise aggregation loops give the same bits as the plain numpy expressions."""
+"""The fused kernel's block-wise loops give the same bits as the plain numpy expressions."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from kcfed.server.strategy import aggregate
-from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta
+from kcfed.server.strategy import aggregate, fused
+from kcfed.server.strategy.fused import BlockPool, KeptBudget, apply_delta
+from kcfed.server.strategy.fused import FusedMeanAccumulator as WeightedMeanAccumulator
 
-B = aggregate._BLOCK
+B = fused._BLOCK
 SIZES = [0, 1, B - 1, B, B + 1, 3 * B + 7]
 
 
@@ -148,7 +149,7 @@ def test_kept_contributions_give_the_same_bits(window: int, count: int, dtype: t
              for w in rng.integers(1, 500, size=count)]
     params = {k: (rng.standard_normal(a.shape) * 5).astype(np.float32)
               for k, a in items[0][0].items()}
-    acc = WeightedMeanAccumulator(window)
+    acc = WeightedMeanAccumulator(window=window)
     for arrays, w in items:
         acc.add(arrays, w)
         assert len(acc._pending) <= window - 1  # never more than window - 1 kept
@@ -184,22 +185,21 @@ def test_mutable_inputs_are_folded_in_at_once() -> None:
 
 
 @pytest.mark.parametrize("lr", [1.0, 0.5])
-def test_the_loops_give_the_same_bits_on_any_number_of_threads(
-    monkeypatch: pytest.MonkeyPatch, lr: float
-) -> None:
+def test_the_loops_give_the_same_bits_on_any_number_of_threads(lr: float) -> None:
     rng = np.random.default_rng(9)
-    shapes = {"big": (aggregate._PAR_MIN + 12345,), "m": (700, 513), "s": ()}
+    shapes = {"big": (fused._PAR_MIN + 12345,), "m": (700, 513), "s": ()}
     items = [({k: (rng.standard_normal(s) * 4).astype(np.float32) for k, s in shapes.items()},
               float(w)) for w in (7, 1, 30, 2, 11)]
     params = {k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items()}
     outs = []
     for threads in (1, 2, 3):
-        monkeypatch.setattr(aggregate, "THREADS", threads)
+        pool = BlockPool(threads)
         for keep in (False, True):
-            acc = WeightedMeanAccumulator()
+            acc = WeightedMeanAccumulator(pool)
             for arrays, w in items:
                 acc.add(_received(arrays) if keep else arrays, w)
             outs.append((acc.mean(), acc.apply_mean(params, lr)))
+        pool.close()
     want = _reference_mean(items)
     ref = apply_delta(params, want, lr)
     for mean, new in outs:
@@ -227,14 +227,33 @@ def test_all_accumulators_together_keep_at_most_window_minus_one_contributions()
     rng = np.random.default_rng(21)
     one = {"w": rng.standard_normal(1000).astype(np.float32)}
     items = [_received(one) for _ in range(6)]
-    accs = [WeightedMeanAccumulator() for _ in range(3)]  # one per cluster, say
+    budget = KeptBudget()
+    accs = [WeightedMeanAccumulator(budget=budget) for _ in range(3)]  # one per cluster, say
     for k, arrays in enumerate(items):
         accs[k % 3].add(arrays, 1.0)
         kept = sum(len(a._pending) for a in accs)
-        assert kept <= aggregate.WINDOW - 1  # the process-wide bound, not 3 x (WINDOW - 1)
-        assert aggregate._kept_bytes == kept * one["w"].nbytes
+        assert kept <= fused.WINDOW - 1  # the shared bound, not 3 x (WINDOW - 1)
+        assert budget.kept_bytes == kept * one["w"].nbytes
     assert accs[0]._sum  # its second contribution was over the bound: both folded
     for a in accs:  # every result is still the plain mean
         assert np.array_equal(a.mean()["w"], _reference_mean([(one, 1.0), (one, 1.0)])["w"])
-    assert aggregate._kept_bytes == 0  # a finished round counts nothing
-    del accs
+    assert budget.kept_bytes == 0  # a finished round counts nothing
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.float16])
+def test_the_kernel_gives_the_bits_of_the_pure_maths(dtype: type) -> None:
+    rng = np.random.default_rng(17)
+    items = [(_arrays(rng, dtype), float(w)) for w in (4, 1, 90)]
+    params = {k: (rng.standard_normal(a.shape) * 5).astype(np.float32)
+              for k, a in items[0][0].items()}
+    pure = aggregate.WeightedMeanAccumulator()
+    acc = WeightedMeanAccumulator()
+    for arrays, w in items:
+        pure.add(arrays, w)
+        acc.add(_received(arrays), w)
+    want_mean = pure.mean()
+    want_new = aggregate.apply_delta(params, want_mean, 0.3)
+    got_mean, got_new = acc.mean(), acc.apply_mean(params, 0.3)
+    for k in want_mean:
+        assert np.array_equal(_bits(got_mean[k]), _bits(want_mean[k])), k
+        assert np.array_equal(_bits(got_new[k]), _bits(want_new[k])), k

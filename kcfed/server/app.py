@@ -134,5 +134,7 @@ def run_server(
             if own:
                 session.close()
     finally:
+        if strat is not strategy and isinstance(strat, Strategy):
+            strat.close()  # built here from its spec: the server owns it
         if state is not None:
             state.unlock()

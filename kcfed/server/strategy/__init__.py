@@ -29,7 +29,7 @@ from kcfed.errors import StrategyError
 from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta, weighted_mean
 from kcfed.server.strategy.base import ClientRes, Failure, Strategy, TaskIns, weighted_metrics
 from kcfed.server.strategy.clustered import ClusteredFedAvg
-from kcfed.server.strategy.fedavg import FedAvg
+from kcfed.server.strategy.fedavg import FedAvg, FitSettings
 from kcfed.server.strategy.kcfed import KCFed
 
 BUILTINS: dict[str, str] = {
@@ -45,6 +45,7 @@ __all__ = [
     "ClusteredFedAvg",
     "Failure",
     "FedAvg",
+    "FitSettings",
     "KCFed",
     "Strategy",
     "TaskIns",

@@ -23,6 +23,7 @@ The engine calls, in order::
     aggregate_final(server_round, results, failures) -> metrics
     pop_base_models()                           # after every phase: new base models to persist
     state_dict() / load_state_dict(...)         # checkpoints and resume
+    close()                                     # at the end (by the server, if it built it)
 
 Failures arrive as data (:class:`Failure`: a timeout, a disconnect, a rejected reply, an error the
 client reported), never as exceptions. A user's own strategy subclasses :class:`Strategy` and is
@@ -35,10 +36,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-import numpy as np
+from kcfed.buffers import Arrays
 
 Scalar = bool | int | float | str
-Arrays = dict[str, np.ndarray]
 Metrics = dict[str, Scalar]
 Op = Literal["fit", "evaluate", "get_parameters"]
 
@@ -203,3 +203,7 @@ class Strategy:
 
     def load_state_dict(self, state: Mapping[str, Any], models: Mapping[str, Arrays]) -> None:
         """Restore from :meth:`state_dict` and the saved :meth:`global_models`."""
+
+    def close(self) -> None:
+        """Release what the strategy holds (the built-ins: their aggregation threads); the
+        server calls it when a run ends on a strategy it built."""

@@ -8,7 +8,9 @@ one with the lowest loss (ties: the first cluster). Inside a cluster, FedAvg (Mc
 
 As FedJAX's ``hyp_cluster`` does, the two steps are separate and testable alone: the assignment
 (:meth:`ClusteredFedAvg.aggregate_assign` over evaluation results) and the per-cluster mean
-(one streaming :class:`WeightedMeanAccumulator` per cluster). An empty cluster keeps its model.
+(one streaming :class:`~kcfed.server.strategy.fused.FusedMeanAccumulator` per cluster, sharing
+the strategy's threads and, within a round, one kept-bytes budget). An empty cluster keeps its
+model.
 Cluster models start from given models or at random (``init="random"``): the first from one
 client's ``get_parameters``, the others re-drawn from it with PyTorch's default uniform
 initialisation (bound ``1/sqrt(fan_in)``), seeded by ``(seed, cluster index)``.
@@ -29,7 +31,7 @@ from typing import Any, Literal, cast, get_args
 import numpy as np
 
 from kcfed.errors import StrategyError
-from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, select
+from kcfed.server.strategy.aggregate import select
 from kcfed.server.strategy.base import (
     Arrays,
     ClientRes,
@@ -40,7 +42,8 @@ from kcfed.server.strategy.base import (
     TaskIns,
     weighted_metrics,
 )
-from kcfed.server.strategy.fedavg import build_fit_config, parse_share, shared_names
+from kcfed.server.strategy.fedavg import FitSettings, SettingsAttributes, shared_names
+from kcfed.server.strategy.fused import BlockPool, FusedMeanAccumulator, KeptBudget
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +81,7 @@ def random_like(template: Mapping[str, np.ndarray], rng: np.random.Generator) ->
     return out
 
 
-class ClusteredFedAvg(Strategy):
+class ClusteredFedAvg(SettingsAttributes, Strategy):
     """FedAvg inside each of several clusters.
 
     Args:
@@ -93,7 +96,8 @@ class ClusteredFedAvg(Strategy):
         probe_split: the client data the IFCA assignment probe is evaluated on: ``train``
             (the default, as IFCA), ``test`` or ``all`` (both).
         server_lr, share, evaluate_every, local_epochs, lr, batch_size, fit_config, seed: as
-            in :class:`~kcfed.server.strategy.fedavg.FedAvg`.
+            in :class:`~kcfed.server.strategy.fedavg.FedAvg` (:attr:`settings`, a
+            :class:`~kcfed.server.strategy.fedavg.FitSettings`).
     """
 
     name = "clustered"
@@ -119,10 +123,11 @@ class ClusteredFedAvg(Strategy):
     ) -> None:
         if num_clusters < 1:
             raise ValueError(f"num_clusters must be > 0, got {num_clusters}")
-        if not server_lr > 0:
-            raise ValueError(f"server_lr must be > 0, got {server_lr}")
-        if evaluate_every < 0:
-            raise ValueError(f"evaluate_every must be >= 0, got {evaluate_every}")
+        self.settings = FitSettings.of(
+            server_lr=server_lr, share=share, evaluate_every=evaluate_every,
+            local_epochs=local_epochs, lr=lr, batch_size=batch_size, fit_config=fit_config,
+            seed=seed,
+        )
         if init not in ("random", "registry"):
             raise ValueError(f"init must be 'random' or 'registry', got {init!r}")
         self.init = init
@@ -141,15 +146,13 @@ class ClusteredFedAvg(Strategy):
                 raise ValueError(f"assignment of {cid!r}: unknown cluster {c!r}")
             self.assignment[cid] = name
         self.ifca = (not assignment) if ifca is None else bool(ifca)
-        self.server_lr = float(server_lr)
-        self.share = parse_share(share)
-        self.evaluate_every = int(evaluate_every)
-        self.seed = int(seed)
-        self.fit_config = build_fit_config(
-            fit_config, local_epochs=local_epochs, lr=lr, batch_size=batch_size
-        )
-        self._acc: dict[str, WeightedMeanAccumulator] = {}
+        self._pool = BlockPool()  # the aggregation's threads, started on first use
+        self._acc: dict[str, FusedMeanAccumulator] = {}
         self._warned: set[str] = set()
+
+    def close(self) -> None:
+        """Stop the aggregation's threads."""
+        self._pool.close()
 
     # -- helpers ---------------------------------------------------------------------------
     def _shared(self, cluster: str) -> Arrays:
@@ -220,6 +223,7 @@ class ClusteredFedAvg(Strategy):
     def configure_fit(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
         tasks = []
         self._acc = {}
+        budget = KeptBudget()  # the round's clusters share one: WINDOW - 1 kept in all
         cfg = {**self.fit_config, "server_round": server_round}
         for cid in clients:
             if cid not in self.assignment and cid not in self._warned:
@@ -228,7 +232,7 @@ class ClusteredFedAvg(Strategy):
         for c in self.active_clusters():
             members = self.members(c, clients)
             if members:
-                self._acc[c] = WeightedMeanAccumulator()
+                self._acc[c] = FusedMeanAccumulator(self._pool, budget)
                 tasks.append(TaskIns("fit", tuple(members), {c: self._shared(c)}, dict(cfg)))
         return tasks
 
@@ -256,8 +260,7 @@ class ClusteredFedAvg(Strategy):
         return metrics
 
     def configure_evaluate(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
-        due = self.evaluate_every > 0 and server_round % self.evaluate_every == 0
-        if not due:
+        if not self.settings.evaluates(server_round):
             return []
         cfg = {"server_round": server_round}
         return [

@@ -10,8 +10,11 @@ Optimization", ICLR 2021, Eq. 1 with SGD)::
 With ``server_lr = 1`` this is exactly the weighted mean of the clients' new parameters. The KCFed
 paper's clients send "gradients" (section 4.2): these deltas. ``share`` federates only some layers,
 the paper's Fig. 3 ablation: the rest stay on each client (personalised) and the server's copy of
-them is never touched. Aggregation streams (:class:`WeightedMeanAccumulator`), so the server holds
-one float64 sum of the shared layers, not one copy per client.
+them is never touched. Aggregation streams
+(:class:`~kcfed.server.strategy.fused.FusedMeanAccumulator`), so the server holds one float64 sum
+of the shared layers, not one copy per client; the strategy owns the aggregation's threads
+(:meth:`FedAvg.close` stops them).
+:class:`FitSettings` are the arguments FedAvg, ClusteredFedAvg and KCFed share.
 
 Against valid but harmful updates (:mod:`kcfed.server.strategy.aggregate`): ``aggregator`` =
 ``median`` or ``trimmed_mean`` replaces the weighted mean by a coordinate-wise robust statistic
@@ -24,13 +27,12 @@ All but ``clip_norm`` need every delta of the round at once: the strategy then s
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from kcfed.server.strategy.aggregate import (
-    WeightedMeanAccumulator,
-    apply_delta,
     clip_by_norm,
     coordinate_median,
     l2_norm,
@@ -49,6 +51,7 @@ from kcfed.server.strategy.base import (
     TaskIns,
     weighted_metrics,
 )
+from kcfed.server.strategy.fused import BlockPool, FusedMeanAccumulator, apply_delta
 
 SHARE_ALIASES: dict[str, tuple[str, ...]] = {
     "all": (),
@@ -66,6 +69,7 @@ __all__ = [
     "AGGREGATORS",
     "SHARE_ALIASES",
     "FedAvg",
+    "FitSettings",
     "build_fit_config",
     "parse_share",
     "shared_names",
@@ -101,6 +105,88 @@ def parse_share(share: str | Sequence[str]) -> tuple[str, ...]:
     return parts
 
 
+@dataclass(frozen=True)
+class FitSettings:
+    """The arguments FedAvg, ClusteredFedAvg and KCFed share, checked and normalised.
+
+    Build them with :meth:`of` from the strategies' own keyword arguments (which stay explicit in
+    each constructor, so ``--strategy-arg`` can check them against its signature).
+
+    Attributes:
+        server_lr: the server's step on the averaged delta (1.0 = plain FedAvg).
+        share: the name prefixes of the federated layers (``()``: all), from :func:`parse_share`.
+        evaluate_every: federated evaluation of the global model(s) every k rounds (0: never).
+        fit_config: the config sent with every fit (``fit_config`` plus ``local_epochs``,
+            ``lr``, ``batch_size`` where given, by :func:`build_fit_config`).
+        seed: seeds the strategy's generators, with the round or the cluster index.
+    """
+
+    server_lr: float = 1.0
+    share: tuple[str, ...] = ()
+    evaluate_every: int = 1
+    fit_config: Mapping[str, Scalar] = field(default_factory=dict)
+    seed: int = 0
+
+    @classmethod
+    def of(
+        cls,
+        *,
+        server_lr: float = 1.0,
+        share: str | Sequence[str] = "all",
+        evaluate_every: int = 1,
+        local_epochs: int | None = None,
+        lr: float | None = None,
+        batch_size: int | None = None,
+        fit_config: Mapping[str, Scalar] | None = None,
+        seed: int = 0,
+    ) -> FitSettings:
+        """The settings of a strategy's keyword arguments; ``ValueError`` names a bad one."""
+        if not server_lr > 0:
+            raise ValueError(f"server_lr must be > 0, got {server_lr}")
+        if evaluate_every < 0:
+            raise ValueError(f"evaluate_every must be >= 0, got {evaluate_every}")
+        return cls(
+            server_lr=float(server_lr),
+            share=parse_share(share),
+            evaluate_every=int(evaluate_every),
+            fit_config=build_fit_config(
+                fit_config, local_epochs=local_epochs, lr=lr, batch_size=batch_size
+            ),
+            seed=int(seed),
+        )
+
+    def evaluates(self, server_round: int) -> bool:
+        """Whether ``server_round`` is a federated evaluation round."""
+        return self.evaluate_every > 0 and server_round % self.evaluate_every == 0
+
+
+class SettingsAttributes:
+    """A strategy's :class:`FitSettings` (``self.settings``) as read-only attributes:
+    ``strategy.server_lr`` and so on."""
+
+    settings: FitSettings
+
+    @property
+    def server_lr(self) -> float:
+        return self.settings.server_lr
+
+    @property
+    def share(self) -> tuple[str, ...]:
+        return self.settings.share
+
+    @property
+    def evaluate_every(self) -> int:
+        return self.settings.evaluate_every
+
+    @property
+    def fit_config(self) -> Mapping[str, Scalar]:
+        return self.settings.fit_config
+
+    @property
+    def seed(self) -> int:
+        return self.settings.seed
+
+
 def shared_names(names: Sequence[str], prefixes: tuple[str, ...]) -> list[str]:
     """The names that start with one of ``prefixes`` (all names when ``prefixes`` is empty)."""
     if not prefixes:
@@ -108,7 +194,7 @@ def shared_names(names: Sequence[str], prefixes: tuple[str, ...]) -> list[str]:
     return [n for n in names if any(n.startswith(p) for p in prefixes)]
 
 
-class FedAvg(Strategy):
+class FedAvg(SettingsAttributes, Strategy):
     """Weighted federated averaging of deltas with a server learning rate.
 
     Args:
@@ -121,6 +207,9 @@ class FedAvg(Strategy):
         evaluate_every: federated evaluation of the global model every k rounds (0: never).
         local_epochs, lr, batch_size: passed to clients in the fit config when given.
         fit_config: more config values sent with every fit.
+        (``server_lr``, ``share``, ``evaluate_every``, ``local_epochs``, ``lr``,
+        ``batch_size``, ``fit_config`` and ``seed`` become :attr:`settings`, a
+        :class:`FitSettings`.)
         aggregator: ``mean`` (weighted by ``num_examples``, streaming), ``median`` or
             ``trimmed_mean`` (coordinate-wise, unweighted, not streaming).
         trim_fraction: for ``trimmed_mean``, the fraction cut at each end per coordinate.
@@ -153,16 +242,17 @@ class FedAvg(Strategy):
         clip_norm: float | None = None,
         max_norm_ratio: float | None = None,
     ) -> None:
-        if not server_lr > 0:
-            raise ValueError(f"server_lr must be > 0, got {server_lr}")
+        self.settings = FitSettings.of(
+            server_lr=server_lr, share=share, evaluate_every=evaluate_every,
+            local_epochs=local_epochs, lr=lr, batch_size=batch_size, fit_config=fit_config,
+            seed=seed,
+        )
         if not 0 < fraction_fit <= 1:
             raise ValueError(f"fraction_fit must be in (0, 1], got {fraction_fit}")
         if not 0 < fraction_evaluate <= 1:
             raise ValueError(f"fraction_evaluate must be in (0, 1], got {fraction_evaluate}")
         if min_fit_clients < 1:
             raise ValueError(f"min_fit_clients must be >= 1, got {min_fit_clients}")
-        if evaluate_every < 0:
-            raise ValueError(f"evaluate_every must be >= 0, got {evaluate_every}")
         if aggregator not in AGGREGATORS:
             raise ValueError(
                 f"aggregator must be one of {', '.join(AGGREGATORS)}, got {aggregator!r}"
@@ -180,25 +270,27 @@ class FedAvg(Strategy):
         # the weighted mean of (clipped) deltas streams; the robust rules need every delta
         self.streaming = aggregator == "mean" and max_norm_ratio is None
         self._clipped = 0
-        self.server_lr = float(server_lr)
-        self.share = parse_share(share)
         self.fraction_fit = float(fraction_fit)
         self.fraction_evaluate = float(fraction_evaluate)
         self.min_fit_clients = int(min_fit_clients)
-        self.evaluate_every = int(evaluate_every)
-        self.seed = int(seed)
         self.model_name = model_name
-        self.fit_config = build_fit_config(
-            fit_config, local_epochs=local_epochs, lr=lr, batch_size=batch_size
-        )
         self.parameters: Arrays | None = (
             {k: np.array(v) for k, v in initial_parameters.items()}
             if initial_parameters is not None
             else None
         )
-        self._acc = WeightedMeanAccumulator()
+        self._pool = BlockPool()  # the aggregation's threads, started on first use
+        self._acc = self._accumulator()
+
+    def close(self) -> None:
+        """Stop the aggregation's threads."""
+        self._pool.close()
 
     # -- helpers ---------------------------------------------------------------------------
+    def _accumulator(self) -> FusedMeanAccumulator:
+        """A round's accumulator (alone in its round: a kept-bytes budget of its own)."""
+        return FusedMeanAccumulator(self._pool)
+
     def _shared(self) -> Arrays:
         assert self.parameters is not None, "parameters not initialised"
         return select(self.parameters, shared_names(list(self.parameters), self.share))
@@ -224,7 +316,7 @@ class FedAvg(Strategy):
         chosen = self._sample(server_round, clients, self.fraction_fit)
         if not chosen:
             return []
-        self._acc = WeightedMeanAccumulator()
+        self._acc = self._accumulator()
         self._clipped = 0
         cfg = {**self.fit_config, "server_round": server_round}
         return [TaskIns("fit", tuple(chosen), {self.model_name: self._shared()}, cfg)]
@@ -262,7 +354,7 @@ class FedAvg(Strategy):
         metrics["num_failures"] = len(failures)
         new: Arrays | None = None
         if self.streaming:
-            acc, self._acc = self._acc, WeightedMeanAccumulator()
+            acc, self._acc = self._acc, self._accumulator()
             if acc.count:  # mean and update in one pass: apply_delta(params, acc.mean(), lr)
                 assert self.parameters is not None
                 new = acc.apply_mean(self.parameters, self.server_lr)
@@ -279,8 +371,7 @@ class FedAvg(Strategy):
         return metrics
 
     def configure_evaluate(self, server_round: int, clients: Sequence[str]) -> list[TaskIns]:
-        due = self.evaluate_every > 0 and server_round % self.evaluate_every == 0
-        if not due or self.parameters is None:
+        if not self.settings.evaluates(server_round) or self.parameters is None:
             return []
         chosen = self._sample(server_round, clients, self.fraction_evaluate)
         if not chosen:

@@ -67,7 +67,8 @@ class KCFed(ClusteredFedAvg):
         scm_split: the client data the SCM probe tests base models on: ``train`` (the
             default), ``test`` or ``all`` (both).
         server_lr, share, evaluate_every, local_epochs, lr, batch_size, fit_config, seed: as
-            in :class:`~kcfed.server.strategy.fedavg.FedAvg`.
+            in :class:`~kcfed.server.strategy.fedavg.FedAvg` (:attr:`settings`, a
+            :class:`~kcfed.server.strategy.fedavg.FitSettings`).
     """
 
     name = "kcfed"
