@@ -101,7 +101,7 @@ def demo(
     if not all(ok for ok, _ in res.checks):
         typer.echo("this run does not show the whole story"
                    + (": --quick is too small for it; run without --quick" if quick else
-                      "; see docs/RESULTS.md for what decides it"))
+                      "; docs/simulator.md (how decidable SCM is at demo size) says why"))
     if res.new_base_models:
         typer.echo(f"knowledge accumulation: new base models {', '.join(res.new_base_models)}"
                    f" in {out / 'registry'}")
