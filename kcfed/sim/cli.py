@@ -82,7 +82,13 @@ def generate(
     test_pool: Annotated[int | None, typer.Option(
         help="Runs per state held out as the task's test pool [default: runs // 3].")] = None,
     seed: SeedOpt = 0,
-    fmt: Annotated[str, typer.Option("--format", help="npz or csv.")] = "npz",
+    fmt: Annotated[str, typer.Option(
+        "--format", help="npz or csv (factory folders), or rosbag (a ROS 2 bag of /joint_states"
+        " and a labels.csv per factory, for kcfed-data import).")] = "npz",
+    bag_rate: Annotated[float, typer.Option(
+        min=1.0, help="--format rosbag: the rate /joint_states is recorded at, Hz.")] = 250.0,
+    bag_storage: Annotated[str, typer.Option(
+        help="--format rosbag: the bag's storage, mcap or sqlite3.")] = "mcap",
     workers: WorkersOpt = 1,
     param: ParamOpt = None,
     cache: Annotated[bool, typer.Option(
@@ -92,13 +98,16 @@ def generate(
     = False,
 ) -> None:
     """Simulate runs and write one factory data folder per (task, copy)."""
+    from kcfed.errors import KcfedError
     from kcfed.sim.generate import generate as run_generate
     from kcfed.sim.plot import plot_states
 
     params = parse_params(param)
     names = _tasks(tasks)
-    if fmt not in ("npz", "csv"):
-        raise typer.BadParameter("must be npz or csv", param_hint="--format")
+    if fmt not in ("npz", "csv", "rosbag"):
+        raise typer.BadParameter("must be npz, csv or rosbag", param_hint="--format")
+    if bag_storage not in ("mcap", "sqlite3"):
+        raise typer.BadParameter("must be mcap or sqlite3", param_hint="--bag-storage")
     with _progress_bar() as bar:
         job = bar.add_task("simulating", total=None)
         try:
@@ -106,9 +115,10 @@ def generate(
                 out, names, runs=runs, copies=copies, train_runs=train_runs,
                 test_runs=test_runs, test_pool=test_pool, seed=seed, params=params,
                 fmt=fmt,  # type: ignore[arg-type]
-                workers=workers, use_cache=cache,
+                workers=workers, use_cache=cache, bag_rate_hz=bag_rate,
+                bag_storage=bag_storage,  # type: ignore[arg-type]
                 progress=lambda done, total: bar.update(job, completed=done, total=total))
-        except (ValueError, FileExistsError) as exc:
+        except (ValueError, FileExistsError, KcfedError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2) from exc
     for folder in folders:

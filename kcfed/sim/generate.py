@@ -46,6 +46,7 @@ __all__ = [
     "plan_factories",
     "simulate_runs",
     "write_factory",
+    "write_factory_bag",
 ]
 
 CACHE_DIR_NAME = ".cache"
@@ -314,6 +315,31 @@ def write_factory(
     return root
 
 
+def write_factory_bag(
+    folder: str | os.PathLike[str],
+    plan: FactoryPlan,
+    store: RunStore,
+    *,
+    seed: int,
+    rate_hz: float = 250.0,
+    storage: Literal["mcap", "sqlite3"] = "mcap",
+) -> Path:
+    """Write one factory's runs as a robot would record them: one ROS 2 bag of
+    ``/joint_states`` and a ``labels.csv`` of its time spans (:mod:`kcfed.sim.bag`), the runs in
+    an order shuffled by ``(seed, task, copy)`` as the states of a shift come."""
+    from kcfed.sim.bag import write_recording
+
+    runs = [(split, s, store[(plan.task, s)][r])
+            for split, chosen in (("train", plan.train), ("test", plan.test))
+            for s in STATES for r in chosen[s]]
+    rng = np.random.default_rng([seed, zlib.crc32(plan.task.encode()), plan.copy, 13])
+    runs = [runs[i] for i in rng.permutation(len(runs))]
+    return write_recording(folder, runs, rate_hz=rate_hz, storage=storage,
+                           seed=seed * 1000 + plan.copy,
+                           meta={"source": SOURCE, "task": plan.task, "copy": plan.copy,
+                                 "seed": seed})
+
+
 def generate(
     out: str | os.PathLike[str],
     tasks: Sequence[str],
@@ -325,20 +351,23 @@ def generate(
     test_pool: int | None = None,
     seed: int = 0,
     params: SimParams | None = None,
-    fmt: Literal["npz", "csv"] = "npz",
+    fmt: Literal["npz", "csv", "rosbag"] = "npz",
     workers: int = 1,
     use_cache: bool = True,
     progress: Progress | None = None,
+    bag_rate_hz: float = 250.0,
+    bag_storage: Literal["mcap", "sqlite3"] = "mcap",
 ) -> list[Path]:
     """Simulate (or read from the cache) and write ``copies`` factory folders per task.
 
     ``test_pool`` (default ``runs // 3``) runs per state are held out for testing;
     ``train_runs`` is one count for all copies or one per copy (:func:`plan_factories`). Returns
-    the factory folders, ``<out>/<task>-<letter>``.
+    the factory folders, ``<out>/<task>-<letter>``. With ``fmt="rosbag"`` each of those folders
+    holds a recording to import instead (:func:`write_factory_bag`).
     """
     params = params or SimParams()
-    if fmt not in ("npz", "csv"):
-        raise ValueError(f"fmt must be 'npz' or 'csv', got {fmt!r}")
+    if fmt not in ("npz", "csv", "rosbag"):
+        raise ValueError(f"fmt must be 'npz', 'csv' or 'rosbag', got {fmt!r}")
     pool = runs // 3 if test_pool is None else test_pool
     plans = [p for t in tasks for p in plan_factories(
         t, runs=runs, copies=copies, train_runs=train_runs, test_runs=test_runs,
@@ -346,5 +375,8 @@ def generate(
     cache = cache_root(out, params, seed) if use_cache else None
     store = simulate_runs(tasks, runs, params, seed, workers=workers, cache=cache,
                           progress=progress)
+    if fmt == "rosbag":
+        return [write_factory_bag(Path(out) / p.name, p, store, seed=seed, rate_hz=bag_rate_hz,
+                                  storage=bag_storage) for p in plans]
     return [write_factory(Path(out) / p.name, p, store, params=params, seed=seed, fmt=fmt)
             for p in plans]
