@@ -25,12 +25,9 @@ from kcfed.protocol.codec import decode, encode
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.messages import ModelResult, Reply, Status, Task
 from kcfed.protocol.messages import all_finite as _all_finite
-from kcfed.protocol.transport import (
-    SHM_MIN_BYTES,
-    ShmPayloads,
-    ZenohClientTransport,
-    ZenohServerTransport,
-)
+from kcfed.protocol.shm import ShmPayloads
+from kcfed.protocol.transport import SHM_MIN_BYTES
+from kcfed.protocol.zenoh_transport import ZenohClientTransport, ZenohServerTransport
 
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:

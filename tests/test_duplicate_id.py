@@ -27,7 +27,7 @@ from kcfed.protocol.messages import (
     Task,
     Welcome,
 )
-from kcfed.protocol.transport import Event
+from kcfed.protocol.transport import ClientTransport, Event
 from kcfed.server import FedAvg, MemoryTransport, RoundEngine
 
 I1, I2, I3 = "1111aaaa1111aaaa", "2222bbbb2222bbbb", "3333cccc3333cccc"
@@ -121,7 +121,7 @@ def test_a_restarted_client_and_a_reconnecting_one_are_welcomed() -> None:
     assert eng2.fits_ok == 1
 
 
-class Feed:
+class Feed(ClientTransport):
     """A client transport fed by hand: what the server would send, in order."""
 
     def __init__(self, messages: list[Any]) -> None:

@@ -309,8 +309,9 @@ def test_the_transport_checks_reply_arrays_for_nan_as_it_decodes() -> None:
     """Off the engine's thread: the decode step names the first bad array; the engine trusts
     it (and checks by itself when an event comes unchecked, as from the in-memory transport)."""
     from kcfed.protocol import Keys
+    from kcfed.protocol.inbox import Inbox
     from kcfed.protocol.messages import first_nonfinite
-    from kcfed.protocol.transport import Inbox, _decode_event
+    from kcfed.protocol.zenoh_transport import _decode_event
 
     keys = Keys("f")
     task = Task(task_id="t", server_round=1, op="fit", timeout_s=9,

@@ -1,11 +1,12 @@
-"""The transports' bounded inbox (``kcfed.protocol.transport.Inbox``), without a network."""
+"""The transports' bounded inbox (``kcfed.protocol.inbox.Inbox``), without a network."""
 
 from __future__ import annotations
 
 import threading
 import time
 
-from kcfed.protocol.transport import INBOX_MIN_BYTES, Event, Inbox
+from kcfed.protocol.inbox import INBOX_MIN_BYTES, Inbox
+from kcfed.protocol.transport import Event
 
 MB = 1 << 20
 

@@ -15,16 +15,12 @@ import pytest
 from kcfed.errors import DecodeError
 from kcfed.protocol import lane as L  # noqa: N812
 from kcfed.protocol.codec import encode
+from kcfed.protocol.inbox import Inbox
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.messages import Hello, ModelResult, Reply, Task, Welcome
-from kcfed.protocol.transport import (
-    SHM_MIN_BYTES,
-    Inbox,
-    Prepared,
-    ShmPayloads,
-    _decode_event,
-    _Lanes,
-)
+from kcfed.protocol.shm import Prepared, ShmPayloads
+from kcfed.protocol.transport import SHM_MIN_BYTES
+from kcfed.protocol.zenoh_transport import _decode_event, _Lanes
 
 
 @pytest.fixture
@@ -259,7 +255,7 @@ def test_any_failure_to_map_a_lane_file_is_a_rejection(lane: L.Lane, tmp_path: P
 
 
 def test_a_client_reuses_a_reply_slot_two_large_replies_later(lane: L.Lane) -> None:
-    from kcfed.protocol.transport import ZenohClientTransport
+    from kcfed.protocol.zenoh_transport import ZenohClientTransport
 
     t = object.__new__(ZenohClientTransport)  # its lane end only, no zenoh session
     t.lane, t._lanes, t._slot = lane, _Lanes(copy=False), None

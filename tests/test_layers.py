@@ -47,9 +47,12 @@ FRESH: dict[str, tuple[set[str], set[str]]] = {
     "kcfed.errors": ({"errors"}, set()),
     "kcfed.protocol": (set(), set()),
     "kcfed.protocol.codec": ({"protocol", "errors", "buffers"}, set()),
-    "kcfed.protocol.transport": ({"protocol", "errors", "buffers"}, {"zenoh"}),
+    "kcfed.protocol.transport": ({"protocol", "errors", "buffers"}, set()),
+    "kcfed.protocol.zenoh_transport": ({"protocol", "errors", "buffers"}, {"zenoh"}),
     "kcfed.server": ({"server"}, set()),
     "kcfed.server.strategy": ({"server", "server.strategy", "errors", "buffers"}, set()),
+    "kcfed.server.engine": ({"server", "server.strategy", "protocol"} | UTILITIES, set()),
+    "kcfed.server.memory": ({"server", "protocol", "errors", "buffers"}, set()),
     "kcfed.server.app": ({"server", "server.strategy", "protocol"} | UTILITIES, {"zenoh"}),
     "kcfed.data": ({"data", "errors", "atomic"}, set()),
     "kcfed.nn": ({"nn", "data", "errors", "atomic"}, {"torch"}),
@@ -65,7 +68,8 @@ FRESH: dict[str, tuple[set[str], set[str]]] = {
     "kcfed.sim.cli": (set(), set()),
 }
 """What a ``from kcfed.x import name`` costs: ``kcfed.server.strategy`` is numpy only (no zenoh,
-no engine), ``kcfed.client.app`` loads zenoh when ``run_client`` is called, not at import;
+no engine), the transport interfaces and the round engine load no zenoh (only the zenoh
+transports do), ``kcfed.client.app`` loads zenoh when ``run_client`` is called, not at import;
 ``kcfed-sim --help`` needs no pybullet."""
 
 _LOADED = (

@@ -321,7 +321,7 @@ def test_encode_parts_cover_the_frame_of_encode_bit_for_bit() -> None:
 
 def test_shared_memory_message_gives_the_frame_of_encode() -> None:
     from kcfed.buffers import empty_backed
-    from kcfed.protocol.transport import Prepared, ShmPayloads
+    from kcfed.protocol.shm import Prepared, ShmPayloads
 
     big = empty_backed((600_000,), np.float32)
     big[...] = np.arange(big.size, dtype=np.float32)

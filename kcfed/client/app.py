@@ -69,7 +69,7 @@ def run_client(
     buffers for the next round (:func:`kcfed.malloc.tune`).
     """
     from kcfed.protocol.link import NO_SHM, build_config, open_session
-    from kcfed.protocol.transport import ZenohClientTransport
+    from kcfed.protocol.zenoh_transport import ZenohClientTransport
 
     check_id(client_id)
     malloc.tune()

@@ -267,10 +267,11 @@ class ClientLoop:
         self._warn(reason, msg, *args)
 
     def _hello(self) -> None:
-        offer = getattr(self.transport, "lane_offer", None)
+        offer = self.transport.lane_offer()
         msg = Hello(
             client_id=self.client_id, properties=self.properties, software=f"kcfed {__version__}",
-            instance=self.instance, **(offer() if callable(offer) else {}),
+            instance=self.instance, lane=offer.get("lane", ""),
+            lane_token=offer.get("lane_token", ""),
         )
         self.transport.send_hello(encode(msg))
 
@@ -319,8 +320,8 @@ class ClientLoop:
                 self._reject(ev.reason, "rejected a message on %s (%s): %s", ev.key, ev.reason,
                              ev.detail)
             elif ev.kind == "message":
-                status_key = getattr(getattr(self.transport, "keys", None), "status", ev.key)
-                if isinstance(ev.message, Status) and ev.key and ev.key != status_key:
+                if (isinstance(ev.message, Status) and ev.key
+                        and not self.transport.is_status_key(ev.key)):
                     # only the server may publish on the status key (ACL); one on the task key
                     # is someone else's, and a forged "finished" would end this client
                     self._reject("wrong_key", "a status message on %s", ev.key)
@@ -355,9 +356,8 @@ class ClientLoop:
                 return False
             log.info("round %d: %s%s", msg.server_round, msg.op,
                      " (upload)" if msg.upload else " (hold)" if msg.hold_reply else "")
-            into = getattr(self.transport, "reply_buffer", None)
             self.transport.send_reply(self.held.answer(self.client, msg, self.client_id,
-                                                       into if callable(into) else None))
+                                                       self.transport.reply_buffer))
             if not msg.upload:
                 self.tasks_done += 1
         elif isinstance(msg, ErrorMsg) and msg.code == DUPLICATE_ID:

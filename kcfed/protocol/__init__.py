@@ -27,13 +27,8 @@ if TYPE_CHECKING:
         Welcome,
         check_id,
     )
-    from kcfed.protocol.transport import (
-        ClientTransport,
-        Event,
-        ServerTransport,
-        ZenohClientTransport,
-        ZenohServerTransport,
-    )
+    from kcfed.protocol.transport import ClientTransport, Event, ServerTransport
+    from kcfed.protocol.zenoh_transport import ZenohClientTransport, ZenohServerTransport
 
 __all__ = [
     "ALLOWED_DTYPES",
@@ -70,8 +65,6 @@ __getattr__, __dir__ = lazy_exports(__name__, {
         "ALLOWED_DTYPES", "MESSAGE_TYPES", "PROTOCOL_VERSION", "ErrorMsg", "Hello", "Message",
         "ModelResult", "Reply", "Status", "Task", "Welcome", "check_id",
     ),
-    "kcfed.protocol.transport": (
-        "ClientTransport", "Event", "ServerTransport", "ZenohClientTransport",
-        "ZenohServerTransport",
-    ),
+    "kcfed.protocol.transport": ("ClientTransport", "Event", "ServerTransport"),
+    "kcfed.protocol.zenoh_transport": ("ZenohClientTransport", "ZenohServerTransport"),
 })

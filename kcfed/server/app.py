@@ -12,7 +12,7 @@ from kcfed.errors import StateError
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
 from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
-from kcfed.protocol.transport import ZenohServerTransport
+from kcfed.protocol.zenoh_transport import ZenohServerTransport
 from kcfed.server.engine import NoFitError, RoundEngine
 from kcfed.server.registry import BaseModelRegistry
 from kcfed.server.state import ServerState

@@ -331,9 +331,8 @@ class RoundEngine:
                    detail)
 
     def _welcome(self, cid: str, *, new: bool) -> None:
-        lane_for = getattr(self.transport, "lane_for", None)
         msg = Welcome(client_id=cid, server_id=self.server_id, server_round=self.current_round,
-                      lane=lane_for(cid) if callable(lane_for) else "",
+                      lane=self.transport.lane_for(cid),
                       instance=self.claims.owner.get(cid, ""))
         self.transport.send(cid, encode(msg))
         if new:
@@ -370,9 +369,6 @@ class RoundEngine:
             self.claims.left(cid)
             self._refused = {r for r in self._refused if r[0] != cid}
             self._local.discard(cid)
-            forget = getattr(self.transport, "forget", None)
-            if callable(forget):
-                forget(cid)
             for key, p in list(self._pending.items()):
                 if p.client_id == cid:
                     self._fail(key, "disconnected", "its liveliness token went away", failures)
@@ -530,15 +526,9 @@ class RoundEngine:
         task_ids: list[str] = []
         groups: list[_Group] = []
         waiting: deque[tuple[int, str]] = deque()  # (group, client) not sent yet
-        prepare = getattr(self.transport, "prepare", None)
-        prepare_message = getattr(self.transport, "prepare_message", None)
 
         def payload_of(msg: Task) -> Any:  # once per group, however many clients receive it
-            if callable(prepare_message):  # straight into shared memory when it can
-                return prepare_message(msg)
-            frame = encode(msg)
-            # one copy into shared memory for the whole group, whenever its clients get it
-            return prepare(frame) if callable(prepare) else frame
+            return self.transport.prepare_message(msg)  # straight into shared memory if it can
 
         for t in tasks:
             task_id = f"r{server_round}-{t.op}-{uuid.uuid4().hex[:12]}"
@@ -561,18 +551,10 @@ class RoundEngine:
             size = sum(a.nbytes for m in msg.models.values() for a in m.values())
             groups.append(_Group(task_id, t, payload, sent, msg, size if t.op == "fit" else 0))
         limit = self.max_parallel or max(1, len(waiting))
-        send_many = getattr(self.transport, "send_many", None)
         unsent = Counter(g for g, _ in waiting)
         self._budget = self._inflight_budget(max((g.reply_bytes for g in groups), default=0))
         self._inflight = 0
         self._holding.clear()
-
-        def send(targets: list[str], payload: Any) -> None:
-            if callable(send_many):
-                send_many(targets, payload)
-            else:
-                for cid in targets:
-                    self.transport.send(cid, payload)
 
         def dispatch() -> None:
             by_group: dict[tuple[int, bool], list[str]] = {}
@@ -600,7 +582,7 @@ class RoundEngine:
                     if group.held_payload is None:  # the same task, asking to hold the answer
                         held = group.msg.model_copy(update={"hold_reply": True})
                         group.held_payload = payload_of(held)
-                send(targets, group.held_payload if hold else group.payload)
+                self.transport.send_many(targets, group.held_payload if hold else group.payload)
             for g in list(unsent):
                 if unsent[g] == 0:  # every client of the group has it: let its frames go
                     groups[g].payload = groups[g].held_payload = None
@@ -653,9 +635,7 @@ class RoundEngine:
         self._holding.clear()
         self._inflight = 0
         self._close_tasks(task_ids)
-        end_exchange = getattr(self.transport, "end_exchange", None)
-        if callable(end_exchange):  # lane slots of two exchanges ago may be rewritten now
-            end_exchange()
+        self.transport.end_exchange()  # lane slots of two exchanges ago may be rewritten now
         self._deadline = None
         self._phase = "aggregating"
         self._notify()

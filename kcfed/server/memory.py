@@ -4,6 +4,8 @@ Clients are plain functions ``handler(task) -> Reply | bytes | None`` called syn
 engine sends them a task. Every message still goes through the real codec (encode, then decode),
 so the engine's validation is exercised exactly as over zenoh; a handler that returns ``None``
 never answers (a timeout), one that returns ``bytes`` sends those raw bytes (a malformed message).
+It keeps the base class's defaults for the optional methods (encode a message once, send it to
+each client in turn, no lanes), so the engine runs the same code as over zenoh.
 """
 
 from __future__ import annotations
@@ -16,14 +18,14 @@ from kcfed.errors import ProtocolError
 from kcfed.protocol.codec import decode, encode, peek_kind
 from kcfed.protocol.keys import Keys
 from kcfed.protocol.messages import Hello, Reply, Task
-from kcfed.protocol.transport import Event
+from kcfed.protocol.transport import Event, ServerTransport
 
 Handler = Callable[[Task], "Reply | bytes | bytearray | None"]
 
 __all__ = ["MemoryTransport"]
 
 
-class MemoryTransport:
+class MemoryTransport(ServerTransport):
     """Server-side transport whose clients live in the same process."""
 
     def __init__(self, keys: Keys | None = None) -> None:
