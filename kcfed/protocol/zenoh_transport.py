@@ -1,10 +1,10 @@
 """The zenoh transports: :class:`ZenohServerTransport` and :class:`ZenohClientTransport`.
 
 They declare everything on a session they are given (they never open one) and undeclare it on
-``close``. Their zenoh callbacks only decode and enqueue (into an :class:`~kcfed.protocol.inbox.
-Inbox`); the work happens on the caller's thread. Publishers carrying models use
-``CongestionControl.BLOCK`` and ``Reliability.RELIABLE``: zenoh's default (DROP) silently loses
-large messages.
+``close``. Their zenoh callbacks only decode and enqueue (into an
+:class:`~kcfed.protocol.inbox.Inbox`); the work happens on the caller's thread. Publishers
+carrying models use ``CongestionControl.BLOCK`` and ``Reliability.RELIABLE``: zenoh's default
+(DROP) silently loses large messages.
 
 Large frames go from zenoh shared memory, or by lane ref to a peer on the same host
 (:mod:`kcfed.protocol.shm`, :mod:`kcfed.protocol.lane`). Receivers copy the payload out at once
