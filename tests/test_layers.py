@@ -49,6 +49,7 @@ FRESH: dict[str, tuple[set[str], set[str]]] = {
     "kcfed.protocol.codec": ({"protocol", "errors", "buffers"}, set()),
     "kcfed.protocol.transport": ({"protocol", "errors", "buffers"}, set()),
     "kcfed.protocol.zenoh_transport": ({"protocol", "errors", "buffers"}, {"zenoh"}),
+    "kcfed.protocol.ros2": ({"protocol", "errors"}, set()),
     "kcfed.server": ({"server"}, set()),
     "kcfed.server.strategy": ({"server", "server.strategy", "errors", "buffers"}, set()),
     "kcfed.server.engine": ({"server", "server.strategy", "protocol"} | UTILITIES, set()),
