@@ -35,8 +35,8 @@ def layer(module: str) -> str:
     parts = module.split(".")[1:]
     if not parts:
         return "kcfed"
-    if parts[:2] == ["server", "strategy"]:
-        return "server.strategy"
+    if parts[:2] in (["server", "strategy"], ["data", "cli"]):
+        return ".".join(parts[:2])
     return parts[0]
 
 
@@ -52,6 +52,8 @@ FRESH: dict[str, tuple[set[str], set[str]]] = {
     "kcfed.server.strategy": ({"server", "server.strategy", "errors", "buffers"}, set()),
     "kcfed.server.app": ({"server", "server.strategy", "protocol"} | UTILITIES, {"zenoh"}),
     "kcfed.data": ({"data", "errors", "atomic"}, set()),
+    "kcfed.data.importers": ({"data", "errors", "atomic"}, set()),
+    "kcfed.data.cli": ({"data", "cli", "errors", "atomic"}, set()),
     "kcfed.nn": ({"nn", "data", "errors", "atomic"}, {"torch"}),
     "kcfed.client": ({"client"}, set()),
     "kcfed.client.api": ({"client", "buffers"}, set()),
@@ -100,6 +102,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     **{u: set(UTILITIES) for u in UTILITIES},
     "protocol": {"errors", "buffers", "_lazy"},
     "data": {"errors", "atomic"},
+    "data.cli": {"data", "cli"} | UTILITIES,
     "nn": {"data", "errors", "atomic"},
     "server.strategy": {"errors", "buffers"},
     "server": {"server.strategy", "protocol", "cli"} | UTILITIES,
