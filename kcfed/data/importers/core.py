@@ -150,16 +150,21 @@ def select_joints(
                 f"choose six with --joints NAME,...; joints found: {listed}"
             )
         return tuple(ur[k][0] for k in UR_JOINTS), "ur"
-    numbered = [(n, p) for n in names if (p := _numbered(n)) is not None]
-    prefixes = {p[0] for _, p in numbered}
-    if len(numbered) == NUM_JOINTS and len(prefixes) == 1:
-        ordered = sorted(numbered, key=lambda item: item[1][1])
-        nums = [p[1] for _, p in ordered]
-        if nums == list(range(nums[0], nums[0] + NUM_JOINTS)):
-            return tuple(n for n, _ in ordered), "numbered"
-    if len(numbered) > NUM_JOINTS:
+    groups: dict[str, list[tuple[int, str]]] = {}
+    for n in names:
+        if (p := _numbered(n)) is not None:
+            groups.setdefault(p[0], []).append((p[1], n))
+    runs_of_six = []
+    for members in groups.values():
+        nums = sorted(k for k, _ in members)
+        if len(members) == NUM_JOINTS and nums == list(range(nums[0], nums[0] + NUM_JOINTS)):
+            runs_of_six.append(tuple(n for _, n in sorted(members)))
+    if len(runs_of_six) == 1:
+        return runs_of_six[0], "numbered"
+    big = max(groups.values(), key=len, default=[])
+    if len(big) > NUM_JOINTS:
         raise DataError(
-            f"{where}: {len(numbered)} numbered joints, the format takes {NUM_JOINTS} "
+            f"{where}: {len(big)} numbered joints, the format takes {NUM_JOINTS} "
             f"(q1..q6 of a 6-axis arm): choose them with --joints NAME,...; joints found: {listed}"
         )
     raise DataError(
