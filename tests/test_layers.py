@@ -107,7 +107,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     **{u: set(UTILITIES) for u in UTILITIES},
     "protocol": {"errors", "buffers", "_lazy"},
     "data": {"errors", "atomic"},
-    "data.cli": {"data", "cli"} | UTILITIES,
+    "data.cli": {"data", "cli", "protocol"} | UTILITIES,
     "nn": {"data", "errors", "atomic"},
     "server.strategy": {"errors", "buffers"},
     "server": {"server.strategy", "protocol", "cli"} | UTILITIES,

@@ -7,17 +7,26 @@
     kcfed-data import trace.csv --map columns.toml --labels labels.csv --out ./factory3
     kcfed-data check ./factory3
     kcfed-data show ./factory3 normal/shift-0612_3fa2b1c9_12500-40000ms.npz --out run.png
+    kcfed-data record --ros2-topic /joint_states --out ./factory3 --label-from keyboard
 """
 
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from kcfed.cli.common import fail, run_app, setup_logging, user_errors
+from kcfed.cli.common import (
+    check_endpoints,
+    fail,
+    run_app,
+    setup_logging,
+    terminate_as_interrupt,
+    user_errors,
+)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   rich_markup_mode=None,  # plain help: rich markup would drop "[default: ...]"
@@ -158,6 +167,179 @@ def _plot_run(data: object, rate: float, out: Path, *, title: str) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)
+
+
+RMW_ZENOHD = "tcp/127.0.0.1:7447"
+"""Where ``rmw_zenohd`` (the ROS 2 zenoh router) listens by default."""
+
+
+@app.command()
+def record(
+    out: Annotated[Path, typer.Option(help="The factory folder to write runs into.")],
+    ros2_topic: Annotated[str, typer.Option(
+        help="The sensor_msgs/msg/JointState topic the robot publishes.")] = "/joint_states",
+    label_from: Annotated[str, typer.Option(
+        help="keyboard (type a state and Enter to start a run, Enter to end it) or a ROS 2"
+        " std_msgs/msg/String topic carrying the state, or 'stop'.")] = "keyboard",
+    domain_id: Annotated[int | None, typer.Option(
+        min=0, max=232, help="ROS 2 domain id [default: $ROS_DOMAIN_ID, else 0].")] = None,
+    connect: Annotated[list[str] | None, typer.Option(
+        "--connect", "-e", help=f"Zenoh endpoint of the robot's router [default: {RMW_ZENOHD},"
+        " rmw_zenohd's].")] = None,
+    mode: Annotated[str, typer.Option(
+        "--mode", "-m", help="Zenoh mode: client or peer.")] = "client",
+    config: Annotated[Path | None, typer.Option(
+        "--config", "-c", help="A zenoh JSON5 config file (the flags override it).")] = None,
+    joints: Annotated[str | None, typer.Option(
+        help="The six joints q1..q6 by name, in order: NAME,NAME,...")] = None,
+    effort_unit: Annotated[str, typer.Option(
+        help="Efforts: auto (A for UR joint names, else N·m), Nm or A.")] = "auto",
+    torque_constant: Annotated[str | None, typer.Option(
+        help="Efforts in amperes: each joint's torque constant in N·m/A, K1,...,K6.")] = None,
+    max_gap: Annotated[float, typer.Option(
+        min=0.0, help="Longest gap between samples allowed inside a run, seconds.")] = 0.1,
+    log_level: Annotated[str, typer.Option(help="DEBUG, INFO, WARNING or ERROR.")] = "INFO",
+) -> None:
+    """Record runs live from a ROS 2 robot on zenoh (rmw_zenoh), labelled as they happen."""
+    setup_logging(log_level)
+    if mode not in ("client", "peer"):
+        fail(f"--mode {mode!r}: use client or peer")
+    if effort_unit.lower() not in ("auto", "nm", "n·m", "a"):
+        fail(f"--effort-unit {effort_unit!r}: use auto, Nm or A")
+    if domain_id is None:
+        env = os.environ.get("ROS_DOMAIN_ID", "0").strip() or "0"
+        if not env.isdigit() or int(env) > 232:
+            fail(f"ROS_DOMAIN_ID={env!r}: a domain id is 0-232 (or give --domain-id)")
+        domain_id = int(env)
+    endpoints = check_endpoints(connect or [RMW_ZENOHD], "--connect")
+    unit = "auto" if effort_unit.lower() == "auto" else effort_unit
+    with user_errors():
+        terminate_as_interrupt()
+        _capture(out, topic=ros2_topic, label_from=label_from, domain_id=domain_id,
+                 connect=endpoints, mode=mode, config_file=config, joints=_joints(joints),
+                 effort_unit=unit, torque_constant=_constants(torque_constant), max_gap=max_gap)
+
+
+def _capture(
+    out: Path, *, topic: str, label_from: str, domain_id: int, connect: list[str], mode: str,
+    config_file: Path | None, joints: tuple[str, ...] | None, effort_unit: str,
+    torque_constant: tuple[float, ...] | None, max_gap: float,
+) -> None:
+    """``record``'s loop: zenoh callbacks decode and queue, this thread labels and writes."""
+    import queue
+    import sys
+    import threading
+    import time
+
+    from kcfed.data.importers.core import effort_unit as parse_unit
+    from kcfed.data.importers.core import is_ur_layout, select_joints
+    from kcfed.data.importers.live import LiveRecorder, parse_label
+    from kcfed.errors import DataError
+    from kcfed.protocol import ros2
+    from kcfed.protocol.link import build_config, open_session
+
+    try:
+        sample_key = ros2.subscription_key(topic, domain_id=domain_id)
+        label_key = (None if label_from == "keyboard"
+                     else ros2.subscription_key(label_from, ros2.STRING, domain_id=domain_id))
+    except ValueError as exc:
+        fail(str(exc))
+    events: queue.Queue[tuple[str, object]] = queue.Queue(maxsize=200_000)
+    counts = {"bad": 0, "dropped": 0}
+
+    def put(kind: str, item: object) -> None:
+        try:
+            events.put_nowait((kind, item))
+        except queue.Full:  # the writer fell behind by minutes: count, never block zenoh
+            counts["dropped"] += 1
+
+    def on_sample(sample: object) -> None:
+        try:
+            msg = ros2.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        except ValueError:
+            counts["bad"] += 1
+            return
+        ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        put("sample", ((ns * 1e-9) if ns > 0 else time.time(), list(msg.name),
+                       msg.position, msg.effort))
+
+    def on_label(sample: object) -> None:
+        try:
+            msg = ros2.decode(sample.payload.to_bytes(), ros2.STRING)  # type: ignore[attr-defined]
+        except ValueError:
+            counts["bad"] += 1
+            return
+        put("label", str(msg.data))
+
+    def keyboard() -> None:
+        for line in sys.stdin:
+            put("label", line)
+        put("eof", None)
+
+    conf = build_config(mode=mode, connect=connect, config_file=config_file,
+                        connect_timeout_s=10.0)
+    session = open_session(conf, what=f"the robot's zenoh network at {', '.join(connect)}")
+    rec: LiveRecorder | None = None
+    unit = effort_unit
+    try:
+        session.declare_subscriber(sample_key, on_sample)
+        if label_key is not None:
+            session.declare_subscriber(label_key, on_label)
+        else:
+            threading.Thread(target=keyboard, name="kcfed-keyboard", daemon=True).start()
+        how = ("type a state (normal, tilt, repeated, missing) and Enter to start a run, Enter"
+               " to end it" if label_key is None else f"labels from {label_from}")
+        typer.echo(f"recording {topic} (zenoh key {sample_key}) into {out}; {how}; Ctrl-C to"
+                   " stop", err=True)
+        while True:
+            try:
+                kind, item = events.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if kind == "eof":
+                break
+            if kind == "sample":
+                if rec is None:
+                    names = list(item[1])  # type: ignore[index]
+                    chosen, _ = select_joints(names, joints, f"{topic} (first message)")
+                    if unit == "auto":
+                        unit = "A" if is_ur_layout(chosen) else "N·m"
+                    unit = parse_unit(unit, "--effort-unit")
+                    if unit == "A" and torque_constant is None:
+                        raise DataError(
+                            f"{topic}: efforts of {', '.join(chosen)} are motor currents (A);"
+                            " give --torque-constant K1,...,K6 (N·m/A), or --effort-unit Nm if"
+                            " they are torques")
+                    rec = LiveRecorder(out, topic=topic, joints=chosen, effort_unit=unit,
+                                       torque_constant=torque_constant, max_gap=max_gap)
+                    typer.echo(f"first sample: joints {', '.join(chosen)}, effort in {unit}",
+                               err=True)
+                rec.add(item)  # type: ignore[arg-type]
+                continue
+            try:
+                label = parse_label(str(item))
+            except ValueError as exc:
+                typer.echo(f"warning: {exc}", err=True)
+                continue
+            if rec is None:
+                typer.echo(f"warning: no sample on {topic} yet; label {str(item).strip()!r}"
+                           " ignored", err=True)
+                continue
+            done = rec.start(label) if label is not None else rec.stop()
+            if done is not None:
+                typer.echo(f"{done.label}: {done.end - done.start:.2f} s ->"
+                           f" runs/{done.path}" if done.path else
+                           f"{done.label}: not written: {done.error}")
+            if label is not None:
+                typer.echo(f"{label}: recording", err=True)
+    finally:
+        if rec is not None and rec.recording:
+            rec.discard()
+        session.close()
+        written = sum(1 for r in rec.runs if r.path) if rec is not None else 0
+        typer.echo(f"{written} run(s) written to {out}"
+                   + (f"; {counts['bad']} message(s) not decodable" if counts["bad"] else "")
+                   + (f"; {counts['dropped']} dropped" if counts["dropped"] else ""), err=True)
 
 
 def main() -> None:

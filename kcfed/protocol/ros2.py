@@ -27,6 +27,7 @@ from kcfed.errors import KcfedError
 
 __all__ = [
     "JOINT_STATE",
+    "STRING",
     "dds_type_name",
     "decode",
     "encode",
@@ -37,6 +38,7 @@ __all__ = [
 ]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
+STRING = "std_msgs/msg/String"
 
 
 @cache
