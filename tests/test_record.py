@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -53,7 +54,7 @@ def test_a_label_line_starts_a_state_or_ends_the_run(text: str, want: str | None
 
 
 def test_an_unknown_label_names_the_choices() -> None:
-    with pytest.raises(ValueError, match="unknown label 'jammed'.*normal, tilt"):
+    with pytest.raises(ValueError, match=r"unknown label 'jammed'.*normal, tilt"):
         parse_label("jammed")
 
 
@@ -185,6 +186,12 @@ def _wait_for(read: object, text: str, timeout: float = 60.0) -> str:
     raise AssertionError(f"{text!r} not seen within {timeout:g} s; output:\n{read()}")  # type: ignore[operator]
 
 
+def _record(fed: Federation, port: int, out: Path, *flags: str) -> Any:
+    """``kcfed-data record`` into ``out``, connected to the robot's session."""
+    return fed.spawn("record", ["-m", "kcfed.data.cli", "record", "--out", str(out),
+                                "--connect", f"tcp/127.0.0.1:{port}", *flags])
+
+
 @pytest.fixture
 def robot() -> Iterator[tuple[Robot, int]]:
     port = free_port()
@@ -200,9 +207,7 @@ def test_record_from_a_label_topic_writes_each_run_and_stops_on_sigint(
 ) -> None:
     bot, port = robot
     fed = Federation(tmp_path)
-    proc = fed.spawn("record", [
-        "-m", "kcfed.data.cli", "record", "--out", str(tmp_path / "f"),
-        "--connect", f"tcp/127.0.0.1:{port}", "--label-from", "/assembly_state"])
+    proc = _record(fed, port, tmp_path / "f", "--label-from", "/assembly_state")
     try:
         with bot.idling():
             _wait_for(proc.output, "first sample: joints joint1, joint2")
@@ -263,10 +268,8 @@ def test_record_refuses_amperes_without_torque_constants(
 ) -> None:
     bot, port = robot
     fed = Federation(tmp_path)
-    proc = fed.spawn("record", [
-        "-m", "kcfed.data.cli", "record", "--out", str(tmp_path / "f"),
-        "--connect", f"tcp/127.0.0.1:{port}", "--effort-unit", "A",
-        "--label-from", "/assembly_state"])
+    proc = _record(fed, port, tmp_path / "f", "--effort-unit", "A",
+                        "--label-from", "/assembly_state")
     try:
         with bot.idling():
             code = proc.wait(60)
