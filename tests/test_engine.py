@@ -14,6 +14,7 @@ from kcfed.client import NumPyClient, handle_task
 from kcfed.errors import StateError
 from kcfed.protocol import Hello, Reply, Task, decode, encode
 from kcfed.server import FedAvg, MemoryTransport, NotEnoughClientsError, RoundEngine, ServerState
+from kcfed.server.checks import KEEP_EXCHANGES
 
 
 class Adder(NumPyClient):
@@ -315,8 +316,6 @@ def test_round_records_account_for_every_rejection() -> None:
 
 
 def test_per_task_bookkeeping_stays_bounded_over_many_rounds() -> None:
-    from kcfed.server import engine as engine_mod
-
     t = MemoryTransport()
     tasks: list[Task] = []
 
@@ -326,12 +325,12 @@ def test_per_task_bookkeeping_stays_bounded_over_many_rounds() -> None:
 
     t.add_client("a", keep)
     t.add_client("b", _handler(Adder(1.0), "b"))
-    rounds = engine_mod.KEEP_EXCHANGES * 3
+    rounds = KEEP_EXCHANGES * 3
     eng = _engine(t, num_rounds=rounds, min_clients=2,
                   strategy=FedAvg(initial_parameters={"w": np.zeros(4, np.float32)},
                                   evaluate_every=0))
     eng.run()
-    assert len(eng._done) <= 2 * engine_mod.KEEP_EXCHANGES  # not 2 x rounds
+    assert len(eng.tasks._done) <= 2 * KEEP_EXCHANGES  # not 2 x rounds
     t.inject("a", encode(handle_task(Adder(1.0), tasks[-1], "a")))  # recent: a duplicate
     t.inject("a", encode(handle_task(Adder(1.0), tasks[0], "a")))  # long ago: stale
     eng.pump(0.1)
