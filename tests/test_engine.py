@@ -12,9 +12,9 @@ import pytest
 
 from kcfed.client import NumPyClient, handle_task
 from kcfed.errors import StateError
-from kcfed.protocol import Hello, Reply, Task, decode, encode
+from kcfed.protocol import Hello, ModelResult, Reply, Task, decode, encode
 from kcfed.server import FedAvg, MemoryTransport, NotEnoughClientsError, RoundEngine, ServerState
-from kcfed.server.checks import KEEP_EXCHANGES
+from kcfed.server.checks import KEEP_EXCHANGES, Pending, Tasks, check_reply
 
 
 class Adder(NumPyClient):
@@ -335,3 +335,82 @@ def test_per_task_bookkeeping_stays_bounded_over_many_rounds() -> None:
     t.inject("a", encode(handle_task(Adder(1.0), tasks[0], "a")))  # long ago: stale
     eng.pump(0.1)
     assert eng.rejections["duplicate"] == 1 and eng.rejections["stale"] == 1
+
+
+# -- check_reply and the task bookkeeping, without an engine ------------------------------------
+
+W = np.zeros(4, np.float32)
+SENT = {"global": {"w": ((4,), W.dtype.str)}}
+
+
+def _pending(op: str = "fit") -> Pending:
+    return Pending("t1", "a", op, 1, SENT if op != "get_parameters" else {})
+
+
+def _reply(op: str = "fit", **result) -> Reply:
+    if op == "fit":
+        result = {"num_examples": 5, "arrays_kind": "delta", "arrays": {"w": W}, **result}
+    elif op == "evaluate":
+        result = {"num_examples": 5, "loss": 0.5, **result}
+    else:
+        result = {"num_examples": 0, "arrays_kind": "parameters", "arrays": {"w": W}, **result}
+    models = result.pop("models", ["global"])
+    return Reply(task_id="t1", server_round=1, client_id="a", op=op,
+                 results={m: ModelResult(**result) for m in models})
+
+
+@pytest.mark.parametrize(("op", "reply", "reason"), [
+    ("fit", _reply("evaluate"), "wrong_op"),
+    ("fit", _reply(models=["global", "other"]), "models"),
+    ("evaluate", _reply("evaluate", models=[]), "models"),
+    ("get_parameters", _reply("get_parameters", models=[]), "models"),
+    ("get_parameters", _reply("get_parameters", arrays={}), "models"),
+    ("fit", _reply(num_examples=0), "num_examples"),
+    ("evaluate", _reply("evaluate", num_examples=0), "num_examples"),
+    ("evaluate", _reply("evaluate", loss=None), "nonfinite"),
+    ("evaluate", _reply("evaluate", loss=float("inf")), "nonfinite"),
+    ("fit", _reply(arrays_kind="parameters"), "arrays_kind"),
+    ("fit", _reply(arrays={"w": W, "b": W}), "names"),
+    ("fit", _reply(arrays={"v": W}), "names"),
+    ("fit", _reply(arrays={"w": np.zeros(5, np.float32)}), "shape"),
+    ("fit", _reply(arrays={"w": np.zeros(4, np.float64)}), "dtype"),
+    ("fit", _reply(arrays={"w": np.array([0, np.nan, 0, 0], np.float32)}), "nonfinite"),
+    ("get_parameters", _reply("get_parameters", arrays={"w": np.full(4, np.inf, np.float32)}),
+     "nonfinite"),
+])
+def test_check_reply_names_each_problem(op: str, reply: Reply, reason: str) -> None:
+    problem = check_reply(reply, _pending(op))
+    assert problem is not None and problem[0] == reason, problem
+    assert problem[1]  # a detail for the log
+
+
+@pytest.mark.parametrize("op", ["fit", "evaluate", "get_parameters"])
+def test_check_reply_accepts_a_good_reply(op: str) -> None:
+    assert check_reply(_reply(op), _pending(op)) is None
+
+
+def test_check_reply_trusts_the_transports_finite_check() -> None:
+    nan = _reply(arrays={"w": np.full(4, np.nan, np.float32)})
+    # checked on decode and found clean: the arrays are not scanned again
+    assert check_reply(nan, _pending(), checked=True) is None
+    assert check_reply(_reply(), _pending(), checked=True, nonfinite="global/w") == (
+        "nonfinite", "global/w has NaN or Inf values")
+    # the other checks still run
+    assert check_reply(_reply(num_examples=0), _pending(), checked=True)[0] == "num_examples"
+
+
+def test_task_bookkeeping_names_untied_replies_and_forgets_old_exchanges() -> None:
+    tasks = Tasks()
+    for tid in ("t0", "t1"):
+        tasks.pending[(tid, "a")] = Pending(tid, "a", "fit", 1, {})
+    assert tasks.answered(("t0", "a")).task_id == "t0"
+    assert tasks.failed(("t1", "a")).task_id == "t1" and not tasks.pending
+    assert tasks.untied(("t0", "a")) == "duplicate"  # a second answer
+    assert tasks.untied(("t1", "a")) == "stale"  # its task had failed
+    assert tasks.untied(("t9", "a")) == "unknown_task"
+    tasks.close(["t0", "t1"])
+    assert tasks.untied(("t1", "b")) == "stale"  # a closed task, never given to b
+    for i in range(KEEP_EXCHANGES):
+        tasks.close([f"later{i}"])
+    assert tasks.untied(("t0", "a")) == "stale"  # outcomes forgotten, the task id still closed
+    assert not tasks._done and not tasks._failed

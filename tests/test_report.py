@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import time
@@ -15,6 +16,15 @@ from kcfed.launch import Federation
 from kcfed.protocol import ModelResult, Reply, Task
 from kcfed.server import MemoryTransport, RoundEngine, ServerState
 from kcfed.server.cli import app
+from kcfed.server.records import (
+    EndRecord,
+    FinalRecord,
+    RoundRecord,
+    StartRecord,
+    clean,
+    parse_record,
+    per_client,
+)
 from kcfed.server.registry import BaseModelRegistry
 from kcfed.server.report import FederationView, build_report, read_records, round_summary
 from kcfed.server.strategy import KCFed
@@ -96,6 +106,75 @@ def test_round_summary_and_view_from_a_real_engine(kcfed_state: Path) -> None:
     s = round_summary({"round": 1, "fit_clients": {"a": {"model": "global", "num_examples": 1,
                                                          "test_accuracy": 0.5}}})
     assert s["accuracy"] == {"global": 0.5} and s["accuracy_source"] == "fit"
+
+
+# Lines of a metrics.jsonl as the engine writes them (a KCFed run, shortened to two clients).
+LINES = [
+    '{"event": "start", "num_rounds": 2, "resumes": null, "run_id": "r0", "server_id": "s0",'
+    ' "start_round": 1, "strategy": "kcfed", "time": 1797529721.9947987}',
+    '{"event": "start", "num_rounds": 4, "resumes": "r0", "run_id": "r1", "server_id": "s1",'
+    ' "start_round": 3, "strategy": "fedavg", "strategy_args": {"evaluate_every": 0},'
+    ' "time": 1797529730.5}',
+    '{"assign": {"scm/g1/acc/G2": 1.0, "scm/g1/acc/P2": 0.1353352832366127, "scm/g1/cluster":'
+    ' "G2", "scm/g1/tag": 1, "scm/g1/threshold": 0.7187307530779817}, "duration_s": 0.3067,'
+    ' "evaluate": {"G2/accuracy": 0.909365376538991, "loss": 0.1908333641220709},'
+    ' "evaluate_clients": {"g1": {"accuracy": 1.0, "loss": 0.0, "model": "G2",'
+    ' "num_examples": 10}}, "event": "round", "failures": {"shape": 1, "timeout": 1},'
+    ' "fit": {"G2/num_results": 1, "num_failures": 1, "tag/g1": 1, "test_accuracy": null},'
+    ' "fit_clients": {"g1": {"best_test_accuracy": 1.0, "loss": null, "model": "G2",'
+    ' "num_examples": 10, "test_accuracy": 1.0}, "p1/P2": {"loss": null, "model": "P2",'
+    ' "num_examples": 10}}, "held_replies": 3, "lane_replies": 2, "new_base_models": [],'
+    ' "num_clients": 6, "rejections": {}, "rejections_total": {"not_msgpack": 1}, "round": 2,'
+    ' "run_id": "r0", "server_evaluate": {}, "time": 1797529722.6198664}',
+    '{"event": "final", "failures": {}, "final": {"kam/g3": "kam-g3", "kam/new_base_models":'
+    ' 2}, "new_base_models": ["kam-g3", "kam-r1"], "round": 2, "run_id": "r0",'
+    ' "time": 1797529722.627311}',
+    '{"event": "end", "failures": {"shape": 1, "timeout": 2}, "rejections": {"not_msgpack": 1},'
+    ' "round": 2, "run_id": "r0", "time": 1797529723.230779}',
+]
+
+
+def test_records_read_and_write_the_metrics_lines_unchanged() -> None:
+    kinds = [StartRecord, StartRecord, RoundRecord, FinalRecord, EndRecord]
+    for line, kind in zip(LINES, kinds, strict=True):
+        data = json.loads(line)
+        rec = parse_record(data)
+        assert type(rec) is kind
+        assert rec.to_json() == data  # the same keys and values, strategy_args only if given
+    r = RoundRecord.from_json(json.loads(LINES[2]))
+    assert (r.round, r.held_replies, r.failures, r.fit_clients["p1/P2"]["model"]) == (
+        2, 3, {"shape": 1, "timeout": 1}, "P2")
+    assert parse_record({"event": "other"}) is None
+
+
+def test_records_of_older_or_damaged_lines_take_defaults() -> None:
+    old = RoundRecord.from_json({"event": "round", "round": 1, "failures": None,
+                                 "fit_clients": [], "unknown": 1})
+    assert (old.failures, old.fit_clients, old.held_replies, old.rejections_total) == (
+        {}, {}, 0, {})
+    assert "unknown" not in old.to_json() and old.to_json()["held_replies"] == 0
+
+
+def test_the_engines_records_round_trip(kcfed_state: Path) -> None:
+    records = read_records(kcfed_state)
+    assert [r["event"] for r in records] == ["start", "round", "round", "round", "final", "end"]
+    for data in records:
+        rec = parse_record(data)
+        assert rec is not None and rec.to_json() == data and rec.run_id == data["run_id"]
+
+
+def test_clean_and_per_client_make_json_values() -> None:
+    from kcfed.server.strategy.base import ClientRes
+
+    assert clean({"a": np.float32(0.5), "b": float("nan"), "c": np.int64(3), "d": "x"}) == {
+        "a": 0.5, "b": None, "c": 3, "d": "x"}
+    one = ClientRes("a", "fit", "global", 10, {"acc": np.float64(0.25)}, None)
+    two = [ClientRes("b", "fit", m, 5, {}, 1.5) for m in ("P", "G")]
+    assert per_client([one, *two]) == {
+        "a": {"acc": 0.25, "model": "global", "loss": None, "num_examples": 10},
+        "b/P": {"model": "P", "loss": 1.5, "num_examples": 5},
+        "b/G": {"model": "G", "loss": 1.5, "num_examples": 5},
+    }
 
 
 def _check_page(page: str) -> None:

@@ -8,9 +8,9 @@ on the engine's thread, fill one :class:`LiveStatus`:
   clients online (their zenoh liveliness tokens) and ready (said hello), the current round,
   its phase and deadline, the clients it still waits for, failures and rejected messages by
   reason;
-- the metrics records (``on_record``, the same ones ``metrics.jsonl`` gets), digested by
-  :func:`kcfed.server.report.round_summary`: accuracy per cluster and per client, SCM clusters
-  and Tags, new base models.
+- the metrics records (``on_record``, the same ones ``metrics.jsonl`` gets; read as
+  :mod:`kcfed.server.records`), digested by :func:`kcfed.server.report.round_summary`:
+  accuracy per cluster and per client, SCM clusters and Tags, new base models.
 
 The page (``dashboard_static/``: HTML, CSS and vanilla JavaScript, no outside resources) polls
 ``GET /api/status`` every second. Nothing else is served: no recordings, no model arrays, only
@@ -40,6 +40,7 @@ from importlib import resources
 from typing import Any
 from urllib.parse import urlsplit
 
+from kcfed.server.records import EndRecord, FinalRecord, RoundRecord, StartRecord, parse_record
 from kcfed.server.report import round_summary
 
 __all__ = ["DashboardServer", "LiveStatus", "is_loopback", "parse_address", "start_dashboard"]
@@ -91,7 +92,7 @@ class LiveStatus:
         self._events: collections.deque[dict[str, Any]] = collections.deque(maxlen=MAX_EVENTS)
         self._clients: dict[str, dict[str, Any]] = {}
         self._finished = False
-        self._start: dict[str, Any] = {}
+        self._start: StartRecord | None = None
         self._new_base: list[str] = []
         self._version = 0
 
@@ -123,16 +124,15 @@ class LiveStatus:
             self._version += 1
 
     def on_record(self, record: Mapping[str, Any]) -> None:
-        """A metrics record (``start``, ``round``, ``final``, ``end``)."""
+        """A metrics record (``start``, ``round``, ``final``, ``end``), as JSON."""
+        rec = parse_record(record)
         with self._lock:
-            event = record.get("event")
-            if event == "start":
-                self._start = dict(record)
+            if isinstance(rec, StartRecord):
+                self._start = rec
                 self._finished = False
-                self._event(f"server started ({record.get('strategy')}), from round "
-                            f"{record.get('start_round')}")
-            elif event == "round":
-                s = round_summary(record)
+                self._event(f"server started ({rec.strategy}), from round {rec.start_round}")
+            elif isinstance(rec, RoundRecord):
+                s = round_summary(rec)
                 self._rounds.append(s)
                 for cid, model in s["client_model"].items():
                     c = self._client(cid)
@@ -152,14 +152,13 @@ class LiveStatus:
                 self._event(f"round {s['round']} done in {s['duration_s']} s"
                             + (f": {accs}" if accs else ""), "round")
                 self._new_base += s["new_base_models"]
-            elif event == "final":
-                added = list(record.get("new_base_models") or [])
-                self._new_base += added
-                if added:
-                    self._event(f"KAM: new base models {', '.join(added)}", "scm")
-            elif event == "end":
+            elif isinstance(rec, FinalRecord):
+                self._new_base += rec.new_base_models
+                if rec.new_base_models:
+                    self._event(f"KAM: new base models {', '.join(rec.new_base_models)}", "scm")
+            elif isinstance(rec, EndRecord):
                 self._finished = True
-                self._event(f"federation ended after round {record.get('round')}")
+                self._event(f"federation ended after round {rec.round}")
             self._version += 1
 
     # -- reading (HTTP threads) --------------------------------------------------------------
@@ -185,7 +184,7 @@ class LiveStatus:
                 "server": {k: eng.get(k) for k in ("server_id", "strategy", "state", "phase",
                                                    "round", "num_rounds", "min_clients",
                                                    "round_timeout", "deadline")},
-                "strategy": self._start.get("strategy") or eng.get("strategy"),
+                "strategy": (self._start and self._start.strategy) or eng.get("strategy"),
                 "clients": clients,
                 "rounds": [{k: r[k] for k in ("round", "time", "duration_s", "num_clients",
                                               "accuracy", "failures", "rejections")}

@@ -34,6 +34,14 @@ from typing import Any
 from kcfed._plot import pyplot
 from kcfed.atomic import atomic_open, json_lines
 from kcfed.errors import StateError
+from kcfed.server.records import (
+    EndRecord,
+    FinalRecord,
+    Record,
+    RoundRecord,
+    StartRecord,
+    parse_record,
+)
 
 __all__ = [
     "REASONS",
@@ -121,8 +129,8 @@ def _weighted(rows: Iterable[tuple[float, float]]) -> float | None:
     return sum(v * n for v, n in rows) / w if w > 0 else None
 
 
-def round_summary(record: Mapping[str, Any]) -> dict[str, Any]:
-    """The digest of one ``round`` record the report and the dashboard draw from.
+def round_summary(record: RoundRecord | Mapping[str, Any]) -> dict[str, Any]:
+    """The digest of one ``round`` record (or its JSON) the report and the dashboard draw from.
 
     ``accuracy`` is each model's (cluster's) accuracy in that round: the federated evaluation
     of the global model (``evaluate_clients``' ``accuracy``, weighted by ``num_examples``) when
@@ -130,8 +138,8 @@ def round_summary(record: Mapping[str, Any]) -> dict[str, Any]:
     (``fit_clients``' ``test_accuracy``); ``accuracy_source`` says which. ``client_accuracy``
     is each client's, from the same source.
     """
-    ev, fit = _per_client(record.get("evaluate_clients", {})), _per_client(
-        record.get("fit_clients", {}))
+    r = record if isinstance(record, RoundRecord) else RoundRecord.from_json(record)
+    ev, fit = _per_client(r.evaluate_clients), _per_client(r.fit_clients)
     source, metric, rows = ("evaluate", "accuracy", ev)
     if not any(_num(m.get("accuracy")) is not None for _, m in ev.values()):
         source, metric, rows = ("fit", "test_accuracy", fit)
@@ -147,36 +155,37 @@ def round_summary(record: Mapping[str, Any]) -> dict[str, Any]:
     best = {cid: v for cid, (_, m) in fit.items()
             if (v := _num(m.get("best_test_accuracy"))) is not None}
     return {
-        "round": record.get("round"),
-        "time": record.get("time"),
-        "duration_s": record.get("duration_s"),
-        "num_clients": record.get("num_clients"),
+        "round": r.round,
+        "time": r.time,
+        "duration_s": r.duration_s,
+        "num_clients": r.num_clients,
         "accuracy": {m: _weighted(v) for m, v in sorted(by_model.items())},
         "accuracy_source": source if client_acc else None,
         "client_accuracy": client_acc,
         "client_best": best,
         "client_model": client_model,
-        "failures": dict(record.get("failures") or {}),
-        "rejections": dict(record.get("rejections") or {}),
-        "scm": scm_table(record.get("assign") or {}),
-        "new_base_models": list(record.get("new_base_models") or []),
+        "failures": dict(r.failures),
+        "rejections": dict(r.rejections),
+        "scm": scm_table(r.assign),
+        "new_base_models": list(r.new_base_models),
     }
 
 
 class FederationView:
-    """The records of one state folder, digested (several server runs, resumes included)."""
+    """The records of one state folder (as :func:`read_records` gives them), digested: several
+    server runs, resumes included."""
 
     def __init__(self, records: Sequence[Mapping[str, Any]], *,
                  bases: Sequence[str] = ()) -> None:
-        self.records = list(records)
+        self.records: list[Record] = [r for r in map(parse_record, records) if r is not None]
         self.bases = list(bases)  # the registry's order (records are stored with sorted keys)
-        self.starts = [r for r in self.records if r.get("event") == "start"]
-        self.ends = [r for r in self.records if r.get("event") == "end"]
-        self.finals = [r for r in self.records if r.get("event") == "final"]
-        rounds: dict[int, Mapping[str, Any]] = {}
+        self.starts = [r for r in self.records if isinstance(r, StartRecord)]
+        self.ends = [r for r in self.records if isinstance(r, EndRecord)]
+        self.finals = [r for r in self.records if isinstance(r, FinalRecord)]
+        rounds: dict[int, RoundRecord] = {}
         for r in self.records:
-            if r.get("event") == "round" and isinstance(r.get("round"), int):
-                rounds[r["round"]] = r  # a resumed round replaces a lost one
+            if isinstance(r, RoundRecord) and isinstance(r.round, int) and r.round > 0:
+                rounds[r.round] = r  # a resumed round replaces a lost one
         self.rounds = [round_summary(rounds[k]) for k in sorted(rounds)]
 
     # -- clusters and clients ----------------------------------------------------------------
@@ -218,10 +227,10 @@ class FederationView:
         return dict(sorted(out.items()))
 
     # -- failures ----------------------------------------------------------------------------
-    def _segments(self) -> list[list[Mapping[str, Any]]]:
-        segs: list[list[Mapping[str, Any]]] = []
+    def _segments(self) -> list[list[Record]]:
+        segs: list[list[Record]] = []
         for r in self.records:
-            if r.get("event") == "start" or not segs:
+            if isinstance(r, StartRecord) or not segs:
                 segs.append([])
             segs[-1].append(r)
         return segs
@@ -231,13 +240,13 @@ class FederationView:
         run's ``end`` record when it has one, else the sum of its rounds (a killed server)."""
         total: Counter[str] = Counter()
         for seg in self._segments():
-            end = next((r for r in seg if r.get("event") == "end"), None)
+            end = next((r for r in seg if isinstance(r, EndRecord)), None)
             if end is not None:
-                total.update(end.get(what) or {})
+                total.update(getattr(end, what))
             else:
                 for r in seg:
-                    if r.get("event") in ("round", "final"):
-                        total.update(r.get(what) or {})
+                    if isinstance(r, RoundRecord | FinalRecord):
+                        total.update(getattr(r, what, {}))  # a final record has no rejections
         return total
 
     @property
@@ -394,12 +403,12 @@ def render_html(view: FederationView, *, title: str, state_meta: Mapping[str, An
     """The report page (see the module docstring)."""
     parts: list[str] = [f"<!doctype html><html><head><meta charset='utf-8'><title>{_e(title)}"
                         f"</title><style>{_CSS}</style></head><body><h1>{_e(title)}</h1>"]
-    strategy = next((s.get("strategy") for s in reversed(view.starts)), None)
+    strategy = next((s.strategy for s in reversed(view.starts)), None)
     meta = state_meta or {}
-    t0 = _num(view.starts[0].get("time")) if view.starts else None
-    t1 = max((_num(r.get("time")) or 0 for r in view.records), default=None)
-    planned = meta.get("num_rounds", view.starts[-1].get("num_rounds") if view.starts else None)
-    resumed = ", ".join(str(s.get("start_round")) for s in view.starts[1:]) or "-"
+    t0 = _num(view.starts[0].time) if view.starts else None
+    t1 = max((_num(r.time) or 0 for r in view.records), default=None)
+    planned = meta.get("num_rounds", view.starts[-1].num_rounds if view.starts else None)
+    resumed = ", ".join(str(s.start_round) for s in view.starts[1:]) or "-"
     kv = [
         ("strategy", strategy or meta.get("strategy", "")),
         ("rounds completed", f"{view.completed_round} of {planned or '?'}"),
@@ -469,7 +478,7 @@ def render_html(view: FederationView, *, title: str, state_meta: Mapping[str, An
               str(e.get("sha256", ""))[:12]] for n, e in registry.items()]))
     else:
         parts.append('<p class="muted">No base models in the registry.</p>')
-    kam = [n for f in view.finals for n in f.get("new_base_models") or []]
+    kam = [n for f in view.finals for n in f.new_base_models]
     if kam:
         parts.append(f"<p>KAM added: {_e(', '.join(kam))}.</p>")
 
