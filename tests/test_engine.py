@@ -15,6 +15,7 @@ from kcfed.errors import StateError
 from kcfed.protocol import Hello, ModelResult, Reply, Task, decode, encode
 from kcfed.server import FedAvg, MemoryTransport, NotEnoughClientsError, RoundEngine, ServerState
 from kcfed.server.checks import KEEP_EXCHANGES, Pending, Tasks, check_reply
+from kcfed.server.membership import Membership
 
 
 class Adder(NumPyClient):
@@ -414,3 +415,17 @@ def test_task_bookkeeping_names_untied_replies_and_forgets_old_exchanges() -> No
         tasks.close([f"later{i}"])
     assert tasks.untied(("t0", "a")) == "stale"  # outcomes forgotten, the task id still closed
     assert not tasks._done and not tasks._failed
+
+
+def test_membership_ready_is_alive_and_greeted_by_one_process() -> None:
+    m = Membership()
+    assert m.hello("a", "i1") is True and m.ready == []  # said hello, no token yet
+    assert m.joined("a") is True and m.ready == ["a"]  # the token makes it ready: welcome it
+    assert m.joined("a") is False and m.hello("a", "i1") is False  # repeated: nothing new
+    assert m.joined("b") is False and m.ready == ["a"]  # a token without a hello
+    assert m.hello("a", "i2") is None  # another process while a is connected: refused
+    assert m.first_refusal("a", "i2") and not m.first_refusal("a", "i2")
+    m.left("a")
+    assert m.ready == [] and "a" not in m.greeted
+    assert m.first_refusal("a", "i2")  # forgotten with the id's token
+    assert m.hello("a", "i2") is True  # a restart: any process may claim the id

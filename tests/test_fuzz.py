@@ -10,8 +10,8 @@ summary), and the final model is bit for bit the one of the same run without the
 
 The fuzz never sends a well-formed reply to a task that is pending: without access control an
 attacker that can do that can also send a plausible poisoned delta, and only authentication (ACL
-on ``reply/<id>``) stops that; see the engine's docstring on why a reply tied to a pending task
-settles it.
+on ``reply/<id>``) stops that; see :mod:`kcfed.server.checks` on why a reply tied to a pending
+task settles it.
 """
 
 from __future__ import annotations

@@ -49,7 +49,7 @@ class Membership:
 
     def hello(self, client_id: str, instance: str) -> bool | None:
         """A hello from process ``instance``: ``None`` if refused (another process holds the
-        id), else whether it is the id's first hello since it joined."""
+        id), else whether it is new (the id's first since its token last went away)."""
         if not self.claims.claim(client_id, instance):
             return None
         new = client_id not in self.greeted
