@@ -135,8 +135,8 @@ class FlowControl:
 
     def turns(self, connected: Container[str]) -> list[Turn]:
         """The clients whose turn is now, in order: while fewer than ``max_parallel`` tasks are
-        out. Each is out from now on, with its reply's bytes reserved, unless it must hold its
-        answer (past the budget) or is not ``connected`` (then it is dropped)."""
+        out. Each is out from now on (until :meth:`settled`), its reply's bytes reserved unless
+        it must hold its answer (past the budget); one not ``connected`` is dropped."""
         out: list[Turn] = []
         while self._queue and len(self._out) < self._limit:
             g, cid = self._queue.popleft()
