@@ -21,6 +21,7 @@ from kcfed.cli.router import app as router_app
 from kcfed.client.app import default_client_id
 from kcfed.client.cli import app as client_app
 from kcfed.client.cli import import_app
+from kcfed.data.cli import app as data_app
 from kcfed.errors import DataError
 from kcfed.experiments.cli import app as experiment_app
 from kcfed.server.cli import app as server_app
@@ -28,7 +29,7 @@ from kcfed.sim.cli import app as sim_app
 
 TESTS = Path(__file__).resolve().parent
 APPS = {"kcfed-server": server_app, "kcfed-client": client_app, "kcfed-router": router_app,
-        "kcfed-sim": sim_app, "kcfed-experiment": experiment_app}
+        "kcfed-sim": sim_app, "kcfed-experiment": experiment_app, "kcfed-data": data_app}
 runner = CliRunner()
 
 
