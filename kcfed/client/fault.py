@@ -212,6 +212,12 @@ class FaultDiagnosisClient(NumPyClient):
 
     # ------------------------------------------------------------------ Client API
 
+    def data_layout(self) -> dict[str, Any]:
+        """What one sample of this factory's data is (its manifest's channels and rate): the
+        server refuses a client whose layout is not the federation's."""
+        return {"channels": list(self.manifest.channels),
+                "sample_rate_hz": float(self.manifest.sample_rate_hz)}
+
     def get_parameters(self, config: Config) -> Arrays:
         """All arrays of the local model (``conv1.weight`` … ``fc3.bias``), float32 copies.
 

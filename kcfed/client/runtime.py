@@ -40,6 +40,8 @@ from kcfed.errors import KcfedError, TransportError
 from kcfed.protocol.codec import encode, encode_reserved
 from kcfed.protocol.messages import (
     DUPLICATE_ID,
+    LAYOUT_MISMATCH,
+    DataLayout,
     ErrorMsg,
     Hello,
     ModelResult,
@@ -61,6 +63,7 @@ __all__ = [
     "HeldReplies",
     "RefusedError",
     "answer_task",
+    "client_layout",
     "handle_task",
 ]
 
@@ -74,6 +77,25 @@ class RefusedError(KcfedError):
     def __init__(self, message: str, code: str) -> None:
         super().__init__(message)
         self.code = code
+
+
+def client_layout(client: Any) -> DataLayout | None:
+    """What the client says one sample of its data is: its ``data_layout()`` (a
+    :class:`~kcfed.protocol.messages.DataLayout` or a dict of ``channels`` and
+    ``sample_rate_hz``), ``None`` if it has no such method or returns ``None``. A wrong value
+    is a ``TypeError`` naming the method."""
+    hook = getattr(client, "data_layout", None)
+    if not callable(hook):
+        return None
+    value = hook()
+    if value is None or isinstance(value, DataLayout):
+        return value
+    try:
+        return DataLayout.model_validate(value)
+    except (ValueError, TypeError) as exc:
+        raise TypeError(f"data_layout() must return None, a DataLayout or a dict of channels"
+                        f" (names in column order) and sample_rate_hz (Hz), got {value!r}:"
+                        f" {' '.join(str(exc).split())[:200]}") from None
 
 
 def _for_client(client: Any, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -245,8 +267,10 @@ class ClientLoop:
         exit_on_finish: bool = True,
         hello_interval: float = 1.0,
         properties: dict[str, Any] | None = None,
+        layout: DataLayout | None = None,
     ) -> None:
         self.client = client
+        self.layout = layout if layout is not None else client_layout(client)
         self.transport = transport
         self.client_id = client_id
         self.join_timeout = join_timeout
@@ -271,7 +295,7 @@ class ClientLoop:
         msg = Hello(
             client_id=self.client_id, properties=self.properties, software=f"kcfed {__version__}",
             instance=self.instance, lane=offer.get("lane", ""),
-            lane_token=offer.get("lane_token", ""),
+            lane_token=offer.get("lane_token", ""), layout=self.layout,
         )
         self.transport.send_hello(encode(msg))
 
@@ -360,12 +384,12 @@ class ClientLoop:
                                                        self.transport.reply_buffer))
             if not msg.upload:
                 self.tasks_done += 1
-        elif isinstance(msg, ErrorMsg) and msg.code == DUPLICATE_ID:
+        elif isinstance(msg, ErrorMsg) and msg.code in (DUPLICATE_ID, LAYOUT_MISMATCH):
             if msg.client_id == self.client_id and msg.instance == self.instance:
                 raise RefusedError(
-                    f"the server refused client {self.client_id!r} ({DUPLICATE_ID}):"
+                    f"the server refused client {self.client_id!r} ({msg.code}):"
                     f" {msg.message or 'its id is connected from another process'}",
-                    DUPLICATE_ID,
+                    msg.code,
                 )
             log.debug("a %s refusal for another process with id %s", msg.code, msg.client_id)
         elif isinstance(msg, Status):

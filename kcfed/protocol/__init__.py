@@ -15,8 +15,10 @@ if TYPE_CHECKING:
     from kcfed.protocol.link import build_config, open_session
     from kcfed.protocol.messages import (
         ALLOWED_DTYPES,
+        KCFED_LAYOUT,
         MESSAGE_TYPES,
         PROTOCOL_VERSION,
+        DataLayout,
         ErrorMsg,
         Hello,
         Message,
@@ -34,9 +36,11 @@ __all__ = [
     "ALLOWED_DTYPES",
     "DEFAULT_FEDERATION",
     "DEFAULT_MAX_MESSAGE_BYTES",
+    "KCFED_LAYOUT",
     "MESSAGE_TYPES",
     "PROTOCOL_VERSION",
     "ClientTransport",
+    "DataLayout",
     "ErrorMsg",
     "Event",
     "Hello",
@@ -62,7 +66,8 @@ __getattr__, __dir__ = lazy_exports(__name__, {
     "kcfed.protocol.keys": ("DEFAULT_FEDERATION", "Keys"),
     "kcfed.protocol.link": ("build_config", "open_session"),
     "kcfed.protocol.messages": (
-        "ALLOWED_DTYPES", "MESSAGE_TYPES", "PROTOCOL_VERSION", "ErrorMsg", "Hello", "Message",
+        "ALLOWED_DTYPES", "KCFED_LAYOUT", "MESSAGE_TYPES", "PROTOCOL_VERSION", "DataLayout",
+        "ErrorMsg", "Hello", "Message",
         "ModelResult", "Reply", "Status", "Task", "Welcome", "check_id",
     ),
     "kcfed.protocol.transport": ("ClientTransport", "Event", "ServerTransport"),

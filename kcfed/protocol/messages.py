@@ -39,6 +39,12 @@ instance they are for: only the refused process stops, and it runs no task befor
 its own. When the id's token goes away (the client exited), the server forgets the instance, so
 a restarted client (a new instance) is welcomed; a restarted server knows no instance yet and
 welcomes whoever says hello first.
+
+**Data layouts** (protocol 5): a client that trains on recordings says in its hello what one
+sample of its data is (:class:`DataLayout`: the channels, in order, and the sample rate). A
+server with a federation layout refuses a hello whose layout differs with an ``error`` of code
+``layout`` that says what differs (models trained on other inputs cannot be averaged); a hello
+without a layout (an app with data of its own kind) is not checked.
 """
 
 from __future__ import annotations
@@ -50,12 +56,13 @@ from typing import Annotated, Any, Final, Literal
 import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
-PROTOCOL_VERSION: Final = 4
+PROTOCOL_VERSION: Final = 5
 """The protocol version this build speaks; a message with another one is refused. 2 added
 held replies (``Task.hold_reply``, ``Task.upload``, ``Reply.status="held"``,
 ``Reply.held_bytes``); 3 added same-host lanes (``Hello.lane``, ``Hello.lane_token``,
 ``Welcome.lane``; :mod:`kcfed.protocol.lane`); 4 added client instances (``Hello.instance``,
-``Welcome.instance``, ``ErrorMsg.instance``, the ``duplicate_id`` refusal)."""
+``Welcome.instance``, ``ErrorMsg.instance``, the ``duplicate_id`` refusal); 5 added data
+layouts (``Hello.layout``, the ``layout`` refusal)."""
 
 ALLOWED_DTYPES = frozenset(
     {"<f2", "<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"}
@@ -121,14 +128,70 @@ class _Msg(BaseModel):
     model_config = ConfigDict(
         frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
     )
-    protocol: Literal[4] = PROTOCOL_VERSION
+    protocol: Literal[5] = PROTOCOL_VERSION
 
 
 _LANE_ID = r"^(kcfed-lane-\d{1,10}-[0-9a-f]{16})?$"
 _INSTANCE = r"^([0-9a-f]{8,32})?$"
+LAYOUT_MISMATCH: Final = "layout"
+"""The ``ErrorMsg.code`` of a hello refused because its data layout is not the federation's."""
 DUPLICATE_ID: Final = "duplicate_id"
 """The ``ErrorMsg.code`` of a hello refused because its client id is connected from another
 process."""
+
+
+def _check_channels(value: tuple[str, ...]) -> tuple[str, ...]:
+    if not 1 <= len(value) <= 256:
+        raise ValueError(f"a layout has 1-256 channels, got {len(value)}")
+    for name in value:
+        if not 1 <= len(name) <= MAX_NAME_LEN:
+            raise ValueError(f"channel name {name[:40]!r}: 1-{MAX_NAME_LEN} characters")
+    if len(set(value)) != len(value):
+        raise ValueError("channel names repeat")
+    return value
+
+
+class DataLayout(BaseModel):
+    """What one sample of a client's data is: ``channels`` in column order, at
+    ``sample_rate_hz``. Two layouts are the same only if both are equal (order counts)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=False)
+
+    channels: Annotated[tuple[str, ...], AfterValidator(_check_channels)]
+    sample_rate_hz: float = Field(gt=0, allow_inf_nan=False)
+
+    def describe(self) -> str:
+        """``12 channels (q1..tau6) at 120 Hz``."""
+        names = (f"{self.channels[0]}..{self.channels[-1]}" if len(self.channels) > 2
+                 else ",".join(self.channels))
+        return f"{len(self.channels)} channels ({names}) at {self.sample_rate_hz:g} Hz"
+
+    def difference(self, other: DataLayout) -> str | None:
+        """How ``other`` differs from this layout (one line), or ``None`` if it does not."""
+        if other == self:
+            return None
+        parts = []
+        if other.sample_rate_hz != self.sample_rate_hz:
+            parts.append(f"sample rate {other.sample_rate_hz:g} Hz, the federation's is "
+                         f"{self.sample_rate_hz:g} Hz")
+        if other.channels != self.channels:
+            if len(other.channels) != len(self.channels):
+                parts.append(f"{len(other.channels)} channels, the federation's has "
+                             f"{len(self.channels)}")
+            else:
+                k = next(i for i, (a, b) in enumerate(zip(other.channels, self.channels,
+                                                          strict=True)) if a != b)
+                parts.append(f"channel {k + 1} is {other.channels[k]!r}, the federation's is "
+                             f"{self.channels[k]!r}")
+        return "; ".join(parts)
+
+
+KCFED_LAYOUT: Final = DataLayout(
+    channels=tuple(f"q{i}" for i in range(1, 7)) + tuple(f"tau{i}" for i in range(1, 7)),
+    sample_rate_hz=120.0,
+)
+"""The layout of kcfed's factory folders (``docs/DATA_FORMAT.md``): six joint positions, then
+six joint torques, at 120 Hz; the federation's layout unless the server is told otherwise."""
 
 
 class Hello(_Msg):
@@ -136,7 +199,8 @@ class Hello(_Msg):
 
     ``lane`` and ``lane_token`` offer a same-host lane (:mod:`kcfed.protocol.lane`): the lane's
     id and the token its probe file holds (both empty: no lane). ``instance`` is the client
-    process's random nonce (empty: not given, never refused as a duplicate)."""
+    process's random nonce (empty: not given, never refused as a duplicate). ``layout`` is what
+    one sample of the client's data is (``None``: not said, not checked)."""
 
     kind: Literal["hello"] = "hello"
     client_id: Id
@@ -145,6 +209,7 @@ class Hello(_Msg):
     software: str = Field(default="", max_length=128)
     lane: str = Field(default="", pattern=_LANE_ID)
     lane_token: str = Field(default="", pattern=r"^([0-9a-f]{32})?$")
+    layout: DataLayout | None = None
 
 
 class Welcome(_Msg):
@@ -300,8 +365,11 @@ MESSAGE_TYPES: dict[str, type[_Msg]] = {
 __all__ = [
     "ALLOWED_DTYPES",
     "DUPLICATE_ID",
+    "KCFED_LAYOUT",
+    "LAYOUT_MISMATCH",
     "MESSAGE_TYPES",
     "PROTOCOL_VERSION",
+    "DataLayout",
     "ErrorMsg",
     "Hello",
     "InstanceClaims",

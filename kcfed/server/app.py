@@ -12,6 +12,7 @@ from kcfed.errors import StateError
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
 from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
+from kcfed.protocol.messages import KCFED_LAYOUT, DataLayout
 from kcfed.protocol.zenoh_transport import ZenohServerTransport
 from kcfed.server.engine import NoFitError, RoundEngine
 from kcfed.server.registry import BaseModelRegistry
@@ -50,6 +51,7 @@ def run_server(
     max_parallel: int | None = None,
     max_inflight_bytes: int | str | None = "auto",
     shm: bool = True,
+    data_layout: DataLayout | None = KCFED_LAYOUT,
 ) -> dict[str, Arrays]:
     """Run a federation and return the final global model(s) by name.
 
@@ -68,8 +70,9 @@ def run_server(
     (:meth:`RoundEngine.snapshot`; what the dashboard shows). ``max_parallel`` caps the tasks
     out at once and ``max_inflight_bytes`` the replies in flight (:class:`RoundEngine`: past
     it, clients hold their answers until pulled); ``shm=False`` turns off zenoh's shared-memory
-    transport and kcfed's shared-memory payloads (many local sessions; see docs/cli.md). The
-    process keeps
+    transport and kcfed's shared-memory payloads (many local sessions; see docs/cli.md).
+    ``data_layout`` is the federation's: a client whose hello says another one is refused
+    (``None``: not checked; the default is kcfed's factory-folder layout). The process keeps
     freed model-sized buffers for the next round (:func:`kcfed.malloc.tune`). A run whose rounds
     brought not one successful fit raises :class:`~kcfed.server.engine.NoFitError` at its end
     (the state folder keeps what it recorded).
@@ -123,6 +126,7 @@ def run_server(
                 monitor=monitor,
                 max_parallel=max_parallel,
                 max_inflight_bytes=max_inflight_bytes,
+                data_layout=data_layout,
             )
             models = engine.run()
             why = engine.no_fit_reason()

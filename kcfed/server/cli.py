@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 from rich.console import Console
@@ -20,6 +20,9 @@ from kcfed.cli.common import (
     terminate_as_interrupt,
     user_errors,
 )
+
+if TYPE_CHECKING:
+    from kcfed.protocol.messages import DataLayout
 
 log = logging.getLogger("kcfed.server")
 
@@ -178,6 +181,11 @@ def main_command(
     shm: bool = typer.Option(
         True, "--shm/--no-shm", help="Zenoh shared memory with peers on this host."
     ),
+    data_layout: str = typer.Option(
+        "kcfed", "--data-layout",
+        help="The clients' data: kcfed (q1..q6,tau1..tau6 at 120 Hz), CH,CH,...@HZ, or any (not"
+        " checked). A client whose data differs is refused at hello.",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     dashboard: str = typer.Option(
         None, "--dashboard", help="Serve a live read-only dashboard on HOST:PORT (e.g."
@@ -204,6 +212,10 @@ def main_command(
         inflight = parse_inflight_mb(max_inflight)
     except ValueError as exc:
         fail(f"--max-inflight-mb: {exc}")
+    try:
+        layout = parse_data_layout(data_layout)
+    except ValueError as exc:
+        fail(f"--data-layout: {exc}")
     args: dict[str, Any] = dict(parse_pairs(strategy_arg, "--strategy-arg"))
     if share is not None:
         args["share"] = share
@@ -255,6 +267,7 @@ def main_command(
                     max_inflight_bytes=inflight,
                     reset=reset,
                     shm=shm,
+                    data_layout=layout,
                     **network,
                 )
             finally:
@@ -371,6 +384,30 @@ def base_remove(name: str = typer.Argument(..., help="The base model to remove."
     with user_errors():
         _registry(state, registry).remove(name)
     typer.echo(f"removed base model {name}")
+
+
+def parse_data_layout(text: str) -> DataLayout | None:
+    """A ``--data-layout`` value: ``kcfed``, ``any`` (``None``: not checked) or
+    ``CH,CH,...@HZ``. ``ValueError`` with a one-line reason otherwise."""
+    from kcfed.protocol.messages import KCFED_LAYOUT, DataLayout
+
+    word = text.strip()
+    if word.lower() == "kcfed":
+        return KCFED_LAYOUT
+    if word.lower() == "any":
+        return None
+    names, at, rate = word.rpartition("@")
+    try:
+        hz = float(rate)
+    except ValueError:
+        hz = -1.0
+    if not at or not names or not 0 < hz < float("inf"):
+        raise ValueError(f"expected kcfed, any or CH,CH,...@HZ (e.g. q1,q2,tau1,tau2@250),"
+                         f" got {text!r}")
+    try:
+        return DataLayout(channels=tuple(n.strip() for n in names.split(",")), sample_rate_hz=hz)
+    except ValueError as exc:
+        raise ValueError(f"{text!r}: {' '.join(str(exc).split())[:200]}") from None
 
 
 def main() -> None:

@@ -40,7 +40,17 @@ from typing import Any, Protocol
 from kcfed.errors import KcfedError
 from kcfed.protocol.codec import encode
 from kcfed.protocol.keys import kind_of
-from kcfed.protocol.messages import DUPLICATE_ID, ErrorMsg, Hello, Reply, Status, Task, Welcome
+from kcfed.protocol.messages import (
+    DUPLICATE_ID,
+    LAYOUT_MISMATCH,
+    DataLayout,
+    ErrorMsg,
+    Hello,
+    Reply,
+    Status,
+    Task,
+    Welcome,
+)
 from kcfed.protocol.transport import SHM_MIN_BYTES, Event, ServerTransport
 from kcfed.ratelog import RateLimitedWarnings
 from kcfed.server.checks import Pending, Sent, Tasks, check_reply
@@ -130,6 +140,9 @@ class RoundEngine:
             exchange's largest task model, at least :data:`INFLIGHT_MIN_BYTES`; an int is that
             many bytes; ``None`` lets every reply come at once. One reply always may, however
             large.
+        data_layout: the federation's data layout: a hello that says another one is refused
+            with an ``error`` of code ``layout`` naming the difference (``None``: not checked;
+            :class:`~kcfed.protocol.messages.DataLayout`).
     """
 
     def __init__(
@@ -152,8 +165,10 @@ class RoundEngine:
         monitor: Callable[[dict[str, Any]], None] | None = None,
         max_parallel: int | None = None,
         max_inflight_bytes: int | str | None = "auto",
+        data_layout: DataLayout | None = None,
     ) -> None:
         self.flow = FlowControl(max_parallel, max_inflight_bytes)  # checks both
+        self.data_layout = data_layout
         if num_rounds < 1:
             raise ValueError(f"num_rounds must be >= 1, got {num_rounds}")
         if min_clients < 1:
@@ -564,9 +579,19 @@ class RoundEngine:
             if msg.client_id != cid:
                 self._reject("client_mismatch", f"hello claims {msg.client_id!r}", cid)
                 return
+            why = (None if self.data_layout is None or msg.layout is None
+                   else self.data_layout.difference(msg.layout))
+            if why:
+                self._refuse(cid, msg.instance, LAYOUT_MISMATCH,
+                             f"its data is {msg.layout.describe()}: {why}; the federation"  # type: ignore[union-attr]
+                             " trains on other inputs (resample or map the recordings with"
+                             " kcfed-data import)")
+                return
             new = self.members.hello(cid, msg.instance)
             if new is None:
-                self._refuse_duplicate(cid, msg.instance)
+                self._refuse(cid, msg.instance, DUPLICATE_ID,
+                             "that id is already connected from another process; give each"
+                             " client its own --id")
                 return
             if cid in self.members.alive:
                 self._welcome(cid, new=new)
@@ -653,17 +678,17 @@ class RoundEngine:
         if new:
             log.info("client %s connected (%d ready)", cid, len(self.ready))
 
-    def _refuse_duplicate(self, cid: str, instance: str) -> None:
-        """Answer a hello of a second process claiming ``cid`` with ``duplicate_id``."""
-        if self.members.first_refusal(cid, instance):
-            self.rejections[DUPLICATE_ID] += 1
-            self._round_rejections[DUPLICATE_ID] += 1
-            log.warning("refused a second client with id %s (%s): that id is already connected"
-                        " from another process; give each client its own --id", cid, DUPLICATE_ID)
+    def _refuse(self, cid: str, instance: str, code: str, why: str) -> None:
+        """Answer a hello with an ``error`` of ``code`` (``duplicate_id``, ``layout``): logged
+        and counted once per process, sent every time (the client stops on it)."""
+        if self.members.first_refusal(cid, instance, code):
+            self.rejections[code] += 1
+            self._round_rejections[code] += 1
+            who = "a second client with id" if code == DUPLICATE_ID else "client"
+            log.warning("refused %s %s (%s): %s", who, cid, code, why)
             self._notify(force=False)
-        msg = ErrorMsg(client_id=cid, code=DUPLICATE_ID, instance=instance,
-                       message=f"client id {cid!r} is already connected from another process;"
-                       " give each client its own --id")
+        msg = ErrorMsg(client_id=cid, code=code, instance=instance,
+                       message=f"client {cid!r}: {why}"[:4096])
         self.transport.send(cid, encode(msg))
 
     # -- status and the live feed ------------------------------------------------------------

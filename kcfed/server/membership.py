@@ -16,7 +16,7 @@ from kcfed.protocol.messages import InstanceClaims
 __all__ = ["MAX_REFUSED", "Membership"]
 
 MAX_REFUSED = 10_000
-"""Refused (id, instance) pairs remembered (to log each once)."""
+"""Refused (id, instance, code) remembered (to log each once)."""
 
 
 class Membership:
@@ -26,7 +26,7 @@ class Membership:
         self.alive: set[str] = set()
         self.greeted: set[str] = set()
         self.claims = InstanceClaims()
-        self._refused: set[tuple[str, str]] = set()  # (id, instance) refused and logged
+        self._refused: set[tuple[str, str, str]] = set()  # (id, instance, why) refused, logged
 
     @property
     def ready(self) -> list[str]:
@@ -56,9 +56,11 @@ class Membership:
         self.greeted.add(client_id)
         return new
 
-    def first_refusal(self, client_id: str, instance: str) -> bool:
-        """Whether this is the first refusal of process ``instance`` for ``client_id``."""
-        first = (client_id, instance) not in self._refused
+    def first_refusal(self, client_id: str, instance: str, code: str = "duplicate_id") -> bool:
+        """Whether this is the first refusal of process ``instance`` for ``client_id`` with
+        ``code``."""
+        key = (client_id, instance, code)
+        first = key not in self._refused
         if first and len(self._refused) < MAX_REFUSED:
-            self._refused.add((client_id, instance))
+            self._refused.add(key)
         return first
