@@ -293,6 +293,8 @@ def test_an_rtde_log_round_trips(tmp_path: Path) -> None:
     assert entry["settings"]["importer"] == "ur-rtde"
     assert entry["settings"]["torque_field"] == "target_moment"
     assert entry["settings"]["source_rate_hz"] == pytest.approx(125.0)
+    with pytest.raises(DataError, match="--effort-unit is for bags"):  # never silently ignored
+        import_recordings([log], lab, tmp_path / "unit", ImportOptions(effort_unit="A"))
 
 
 def test_rtde_prefers_measured_torque(tmp_path: Path) -> None:

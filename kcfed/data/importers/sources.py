@@ -68,6 +68,10 @@ def read_source(path: str | os.PathLike[str], options: ImportOptions) -> Recordi
     if not p.exists():
         raise DataError(f"{p}: no such file or folder")
     fmt = detect_format(p, options)
+    if fmt != "rosbag" and options.effort_unit != "auto":
+        raise DataError(f"{p}: --effort-unit is for bags (read as {fmt}: "
+                        + ("the column map gives each channel's unit)" if fmt == "columns"
+                           else "an RTDE log's columns say their unit)"))
     if fmt == "columns":
         if options.column_map is None:
             raise DataError(f"{p}: --format columns needs a column map: --map columns.toml")
