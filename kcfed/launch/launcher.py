@@ -48,6 +48,60 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def server_argv(
+    endpoint_flags: Sequence[str],
+    *,
+    federation: str,
+    strategy: str,
+    rounds: int,
+    min_clients: int,
+    state: Path,
+    round_timeout: float,
+    join_timeout: float,
+    extra: Sequence[str] = (),
+) -> list[str]:
+    """The ``python`` arguments of a ``kcfed-server`` run (``endpoint_flags``: where it listens
+    or connects)."""
+    return [
+        "-m", "kcfed.server.cli",
+        "--strategy", strategy,
+        "--rounds", str(rounds),
+        "--min-clients", str(min_clients),
+        *endpoint_flags,
+        "--federation", federation,
+        "--state", str(state),
+        "--round-timeout", str(round_timeout),
+        "--join-timeout", str(join_timeout),
+        "--no-progress",
+        *extra,
+    ]  # fmt: skip
+
+
+def client_argv(
+    cid: str,
+    connect: str,
+    *,
+    federation: str,
+    data: str | Path | None = None,
+    app: str | None = None,
+    join_timeout: float = 60.0,
+    extra: Sequence[str] = (),
+) -> list[str]:
+    """The ``python`` arguments of ``kcfed-client --id cid`` connecting to ``connect``."""
+    args = [
+        "-m", "kcfed.client.cli",
+        "--id", cid,
+        "--connect", connect,
+        "--federation", federation,
+        "--join-timeout", str(join_timeout),
+    ]  # fmt: skip
+    if data is not None:
+        args += ["--data", str(Path(data).resolve())]
+    if app is not None:
+        args += ["--app", app]
+    return [*args, *extra]
+
+
 @dataclass
 class Proc:
     """One child process and its log file."""
@@ -142,14 +196,15 @@ class Federation:
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
 
-    def spawn(self, name: str, args: Sequence[str]) -> Proc:
-        """Start ``python args...`` with its output in ``logs/<name>.log``."""
+    def spawn(self, name: str, args: Sequence[str], *, wrap: Sequence[str] = ()) -> Proc:
+        """Start ``python args...`` with its output in ``logs/<name>.log`` (``wrap``: a command
+        that execs the rest, e.g. ``ip netns exec NS``, so the PID stays Python's)."""
         if name in self.procs and self.procs[name].alive():
             raise LaunchError(f"a process named {name!r} is already running")
         path = self.logs / f"{name}.log"
         fh = open(path, "ab")  # closed by Proc.stop
         popen = subprocess.Popen(
-            [self.python, *args],
+            [*wrap, self.python, *args],
             stdout=fh,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -175,19 +230,11 @@ class Federation:
     ) -> Proc:
         """Start ``kcfed-server`` listening on this federation's endpoint."""
         state = Path(state).resolve() if state is not None else self.workdir / "server-state"
-        args = [
-            "-m", "kcfed.server.cli",
-            "--strategy", strategy,
-            "--rounds", str(rounds),
-            "--min-clients", str(min_clients),
-            "--listen", self.endpoint,
-            "--federation", self.federation,
-            "--state", str(state),
-            "--round-timeout", str(round_timeout),
-            "--join-timeout", str(join_timeout),
-            "--no-progress",
-            *extra,
-        ]  # fmt: skip
+        args = server_argv(
+            ["--listen", self.endpoint], federation=self.federation, strategy=strategy,
+            rounds=rounds, min_clients=min_clients, state=state, round_timeout=round_timeout,
+            join_timeout=join_timeout, extra=extra,
+        )
         self.server = self.spawn(name, args)
         self._server_names.add(name)
         return self.server
@@ -202,18 +249,9 @@ class Federation:
         extra: Sequence[str] = (),
     ) -> Proc:
         """Start ``kcfed-client --id name`` for a data folder (or a user's ``--app``)."""
-        args = [
-            "-m", "kcfed.client.cli",
-            "--id", name,
-            "--connect", self.endpoint,
-            "--federation", self.federation,
-            "--join-timeout", str(join_timeout),
-        ]  # fmt: skip
-        if data is not None:
-            args += ["--data", str(Path(data).resolve())]
-        if app is not None:
-            args += ["--app", app]
-        return self.spawn(name, [*args, *extra])
+        args = client_argv(name, self.endpoint, federation=self.federation, data=data, app=app,
+                           join_timeout=join_timeout, extra=extra)
+        return self.spawn(name, args)
 
     def start_fleet(
         self,
