@@ -22,7 +22,7 @@ from conftest import TESTS, read_metrics
 from test_faults import log_time, replay, rounds_of, toy, wait_for
 
 from kcfed.atomic import read_npz
-from kcfed.launch import netns
+from kcfed.launch import Proc, netns
 from kcfed.launch.netns import Net, Topology
 
 pytestmark = pytest.mark.slow
@@ -90,6 +90,11 @@ def clients_and_failures(done: dict[int, dict]) -> dict[int, tuple[list[str], di
     return {k: (sorted(r["fit_clients"]), r["failures"]) for k, r in done.items()}
 
 
+def the_server(net: Net) -> Proc:
+    assert net.server is not None
+    return net.server
+
+
 def fitting(net: Net, nodes: list[str], rnd: int) -> bool:
     return all(f"round {rnd}: fit" in net.procs[n].output() for n in nodes)
 
@@ -107,7 +112,7 @@ def test_a_site_uplink_cut_for_5_s_mid_round(net: Net, tmp_path: Path) -> None:
     net.wait_server(timeout=120)
     done = check_books(net, state, 4)
     seen = clients_and_failures(done)
-    everyone = (sorted(TARGETS), {})
+    everyone: tuple[list[str], dict] = (sorted(TARGETS), {})
     late = read_metrics(state)[-1]["rejections"]
     if net.topology.router_lease_ms is None:
         assert all(v == everyone for v in seen.values()), seen
@@ -144,9 +149,10 @@ def test_a_site_router_sigkilled_and_restarted(net: Net, tmp_path: Path) -> None
     assert sorted(done[2]["fit_clients"]) == ["s0f0", "s0f1"]
     back = [r for r in done if r > 2 and sorted(done[r]["fit_clients"]) == sorted(TARGETS)]
     assert back and back[-1] == 5, {k: sorted(r["fit_clients"]) for k, r in done.items()}
-    rejoin = [log_time(net.server, rf"client {f} connected", after=t_restart)
-              for f in ("s1f0", "s1f1")]
-    assert all(t is not None for t in rejoin), net.server.output()[-2000:]
+    server = the_server(net)
+    rejoin = [t for f in ("s1f0", "s1f1")
+              if (t := log_time(server, rf"client {f} connected", after=t_restart)) is not None]
+    assert len(rejoin) == 2, server.output()[-2000:]
     print(f"\nsite router s1 SIGKILLed in round 2: round 2 closed"
           f" {done[2]['time'] - t_kill:.2f} s after the kill without s1's 2 clients; they were"
           f" back {max(rejoin) - t_restart:.2f} s after the router's restart, in rounds {back}")
@@ -170,9 +176,10 @@ def test_a_factory_cut_off_longer_than_its_lease(net: Net, tmp_path: Path) -> No
     assert "s0f1" not in done[2]["fit_clients"] and len(done[2]["fit_clients"]) == 3
     later = [r for r in done if r > 2 and "s0f1" in done[r]["fit_clients"]]
     assert later and later[-1] == 6, {k: sorted(r["fit_clients"]) for k, r in done.items()}
-    gone = log_time(net.server, r"client s0f1 left", after=t_cut - 1)
-    again = log_time(net.server, r"client s0f1 connected", after=t_back)
-    assert gone is not None and again is not None, net.server.output()[-2000:]
+    server = the_server(net)
+    gone = log_time(server, r"client s0f1 left", after=t_cut - 1)
+    again = log_time(server, r"client s0f1 connected", after=t_back)
+    assert gone is not None and again is not None, server.output()[-2000:]
     late = read_metrics(state)[-1]["rejections"]
     print(f"\nfactory s0f1 (lease 1 s) cut 6 s in round 2: excluded {gone - t_cut:.2f} s after"
           f" the cut, back {again - t_back:.2f} s after the restore, in rounds {later};"
@@ -194,9 +201,10 @@ def test_the_server_link_cut(net: Net, tmp_path: Path) -> None:
     seen = clients_and_failures(done)
     assert seen[2] == ([], {"disconnected": 4}), seen  # the server saw everyone go
     assert seen[3] == seen[4] == seen[5] == (sorted(TARGETS), {}), seen
-    waited = {f: log_time(net.procs[f], "server went away", after=t_cut - 1) for f in TARGETS}
-    assert all(t is not None for t in waited.values()), waited
+    waited = [t for f in TARGETS
+              if (t := log_time(net.procs[f], "server went away", after=t_cut - 1)) is not None]
+    assert len(waited) == len(TARGETS), {f: net.procs[f].output()[-500:] for f in TARGETS}
     print(f"\nserver link cut 6 s in round 2 (server lease 2 s): the clients saw it go"
-          f" {max(waited.values()) - t_cut:.2f} s after the cut and waited; the server closed"
+          f" {max(waited) - t_cut:.2f} s after the cut and waited; the server closed"
           f" round 2 {done[2]['time'] - t_back:.2f} s after the restore without replies, then"
           f" rounds 3-5 with all four")
