@@ -235,7 +235,8 @@ def test_a_lazy_package_exports_what_it_declares(package: str) -> None:
 
 # ------------------------------------------------------------------------ without pybullet
 
-SIMULATOR_TESTS = {"test_sim.py", "test_demo_cli.py", "test_experiments.py", "test_kcfed_e2e.py"}
+SIMULATOR_TESTS = {"test_sim.py", "test_stations.py", "test_demo_cli.py", "test_experiments.py",
+                   "test_kcfed_e2e.py"}
 """The test modules that need pybullet (``pytest.importorskip("pybullet")`` at their top)."""
 
 _BLOCK = '''

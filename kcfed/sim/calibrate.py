@@ -15,6 +15,11 @@ statistics** (per-channel mean/std of the target factory's training split), beca
 a kcfed client does with a received base model: it knows only its own data. The matrix reports
 that; the source's statistics would make families even more distinct (joint positions differ by
 station) but no client has them.
+
+Stations: with ``stations="distinct"`` every task is simulated at its own station, the one its
+first factory folder gets (:func:`~kcfed.sim.params.station_for` of ``(seed, task, 0)``), so the
+cross-task matrix measures base models carried to another cell; ``"same"`` puts every task at
+the reference cell.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from kcfed.sim.generate import RunStore, cache_root, simulate_runs
-from kcfed.sim.params import SimParams
+from kcfed.sim.params import STATION_MODES, SimParams, station_for
 from kcfed.sim.tasks import STATES, get_task
 
 __all__ = ["CalibrationConfig", "format_report", "run_calibration"]
@@ -58,8 +63,13 @@ class CalibrationConfig:
     cross_tasks: tuple[str, ...] = ("P1", "P2", "G1", "G2", "R1")
     cross_size: int = 25
     seed: int = 0
+    #: ``same`` or ``distinct`` (see the module docstring).
+    stations: str = "same"
 
     def __post_init__(self) -> None:
+        if self.stations not in STATION_MODES:
+            raise ValueError(f"stations must be one of {', '.join(STATION_MODES)}, "
+                             f"got {self.stations!r}")
         if max(self.sizes) + self.test_runs > self.runs:
             raise ValueError(f"sizes up to {max(self.sizes)} plus {self.test_runs} test runs "
                              f"need runs >= {max(self.sizes) + self.test_runs}, got {self.runs}")
@@ -135,7 +145,9 @@ def run_calibration(
     for t in tasks:
         get_task(t)
     root = cache_root(cache, params, config.seed) if cache is not None else None
-    store = simulate_runs(tasks, config.runs, params, config.seed, workers=workers, cache=root)
+    at = {t: station_for(config.stations, config.seed, t, 0) for t in tasks}
+    store = simulate_runs(tasks, config.runs, params, config.seed, workers=workers, cache=root,
+                          stations=at)
 
     total = len(config.tasks) * len(config.sizes) * config.splits + (
         len(config.cross_tasks) if config.cross else 0)
@@ -169,6 +181,7 @@ def run_calibration(
     report: dict[str, Any] = {
         "config": asdict(config),
         "sim_params": params.to_dict(),
+        "stations": {t: at[t].to_dict() for t in tasks},
         "baseline": baseline,
         "train_accuracy": train_acc,
         "confusion": confusion,

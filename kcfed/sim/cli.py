@@ -30,6 +30,18 @@ ParamOpt = Annotated[list[str] | None, typer.Option(
     help=f"Override a difficulty knob (repeatable). Knobs: {_KNOBS}.")]
 SeedOpt = Annotated[int, typer.Option(help="Master seed; every run's seed derives from it.")]
 WorkersOpt = Annotated[int, typer.Option(min=1, help="Simulation worker processes.")]
+StationsOpt = Annotated[str, typer.Option(
+    help="distinct: every factory folder its own assembly cell (workpiece place, arm mounting,"
+    " tool mass, torque measurement; docs/simulator.md#stations); same: every folder the"
+    " reference cell.")]
+
+
+def _stations(mode: str) -> str:
+    from kcfed.sim.params import STATION_MODES
+
+    if mode not in STATION_MODES:
+        raise typer.BadParameter(f"must be {' or '.join(STATION_MODES)}", param_hint="--stations")
+    return mode
 
 
 def parse_params(items: list[str] | None) -> SimParams:
@@ -91,6 +103,7 @@ def generate(
         help="--format rosbag: the bag's storage, mcap or sqlite3.")] = "mcap",
     workers: WorkersOpt = 1,
     param: ParamOpt = None,
+    stations: StationsOpt = "distinct",
     cache: Annotated[bool, typer.Option(
         "--cache/--no-cache", help="Read and write the simulated-run cache (<out>/.cache/).")]
     = True,
@@ -104,6 +117,7 @@ def generate(
 
     params = parse_params(param)
     names = _tasks(tasks)
+    mode = _stations(stations)
     if fmt not in ("npz", "csv", "rosbag"):
         raise typer.BadParameter("must be npz, csv or rosbag", param_hint="--format")
     if bag_storage not in ("mcap", "sqlite3"):
@@ -117,6 +131,7 @@ def generate(
                 fmt=fmt,  # type: ignore[arg-type]
                 workers=workers, use_cache=cache, bag_rate_hz=bag_rate,
                 bag_storage=bag_storage,  # type: ignore[arg-type]
+                stations=mode,
                 progress=lambda done, total: bar.update(job, completed=done, total=total))
         except (ValueError, FileExistsError, KcfedError) as exc:
             typer.echo(f"error: {exc}", err=True)
@@ -125,12 +140,14 @@ def generate(
         typer.echo(str(folder))
     if plot:
         from kcfed.sim.generate import cache_root, simulate_runs
+        from kcfed.sim.params import station_for
 
         run_cache = cache_root(out, params, seed) if cache else None
         for name in names:
-            store = simulate_runs([name], 1, params, seed, cache=run_cache)
+            at = {name: station_for(mode, seed, name, 0)}
+            store = simulate_runs([name], 1, params, seed, cache=run_cache, stations=at)
             png = plot_states({s: v[0] for (_, s), v in store.items()}, Path(out) / f"{name}.png",
-                              title=f"{name} run 0 (seed {seed})")
+                              title=f"{name}-a run 0 (seed {seed}, {at[name].mount} mount)")
             typer.echo(str(png))
 
 
@@ -141,8 +158,13 @@ def show(
     run: Annotated[int, typer.Option(min=0, help="Which run of each state.")] = 0,
     seed: SeedOpt = 0,
     param: ParamOpt = None,
+    stations: StationsOpt = "distinct",
+    copy: Annotated[int, typer.Option(min=0, max=25, help="--stations distinct: whose station"
+                                      " (factory copy 0 = <task>-a).")] = 0,
 ) -> None:
     """Draw one run of each state of a task (12 channels and the 36×36 images) to a PNG."""
+    from kcfed.sim.generate import factory_name
+    from kcfed.sim.params import station_for
     from kcfed.sim.physics import Simulator, run_seed
     from kcfed.sim.plot import plot_states
     from kcfed.sim.tasks import STATES, get_task
@@ -152,9 +174,11 @@ def show(
     if len(names) != 1:
         raise typer.BadParameter("name one task", param_hint="--task")
     t = get_task(names[0])
+    st = station_for(_stations(stations), seed, t.name, copy)
     with Simulator() as sim:
-        runs = {s: sim.run(t, s, params, run_seed(seed, t.name, s, run)) for s in STATES}
-    typer.echo(str(plot_states(runs, out, title=f"{t.name} run {run} (seed {seed})")))
+        runs = {s: sim.run(t, s, params, run_seed(seed, t.name, s, run), st) for s in STATES}
+    where = f"{factory_name(t.name, copy)}, {st.mount} mount" if stations == "distinct" else t.name
+    typer.echo(str(plot_states(runs, out, title=f"{where} run {run} (seed {seed})")))
 
 
 @app.command()
@@ -174,6 +198,7 @@ def calibrate(
     seed: SeedOpt = 0,
     workers: WorkersOpt = 1,
     param: ParamOpt = None,
+    stations: StationsOpt = "distinct",
 ) -> None:
     """Train the paper's CNN on 5 vs 15 vs 25 runs per state, and across tasks; print a table."""
     from kcfed.sim.calibrate import CalibrationConfig, format_report, run_calibration
@@ -188,7 +213,7 @@ def calibrate(
         sizes=(5, 15, 25) if full else tuple(size_list),
         splits=3 if full else splits, epochs=epochs, cross=cross,
         cross_tasks=tuple(_tasks("all")) if full else ("P1", "P2", "G1", "G2", "R1"),
-        seed=seed)
+        seed=seed, stations=_stations(stations))
     with _progress_bar() as bar:
         job = bar.add_task("calibrating", total=None)
         report = run_calibration(

@@ -6,6 +6,12 @@ result is the same bit for bit. Simulated runs are cached under
 ``<out>/.cache/<digest>/<task>/<state>/run_XXX.npz``, where the digest hashes the knobs, the
 seed, the task table, the solver settings and the simulator version: a second call is instant.
 
+Every factory folder is one assembly cell, a :class:`~kcfed.sim.params.Station`: with
+``stations="distinct"`` copy ``k`` of a task gets its own station (:func:`draw_station` of
+``(seed, task, k)``) and its runs are simulated there; with ``"same"`` every folder is the
+reference cell and the copies of a task share one set of runs. A station other than the
+reference is part of a run's cache key (``<task>@<station digest>/`` in the cache folder).
+
 Factory folders (``docs/DATA_FORMAT.md``) use the explicit split. Per task, the runs of each state
 are split once, by seed, into a train pool and a test pool (paper section 6.3); factory copy ``k``
 of the task draws its ``train_runs`` runs per state from the train pool and its ``test_runs`` from
@@ -22,7 +28,7 @@ import os
 import shutil
 import string
 import zlib
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -30,7 +36,14 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 import kcfed
-from kcfed.sim.params import SAMPLE_RATE_HZ, SimParams, params_digest
+from kcfed.sim.params import (
+    SAMPLE_RATE_HZ,
+    STATION_MODES,
+    SimParams,
+    Station,
+    params_digest,
+    station_for,
+)
 from kcfed.sim.tasks import STATES, TASKS, get_task
 
 if TYPE_CHECKING:
@@ -44,6 +57,7 @@ __all__ = [
     "factory_name",
     "generate",
     "plan_factories",
+    "simulate_keys",
     "simulate_runs",
     "write_factory",
     "write_factory_bag",
@@ -65,8 +79,9 @@ def cache_root(out: str | os.PathLike[str], params: SimParams, seed: int) -> Pat
     return Path(out) / CACHE_DIR_NAME / digest
 
 
-def _cache_path(root: Path, task: str, state: str, run: int) -> Path:
-    return root / task / state / f"run_{run:03d}.npz"
+def _cache_path(root: Path, task: str, state: str, run: int, station: Station) -> Path:
+    folder = task if station.is_reference else f"{task}@{station.digest()}"
+    return root / folder / state / f"run_{run:03d}.npz"
 
 
 # --- workers ----------------------------------------------------------------------------------
@@ -81,15 +96,21 @@ def _worker_init() -> None:
     _worker_sim = Simulator()
 
 
-def _simulate_job(job: tuple[str, str, int, SimParams, int]) -> tuple[str, str, int, np.ndarray]:
+#: one run: (task, station, state, run index).
+RunKey = tuple[str, Station, str, int]
+
+
+def _simulate_job(job: tuple[RunKey, SimParams, int]) -> tuple[RunKey, np.ndarray]:
     from kcfed.sim.physics import Simulator, run_seed
 
-    task, state, run, params, seed = job
+    key, params, seed = job
+    task, station, state, run = key
     global _worker_sim
     if _worker_sim is None:
         _worker_sim = Simulator()
-    data = _worker_sim.run(get_task(task), state, params, run_seed(seed, task, state, run))
-    return task, state, run, data
+    data = _worker_sim.run(get_task(task), state, params, run_seed(seed, task, state, run),
+                           station)
+    return key, data
 
 
 def _save(path: Path, data: np.ndarray) -> None:
@@ -107,6 +128,58 @@ def _load(path: Path) -> np.ndarray | None:
         return None
 
 
+def simulate_keys(
+    keys: Sequence[RunKey],
+    params: SimParams,
+    seed: int,
+    *,
+    workers: int = 1,
+    cache: str | os.PathLike[str] | None = None,
+    progress: Progress | None = None,
+) -> dict[RunKey, np.ndarray]:
+    """Simulate the runs ``keys`` (reading and filling ``cache``); see :func:`simulate_runs`."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    keys = list(dict.fromkeys(keys))
+    for key in keys:
+        get_task(key[0])
+    root = Path(cache) if cache is not None else None
+    out: dict[RunKey, np.ndarray] = {}
+    todo: list[tuple[RunKey, SimParams, int]] = []
+    for key in keys:
+        t, st, s, r = key
+        hit = _load(_cache_path(root, t, s, r, st)) if root is not None else None
+        if hit is None:
+            todo.append((key, params, seed))
+        else:
+            out[key] = hit
+    total = len(keys)
+    done = total - len(todo)
+    if progress is not None:
+        progress(done, total)
+
+    def collect(results: Iterable[tuple[RunKey, np.ndarray]]) -> None:
+        nonlocal done
+        for key, data in results:
+            out[key] = data
+            if root is not None:
+                t, st, s, r = key
+                _save(_cache_path(root, t, s, r, st), data)
+            done += 1
+            if progress is not None:
+                progress(done, total)
+
+    # Most expensive first (gear-on-gear, ring-on-ring contact), so workers finish together.
+    todo.sort(key=lambda j: (j[0][2] != "repeated", j[0][0][0] == "P"))
+    if workers == 1 or len(todo) <= 1:
+        collect(_simulate_job(j) for j in todo)
+    elif todo:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(todo)), initializer=_worker_init) as pool:
+            collect(pool.imap_unordered(_simulate_job, todo, chunksize=1))
+    return out
+
+
 def simulate_runs(
     tasks: Sequence[str],
     runs: int,
@@ -117,55 +190,22 @@ def simulate_runs(
     cache: str | os.PathLike[str] | None = None,
     states: Sequence[str] = STATES,
     progress: Progress | None = None,
+    stations: Mapping[str, Station] | None = None,
 ) -> RunStore:
     """Simulate runs ``0 .. runs-1`` of every task and state (reading and filling ``cache``).
 
     ``cache`` is a folder (see :func:`cache_root`) or ``None`` for no caching. ``workers`` > 1
     uses a spawn-context process pool; the results are the same for any number of workers.
-    ``progress(done, total)`` is called after every run.
+    ``progress(done, total)`` is called after every run. ``stations`` gives a task's station
+    (default: the reference cell).
     """
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    for t in tasks:
-        get_task(t)
-    root = Path(cache) if cache is not None else None
-    empty = np.empty((0, 12), np.float32)
-    store: RunStore = {(t, s): [empty] * runs for t in tasks for s in states}
-    todo: list[tuple[str, str, int, SimParams, int]] = []
-    for t in tasks:
-        for s in states:
-            for r in range(runs):
-                hit = _load(_cache_path(root, t, s, r)) if root is not None else None
-                if hit is None:
-                    todo.append((t, s, r, params, seed))
-                else:
-                    store[(t, s)][r] = hit
-    total = len(tasks) * len(states) * runs
-    done = total - len(todo)
-    if progress is not None:
-        progress(done, total)
-
-    def collect(results: Iterable[tuple[str, str, int, np.ndarray]]) -> None:
-        nonlocal done
-        for t, s, r, data in results:
-            store[(t, s)][r] = data
-            if root is not None:
-                _save(_cache_path(root, t, s, r), data)
-            done += 1
-            if progress is not None:
-                progress(done, total)
-
-    # Most expensive first (gear-on-gear, ring-on-ring contact), so workers finish together.
-    todo.sort(key=lambda j: (j[1] != "repeated", j[0][0] == "P"))
-    if workers == 1 or len(todo) <= 1:
-        collect(_simulate_job(j) for j in todo)
-    elif todo:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(todo)), initializer=_worker_init) as pool:
-            collect(pool.imap_unordered(_simulate_job, todo, chunksize=1))
-    return store
+    ref = Station()
+    at = {t: (stations or {}).get(t, ref) for t in tasks}
+    keys = [(t, at[t], s, r) for t in tasks for s in states for r in range(runs)]
+    done = simulate_keys(keys, params, seed, workers=workers, cache=cache, progress=progress)
+    return {(t, s): [done[(t, at[t], s, r)] for r in range(runs)] for t in tasks for s in states}
 
 
 # --- factory folders --------------------------------------------------------------------------
@@ -277,8 +317,11 @@ def write_factory(
     params: SimParams,
     seed: int,
     fmt: Literal["npz", "csv"] = "npz",
+    station: Station | None = None,
+    stations: str = "same",
 ) -> Path:
-    """Write one factory folder (manifest + ``train/<state>/`` + ``test/<state>/``).
+    """Write one factory folder (manifest + ``train/<state>/`` + ``test/<state>/``); the
+    manifest's ``meta`` records the station (``station``) and how it was chosen (``stations``).
 
     An existing folder is replaced only if kcfed-sim wrote it (its manifest says so).
     """
@@ -301,7 +344,8 @@ def write_factory(
     write_manifest(
         root, task=plan.task, sample_rate_hz=SAMPLE_RATE_HZ, source=SOURCE,
         meta={"family": task.family, "copy": plan.copy, "seed": seed,
-              "sim_params": params.to_dict(),
+              "sim_params": params.to_dict(), "stations": stations,
+              "station": (station or Station()).to_dict(),
               "runs": {"train": {s: list(v) for s, v in plan.train.items()},
                        "test": {s: list(v) for s, v in plan.test.items()}}},
     )
@@ -323,6 +367,8 @@ def write_factory_bag(
     seed: int,
     rate_hz: float = 250.0,
     storage: Literal["mcap", "sqlite3"] = "mcap",
+    station: Station | None = None,
+    stations: str = "same",
 ) -> Path:
     """Write one factory's runs as a robot would record them: one ROS 2 bag of
     ``/joint_states`` and a ``labels.csv`` of its time spans (:mod:`kcfed.sim.bag`), the runs in
@@ -337,7 +383,8 @@ def write_factory_bag(
     return write_recording(folder, runs, rate_hz=rate_hz, storage=storage,
                            seed=seed * 1000 + plan.copy,
                            meta={"source": SOURCE, "task": plan.task, "copy": plan.copy,
-                                 "seed": seed})
+                                 "seed": seed, "stations": stations,
+                                 "station": (station or Station()).to_dict()})
 
 
 def generate(
@@ -357,26 +404,42 @@ def generate(
     progress: Progress | None = None,
     bag_rate_hz: float = 250.0,
     bag_storage: Literal["mcap", "sqlite3"] = "mcap",
+    stations: str = "same",
 ) -> list[Path]:
     """Simulate (or read from the cache) and write ``copies`` factory folders per task.
 
     ``test_pool`` (default ``runs // 3``) runs per state are held out for testing;
     ``train_runs`` is one count for all copies or one per copy (:func:`plan_factories`). Returns
     the factory folders, ``<out>/<task>-<letter>``. With ``fmt="rosbag"`` each of those folders
-    holds a recording to import instead (:func:`write_factory_bag`).
+    holds a recording to import instead (:func:`write_factory_bag`). ``stations``: ``same``
+    (every folder the reference cell, the default here so that callers keep their recordings)
+    or ``distinct`` (every folder its own station; only the runs a folder uses are simulated).
     """
     params = params or SimParams()
     if fmt not in ("npz", "csv", "rosbag"):
         raise ValueError(f"fmt must be 'npz', 'csv' or 'rosbag', got {fmt!r}")
+    if stations not in STATION_MODES:
+        raise ValueError(f"stations must be one of {', '.join(STATION_MODES)}, got {stations!r}")
     pool = runs // 3 if test_pool is None else test_pool
     plans = [p for t in tasks for p in plan_factories(
         t, runs=runs, copies=copies, train_runs=train_runs, test_runs=test_runs,
         test_pool=pool, seed=seed)]
+    at = {(p.task, p.copy): station_for(stations, seed, p.task, p.copy) for p in plans}
     cache = cache_root(out, params, seed) if use_cache else None
-    store = simulate_runs(tasks, runs, params, seed, workers=workers, cache=cache,
-                          progress=progress)
-    if fmt == "rosbag":
-        return [write_factory_bag(Path(out) / p.name, p, store, seed=seed, rate_hz=bag_rate_hz,
-                                  storage=bag_storage) for p in plans]
-    return [write_factory(Path(out) / p.name, p, store, params=params, seed=seed, fmt=fmt)
-            for p in plans]
+    keys = [(p.task, at[(p.task, p.copy)], s, r)
+            for p in plans for split in (p.train, p.test) for s in STATES for r in split[s]]
+    done = simulate_keys(keys, params, seed, workers=workers, cache=cache, progress=progress)
+    empty = np.empty((0, 12), np.float32)
+    folders = []
+    for p in plans:
+        st = at[(p.task, p.copy)]
+        store: RunStore = {(p.task, s): [done.get((p.task, st, s, r), empty) for r in range(runs)]
+                           for s in STATES}
+        if fmt == "rosbag":
+            folders.append(write_factory_bag(Path(out) / p.name, p, store, seed=seed,
+                                             rate_hz=bag_rate_hz, storage=bag_storage,
+                                             station=st, stations=stations))
+        else:
+            folders.append(write_factory(Path(out) / p.name, p, store, params=params, seed=seed,
+                                         fmt=fmt, station=st, stations=stations))
+    return folders

@@ -1,4 +1,4 @@
-"""The simulator's difficulty knobs and its fixed physics settings.
+"""The simulator's difficulty knobs, its factory stations and its fixed physics settings.
 
 :class:`SimParams` holds every random effect a recording sees. Its defaults are calibrated so
 that the paper's CNN, trained on 5 runs per state, is clearly worse than trained on 25 runs per
@@ -7,6 +7,12 @@ state (paper Table 2: 0.84 vs 0.94), without going to chance; ``kcfed-sim calibr
 :data:`SOLVER` is *not* a knob: pybullet's solver settings change outcomes, not only precision
 (a peg can go through a fixture at too few iterations), so they are part of the simulation's
 definition and of the cache key.
+
+:class:`Station` is what differs between real assembly cells beyond the workpiece: where the
+fixture stands in the arm's workspace, how the arm is mounted, the tool's mass and how joint
+torque is measured. A factory folder is one cell: :func:`draw_station` draws its station once,
+seeded by ``(seed, task, copy)``; ``Station()`` is the reference cell (floor-mounted arm, the
+family's nominal fixture place, a massless tool, joint-torque sensors).
 """
 
 from __future__ import annotations
@@ -14,10 +20,26 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import zlib
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["SAMPLE_RATE_HZ", "SIM_VERSION", "SOLVER", "SimParams", "params_digest"]
+import numpy as np
+
+__all__ = [
+    "JOINT_EFFORT",
+    "MOUNTS",
+    "SAMPLE_RATE_HZ",
+    "SENSORS",
+    "SIM_VERSION",
+    "SOLVER",
+    "STATION_MODES",
+    "SimParams",
+    "Station",
+    "draw_station",
+    "params_digest",
+    "station_for",
+]
 
 #: Bump when a change to the simulator changes recordings (invalidates caches).
 SIM_VERSION = "1"
@@ -101,3 +123,115 @@ def params_digest(params: SimParams, seed: int) -> str:
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+# --- stations ---------------------------------------------------------------------------------
+
+#: How the arm's base is fixed: on the floor (upright), on a wall (base axis horizontal), or
+#: hanging from the ceiling (upside down).
+MOUNTS: tuple[str, ...] = ("floor", "wall", "ceiling")
+#: How joint torque is measured: a torque sensor in the joint, or the motor current times a
+#: torque constant (what most industrial arms report).
+SENSORS: tuple[str, ...] = ("torque", "current")
+#: ``--stations``: every factory its own cell, or every factory the reference cell.
+STATION_MODES: tuple[str, ...] = ("distinct", "same")
+#: The xArm6's joint effort limits (N·m, from its URDF), the scale of a motor's torque errors.
+JOINT_EFFORT: tuple[float, ...] = (50.0, 50.0, 32.0, 32.0, 32.0, 20.0)
+
+_ZERO6 = (0.0,) * 6
+
+
+@dataclass(frozen=True)
+class Station:
+    """One assembly cell: what a factory's recordings share and another factory's need not.
+
+    Lengths in m, masses in kg, torques in N·m. The defaults are the reference cell.
+    """
+
+    #: displacement (x, y, z) of the fixture from its family's nominal place on the table; z is
+    #: the table's height relative to the arm's base plane.
+    workpiece: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: one of :data:`MOUNTS`.
+    mount: str = "floor"
+    #: mass of the tool and gripper on the flange, beyond the bare link.
+    tool_mass: float = 0.0
+    #: one of :data:`SENSORS`.
+    sensor: str = "torque"
+    #: ``current`` only: per joint, recorded torque = gain × (joint torque + friction) + offset,
+    #: with the gain the error of the torque constant and gear ratio used to convert current,
+    #: the offset the current sensor's bias, and the friction the gearbox's Coulomb friction
+    #: (against the direction of motion), which the motor carries and a joint sensor does not.
+    torque_gain: tuple[float, ...] = (1.0,) * 6
+    torque_offset: tuple[float, ...] = _ZERO6
+    friction: tuple[float, ...] = _ZERO6
+    #: ``current`` only: σ of the current measurement's noise (N·m), on top of ``torque_noise``.
+    current_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.mount not in MOUNTS:
+            raise ValueError(f"mount must be one of {', '.join(MOUNTS)}, got {self.mount!r}")
+        if self.sensor not in SENSORS:
+            raise ValueError(f"sensor must be one of {', '.join(SENSORS)}, got {self.sensor!r}")
+        if len(self.workpiece) != 3:
+            raise ValueError("workpiece must be (x, y, z)")
+        for name in ("torque_gain", "torque_offset", "friction"):
+            if len(getattr(self, name)) != 6:
+                raise ValueError(f"{name} must have 6 values (one per joint)")
+        if self.tool_mass < 0 or self.current_noise < 0 or min(self.friction) < 0:
+            raise ValueError("tool_mass, current_noise and friction must be >= 0")
+
+    @property
+    def is_reference(self) -> bool:
+        """The reference cell (``Station()``): recordings as with no station at all."""
+        return self == Station()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Station:
+        args: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**args)
+
+    def digest(self) -> str:
+        """A short hash of the station (part of a run's cache key)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def draw_station(seed: int, task: str, copy: int) -> Station:
+    """The station of factory copy ``copy`` of ``task``: one seeded draw per factory folder.
+
+    Every value is drawn every time, in a fixed order, whatever the mount and sensor come out as.
+    """
+    rng = np.random.default_rng([seed, zlib.crc32(task.encode()), copy, 23])
+    dxy = rng.uniform(-0.05, 0.05, size=2)
+    dz = rng.uniform(-0.02, 0.05)
+    mount = MOUNTS[int(rng.choice(3, p=(0.5, 0.25, 0.25)))]
+    tool_mass = rng.uniform(0.2, 1.0)
+    sensor = SENSORS[int(rng.integers(2))]
+    effort = np.asarray(JOINT_EFFORT)
+    gain = rng.uniform(0.9, 1.1, size=6)
+    offset = rng.normal(0.0, 0.01, size=6) * effort
+    friction = rng.uniform(0.02, 0.05, size=6) * effort
+    noise = rng.uniform(0.5, 2.0)
+    current = sensor == "current"
+    return Station(
+        workpiece=(round(float(dxy[0]), 6), round(float(dxy[1]), 6), round(float(dz), 6)),
+        mount=mount,
+        tool_mass=round(float(tool_mass), 4),
+        sensor=sensor,
+        torque_gain=tuple(round(float(g), 4) for g in gain) if current else (1.0,) * 6,
+        torque_offset=tuple(round(float(o), 4) for o in offset) if current else _ZERO6,
+        friction=tuple(round(float(f), 4) for f in friction) if current else _ZERO6,
+        current_noise=round(float(noise), 4) if current else 0.0,
+    )
+
+
+def station_for(mode: str, seed: int, task: str, copy: int) -> Station:
+    """``distinct``: :func:`draw_station`; ``same``: the reference cell for every factory."""
+    if mode == "same":
+        return Station()
+    if mode == "distinct":
+        return draw_station(seed, task, copy)
+    raise ValueError(f"stations must be one of {', '.join(STATION_MODES)}, got {mode!r}")

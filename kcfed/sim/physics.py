@@ -28,6 +28,14 @@ The four states use this same controller:
 Every run draws a robot position error (xy and z) that shifts the whole commanded path, so even
 ``missing`` runs differ. The world is rebuilt for every run (``resetSimulation``) with fixed
 solver settings and ``deterministicOverlappingPairs=1``, so a run depends only on its seed.
+
+A run takes place at a :class:`~kcfed.sim.params.Station` (the reference cell by default): the
+fixture is displaced by ``station.workpiece`` (the controller's whole path with it, so the joint
+trajectories differ); the arm's base is mounted on the floor, a wall (base axis horizontal,
+facing the fixture, :func:`base_pose`) or the ceiling (upside down), with gravity
+staying world-down, so the gravity torques change sign and size and a wall mount loads joint 1;
+``station.tool_mass`` is added to the flange link; with ``sensor="current"`` the recorded
+torques are what a motor-current reading gives (gain, offset, gearbox friction, extra noise).
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kcfed.sim.params import RECORD_EVERY, SOLVER, SimParams
+from kcfed.sim.params import RECORD_EVERY, SAMPLE_RATE_HZ, SOLVER, SimParams, Station
 from kcfed.sim.quiet import c_output_to_null
 
 with c_output_to_null():  # pybullet prints its build time on stderr at import
@@ -47,7 +55,7 @@ with c_output_to_null():  # pybullet prints its build time on stderr at import
 
 from kcfed.sim.tasks import GEAR_SHOULDER_HEIGHT, STATES, TaskSpec
 
-__all__ = ["Simulator", "run_seed", "simulate_run"]
+__all__ = ["Simulator", "base_pose", "run_seed", "simulate_run"]
 
 _DT = SOLVER["fixedTimeStep"]
 _ROBOT_URDF = "xarm/xarm6_robot.urdf"
@@ -55,6 +63,7 @@ _EE_LINK = 6
 _JOINTS = (1, 2, 3, 4, 5, 6)
 _DOWN = p.getQuaternionFromEuler((math.pi, 0.0, 0.0))
 _IK_ITERATIONS = 30
+_IK_CONVERGED = {"maxNumIterations": 100, "residualThreshold": 1e-10}
 _HOLD_START = 0.20  # s
 _DWELL = 0.25  # s
 _HOLD_END = 0.15  # s
@@ -63,6 +72,30 @@ _RAMP = 0.12  # s to reach full speed
 _APPROACH_SPEEDUP = 2.5  # approach speed / insertion speed
 _CLEAR = 0.010  # m, start height above the highest possible obstacle
 _MAX_STEPS = 240 * 20
+_WALL_ORN = tuple(p.getQuaternionFromEuler((0.0, math.pi / 2.0, 0.0)))
+_CEILING_ORN = tuple(p.getQuaternionFromEuler((math.pi, 0.0, 0.0)))
+#: wall mount: base axis horizontal (+x), 0.55 m above the table, 0.35 m in front of the family's
+#: nominal fixture place and level with the fixture, as a wall-mounted arm faces its fixture
+#: (then a vertical stroke stays in the arm's plane, as it does on the floor).
+_WALL_HEIGHT, _WALL_REACH = 0.55, 0.35
+#: ceiling mount: upside down, 0.65 m above the floor-mounted base's place.
+_CEILING_HEIGHT = 0.65
+#: joint configuration the start pose's IK begins from (else the zero configuration): hanging
+#: upside down, IK from zero runs joint 2 into its limit.
+_IK_START = {"ceiling": (0.0, 0.0, -1.0, 0.0, 1.0, 0.0)}
+#: joint speed (rad/s) over which gearbox friction changes sign (a smoothed Coulomb model).
+_FRICTION_SPEED = 0.02
+
+
+def base_pose(station: Station, task: TaskSpec) -> tuple[tuple[float, float, float],
+                                                     tuple[float, ...]]:
+    """The arm base's (position, orientation) in the world at ``station`` for ``task``."""
+    if station.mount == "wall":
+        return ((task.station[0] - _WALL_REACH, task.station[1] + station.workpiece[1],
+                 _WALL_HEIGHT), _WALL_ORN)
+    if station.mount == "ceiling":
+        return (0.0, 0.0, _CEILING_HEIGHT), _CEILING_ORN
+    return (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)
 
 
 def run_seed(seed: int, task: str, state: str, run: int) -> np.random.SeedSequence:
@@ -212,31 +245,51 @@ class Simulator:
         self.close()
 
     def run(self, task: TaskSpec, state: str, params: SimParams,
-            seed: np.random.SeedSequence) -> np.ndarray:
+            seed: np.random.SeedSequence, station: Station | None = None) -> np.ndarray:
         """Simulate one run; returns a float32 array (T, 12): q1..q6 (rad), tau1..tau6 (N·m)."""
         if state not in STATES:
             raise ValueError(f"unknown state {state!r}; known: {', '.join(STATES)}")
+        station = station or Station()
         rng = np.random.default_rng(seed)
         draw = _draw(rng, params)
-        raw = self._simulate(task, state, params, draw)
+        raw = self._simulate(task, state, params, draw, station)
         noise = rng.normal(0.0, 1.0, size=raw.shape)
         noise[:, :6] *= params.position_noise
         noise[:, 6:] *= params.torque_noise
-        return (raw + noise).astype(np.float32)
+        out = raw + noise
+        if station.sensor == "current":
+            out[:, 6:] = _current_torque(raw, station) + noise[:, 6:] + rng.normal(
+                0.0, station.current_noise, size=(raw.shape[0], 6))
+        return out.astype(np.float32)
 
     def _simulate(self, task: TaskSpec, state: str, params: SimParams,
-                  draw: _Draw) -> np.ndarray:
+                  draw: _Draw, station: Station) -> np.ndarray:
         c = self._client
         p.resetSimulation(physicsClientId=c)
         p.setPhysicsEngineParameter(**SOLVER, physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
-        robot = p.loadURDF(_ROBOT_URDF, useFixedBase=True, physicsClientId=c)
+        base_pos, base_orn = base_pose(station, task)
+        robot = p.loadURDF(_ROBOT_URDF, basePosition=base_pos, baseOrientation=base_orn,
+                           useFixedBase=True, physicsClientId=c)
         for link in range(-1, p.getNumJoints(robot, physicsClientId=c)):
             p.setCollisionFilterGroupMask(robot, link, 0, 0, physicsClientId=c)
         limits = [p.getJointInfo(robot, j, physicsClientId=c)[10] for j in _JOINTS]
+        if station.tool_mass > 0:
+            # The tool's mass as a point mass at the flange link's centre of mass.
+            link_mass = p.getDynamicsInfo(robot, _EE_LINK, physicsClientId=c)[0]
+            p.changeDynamics(robot, _EE_LINK, mass=link_mass + station.tool_mass,
+                             physicsClientId=c)
+        for j, q in zip(_JOINTS, _IK_START.get(station.mount, ()), strict=False):
+            p.resetJointState(robot, j, q, physicsClientId=c)
 
+        # Off the floor the arm's joints share the vertical stroke differently and 30 IK
+        # iterations leave millimetres of error (more than the clearance): iterate to converge.
+        ik_opts: dict[str, float] = ({"maxNumIterations": _IK_ITERATIONS}
+                                     if station.mount == "floor" else _IK_CONVERGED)
         sx, sy = task.station
-        fixture = p.createMultiBody(0.0, _compound(c, _fixture_shapes(task)), -1, [sx, sy, 0.0],
+        wx, wy, wz = station.workpiece
+        sx, sy = sx + wx, sy + wy
+        fixture = p.createMultiBody(0.0, _compound(c, _fixture_shapes(task)), -1, [sx, sy, wz],
                                     physicsClientId=c)
         p.changeDynamics(fixture, -1, lateralFriction=task.friction, physicsClientId=c)
 
@@ -244,10 +297,10 @@ class Simulator:
         h = task.height
         tcp_x = sx + task.tcp_radius + draw.err_xy[0]
         tcp_y = sy + draw.err_xy[1]
-        z_near = task.entry_z + task.approach + h + draw.err_z
+        z_near = task.entry_z + wz + task.approach + h + draw.err_z
         # Start above the highest thing the part could meet (a seated part sticking out).
-        z_start = max(task.entry_z, task.seat_z + h) + _CLEAR + h + draw.err_z
-        z_bottom = task.seat_z + h - params.press_depth + draw.err_z
+        z_start = max(task.entry_z, task.seat_z + h) + wz + _CLEAR + h + draw.err_z
+        z_bottom = task.seat_z + wz + h - params.press_depth + draw.err_z
 
         def flange(z_tcp: float, y_off: float = 0.0) -> list[float]:
             return [tcp_x, tcp_y + y_off, z_tcp + task.grasp]
@@ -268,7 +321,8 @@ class Simulator:
         contact_bodies = [part] if part >= 0 else []
         if state == "repeated":
             seated = p.createMultiBody(task.mass, _compound(c, _part_shapes(task)), -1,
-                                       [sx, sy, task.seat_z + h / 2.0], physicsClientId=c)
+                                       [sx, sy, task.seat_z + wz + h / 2.0],
+                                       physicsClientId=c)
             p.changeDynamics(seated, -1, lateralFriction=task.friction, physicsClientId=c)
 
         speed = task.speed * draw.speed_scale
@@ -292,7 +346,7 @@ class Simulator:
                 fast = _APPROACH_SPEEDUP if phase == "approach" else 1.0
                 z_cmd -= fast * speed * min(1.0, phase_t / _RAMP) * _DT
                 if self._contact_force_z(contact_bodies) >= params.guard_force:
-                    info["contact_height"] = z_cmd - draw.err_z - (task.seat_z + h)
+                    info["contact_height"] = z_cmd - draw.err_z - (task.seat_z + wz + h)
                     z_press = max(z_bottom, z_cmd - params.press_depth)
                     phase = "press"
                 elif z_cmd <= z_bottom:
@@ -315,7 +369,7 @@ class Simulator:
 
             orn = _DOWN if yaw == 0.0 else p.getQuaternionFromEuler((math.pi, 0.0, yaw))
             q_target = p.calculateInverseKinematics(robot, _EE_LINK, flange(z_cmd, y_off), orn,
-                                                    maxNumIterations=_IK_ITERATIONS,
+                                                    **ik_opts,
                                                     physicsClientId=c)
             p.setJointMotorControlArray(robot, _JOINTS, p.POSITION_CONTROL,
                                         targetPositions=q_target, forces=limits,
@@ -361,7 +415,18 @@ class Simulator:
         return total
 
 
-def simulate_run(task: TaskSpec, state: str, params: SimParams, seed: int, run: int) -> np.ndarray:
+def _current_torque(raw: np.ndarray, station: Station) -> np.ndarray:
+    """The joint torques of ``raw`` as a motor-current reading gives them (before noise): the
+    motor also carries the gearbox's friction against the joint's motion, and the current is
+    converted with a torque constant that is off by ``torque_gain`` and read with an offset."""
+    velocity = np.gradient(raw[:, :6], 1.0 / SAMPLE_RATE_HZ, axis=0)
+    friction = np.asarray(station.friction) * np.tanh(velocity / _FRICTION_SPEED)
+    return np.asarray(station.torque_gain) * (raw[:, 6:] + friction) + np.asarray(
+        station.torque_offset)
+
+
+def simulate_run(task: TaskSpec, state: str, params: SimParams, seed: int, run: int,
+                 station: Station | None = None) -> np.ndarray:
     """Simulate run ``run`` of ``task`` in ``state`` (a fresh client; see :class:`Simulator`)."""
     with Simulator() as sim:
-        return sim.run(task, state, params, run_seed(seed, task.name, state, run))
+        return sim.run(task, state, params, run_seed(seed, task.name, state, run), station)
