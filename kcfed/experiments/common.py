@@ -100,7 +100,8 @@ def factories(
 ) -> dict[str, list[Path]]:
     """Factory folders ``<out>/data/<name>/<task>-<letter>``, task → its copies' folders.
 
-    ``runs``, ``test_pool``, ``train_runs``, ``test_runs`` come from the size unless given.
+    ``runs``, ``test_pool``, ``train_runs``, ``test_runs`` come from the size unless given, and
+    ``stations`` (``distinct``: every folder its own assembly cell; ``same``: one cell for all).
     """
     root = ctx.out / "data" / name
     root.mkdir(parents=True, exist_ok=True)
@@ -116,6 +117,7 @@ def factories(
         root, list(tasks), runs=ctx["runs"], copies=copies,
         train_runs=train_runs or ctx["train_runs"], test_runs=test_runs or ctx["test_runs"],
         test_pool=ctx["test_pool"], seed=ctx.seed, workers=ctx.workers,
+        stations=ctx.size.get("stations", "distinct"),
     )  # fmt: skip
     by_task: dict[str, list[Path]] = {}
     for f in folders:

@@ -34,9 +34,11 @@ from kcfed.experiments.fig3 import summarise
 from kcfed.experiments.table2 import TASKS8
 
 SIZES = {
-    "quick": {"tasks": ["P1", "G1"], "copies": 1, "rounds": 2, "runs": 3, "test_pool": 1,
+    "quick": {"stations": "distinct",
+              "tasks": ["P1", "G1"], "copies": 1, "rounds": 2, "runs": 3, "test_pool": 1,
               "train_runs": 1, "test_runs": 1, "augment": 2, "target": 0.9},
-    "default": {"tasks": TASKS8, "copies": 2, "rounds": 100, "runs": 30, "test_pool": 10,
+    "default": {"stations": "distinct",
+                "tasks": TASKS8, "copies": 2, "rounds": 100, "runs": 30, "test_pool": 10,
                 "train_runs": 5, "test_runs": 5, "augment": 5, "target": 0.9},
 }
 

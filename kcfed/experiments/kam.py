@@ -44,11 +44,13 @@ from kcfed.experiments.common import (
 )
 
 SIZES = {
-    "quick": {"rings": ["R1"], "peers": 1, "newcomers": 1, "rounds": 2, "runs": 3,
+    "quick": {"stations": "distinct",
+              "rings": ["R1"], "peers": 1, "newcomers": 1, "rounds": 2, "runs": 3,
               "test_pool": 1, "train_runs": 1, "test_runs": 1, "augment": 2, "base_epochs": 2,
               "threshold_rule": "loo", "patience": 5, "target": 0.92,
               "extra_targets": [0.8]},
-    "default": {"rings": ["R1", "R2", "R3"], "peers": 3, "newcomers": 3, "rounds": 120,
+    "default": {"stations": "distinct",
+                "rings": ["R1", "R2", "R3"], "peers": 3, "newcomers": 3, "rounds": 120,
                 "runs": 30, "test_pool": 10, "train_runs": 5, "test_runs": 5, "augment": 5,
                 "base_epochs": 15, "threshold_rule": "loo", "patience": 30, "target": 0.92,
                 "extra_targets": [0.8, 0.85]},

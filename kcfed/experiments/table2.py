@@ -40,9 +40,11 @@ PAPER = {
 }
 
 SIZES = {
-    "quick": {"tasks": ["P1", "G1"], "train_sizes": [2, 1], "runs": 3, "test_pool": 1,
+    "quick": {"stations": "distinct",
+              "tasks": ["P1", "G1"], "train_sizes": [2, 1], "runs": 3, "test_pool": 1,
               "test_runs": 1, "train_runs": 1, "augment": 2, "epochs": 2},
-    "default": {"tasks": TASKS8, "train_sizes": [25, 15, 5], "runs": 30, "test_pool": 5,
+    "default": {"stations": "distinct",
+                "tasks": TASKS8, "train_sizes": [25, 15, 5], "runs": 30, "test_pool": 5,
                 "test_runs": 5, "train_runs": 5, "augment": 5, "epochs": 50},
 }
 
