@@ -9,7 +9,9 @@ process per factory, over zenoh on loopback) for every training run, local train
 
 Every experiment's simulated runs share one cache (``ctx.cache``, default
 ``<out>/sim-cache``): a factory set is written to ``<out>/data/<set>/`` with its ``.cache`` a
-link to the shared one, so the same runs are simulated once per (knobs, seed), whatever the split.
+link to the shared one, so the same runs are simulated once per (knobs, seed, station), whatever
+the split. The size's ``stations`` (``distinct`` by default) gives every factory folder its own
+assembly cell (``docs/simulator.md``, Stations) or, with ``same``, the reference cell to all.
 """
 
 from __future__ import annotations
