@@ -9,7 +9,9 @@ process per factory, over zenoh on loopback) for every training run, local train
 
 Every experiment's simulated runs share one cache (``ctx.cache``, default
 ``<out>/sim-cache``): a factory set is written to ``<out>/data/<set>/`` with its ``.cache`` a
-link to the shared one, so the same runs are simulated once per (knobs, seed), whatever the split.
+link to the shared one, so the same runs are simulated once per (knobs, seed, station), whatever
+the split. The size's ``stations`` (``distinct`` by default) gives every factory folder its own
+assembly cell (``docs/simulator.md``, Stations) or, with ``same``, the reference cell to all.
 """
 
 from __future__ import annotations
@@ -100,7 +102,8 @@ def factories(
 ) -> dict[str, list[Path]]:
     """Factory folders ``<out>/data/<name>/<task>-<letter>``, task → its copies' folders.
 
-    ``runs``, ``test_pool``, ``train_runs``, ``test_runs`` come from the size unless given.
+    ``runs``, ``test_pool``, ``train_runs``, ``test_runs`` come from the size unless given, and
+    ``stations`` (``distinct``: every folder its own assembly cell; ``same``: one cell for all).
     """
     root = ctx.out / "data" / name
     root.mkdir(parents=True, exist_ok=True)
@@ -116,6 +119,7 @@ def factories(
         root, list(tasks), runs=ctx["runs"], copies=copies,
         train_runs=train_runs or ctx["train_runs"], test_runs=test_runs or ctx["test_runs"],
         test_pool=ctx["test_pool"], seed=ctx.seed, workers=ctx.workers,
+        stations=ctx.size.get("stations", "distinct"),
     )  # fmt: skip
     by_task: dict[str, list[Path]] = {}
     for f in folders:
