@@ -1,7 +1,8 @@
 """Echo clients for the overhead benchmarks: they return what they receive, without training.
 
 ``--app bench.echo_app:make_client --app-arg hidden=256`` (the paper's CNN shapes),
-``hidden=2560`` (22 MB), or ``size=N`` (one flat array of N float32).
+``hidden=2560`` (22 MB), or ``size=N`` (one flat array of N float32). ``jitter=0.001`` adds a
+seeded normal change of that scale to what it returns (a delta that is not zero, for compression).
 No torch: the time measured is the framework's, not a model's.
 """
 
@@ -26,10 +27,13 @@ class EchoClient(NumPyClient):
 
     copy_parameters = False
 
-    def __init__(self, hidden: int = 256, seed: int = 0, size: int = 0) -> None:
+    def __init__(self, hidden: int = 256, seed: int = 0, size: int = 0,
+                 jitter: float = 0.0) -> None:
         self.hidden = int(hidden)
         self.seed = int(seed)
         self.size = int(size)
+        self.jitter = float(jitter)
+        self._rng = np.random.default_rng(self.seed)
 
     def get_parameters(self, config: dict[str, Any]) -> dict[str, np.ndarray]:
         if self.size > 0:  # one flat array of ``size`` float32 (the swarm's light model)
@@ -39,6 +43,9 @@ class EchoClient(NumPyClient):
     def fit(
         self, parameters: dict[str, np.ndarray], config: dict[str, Any]
     ) -> tuple[dict[str, np.ndarray], int, dict[str, Any]]:
+        if self.jitter > 0:
+            return {k: v + self._rng.normal(0.0, self.jitter, v.shape).astype(v.dtype)
+                    for k, v in parameters.items()}, 10, {}
         return parameters, 10, {}
 
     def evaluate(
@@ -47,6 +54,7 @@ class EchoClient(NumPyClient):
         return 0.0, 10, {}
 
 
-def make_client(hidden: int = 256, seed: int = 0, size: int = 0) -> EchoClient:
+def make_client(hidden: int = 256, seed: int = 0, size: int = 0,
+                jitter: float = 0.0) -> EchoClient:
     """The ``--app`` factory (``size > 0``: one flat array of that many float32 instead)."""
-    return EchoClient(int(hidden), int(seed), int(size))
+    return EchoClient(int(hidden), int(seed), int(size), float(jitter))

@@ -44,7 +44,7 @@ import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from kcfed.launch.launcher import Federation, LaunchError, Proc, client_argv, server_argv
 
@@ -287,6 +287,27 @@ class Net:
         self._built = True
         return self
 
+    def route(self) -> None:
+        """Make the tree one IP network, for programs that connect straight to the server
+        (Flower's gRPC clients): the hub and site routers forward packets, every node below the
+        hub sends what is not on its own links up its uplink, and the hub sends each factory's
+        subnet down its site's link. zenoh's routers do not need this: they relay messages."""
+        for node in ["hub", *self.sites]:
+            subprocess.run(["ip", "netns", "exec", self.ns(node), "sysctl", "-qw",
+                            "net.ipv4.ip_forward=1"], check=True, capture_output=True, timeout=15)
+        for link in self.links.values():
+            _ip("-n", self.ns(link.node), "route", "replace", "default", "via", link.upper_addr)
+            if link.up != "hub" and link.up in self.links:  # a factory below a site router
+                via = self.links[link.up].lower_addr
+                _ip("-n", self.ns("hub"), "route", "replace", f"10.231.{link.index}.0/24",
+                    "via", via)
+
+    def counters(self, node: str) -> tuple[int, int]:
+        """Bytes sent and received so far by ``node``'s end of its uplink."""
+        res = _ip("-n", self.ns(node), "-j", "-s", "link", "show", "dev", "uplink")
+        stats = json.loads(res.stdout)[0]["stats64"]
+        return int(stats["tx"]["bytes"]), int(stats["rx"]["bytes"])
+
     def qdisc(self, node: str) -> str:
         """``tc qdisc show`` of both ends of ``node``'s uplink."""
         return "".join(_tc(self.ns(ns), "qdisc", "show", "dev", dev)
@@ -322,11 +343,14 @@ class Net:
         return self.fed.spawn(name, args, wrap=["ip", "netns", "exec", self.ns(node)])
 
     def _router_config(self) -> list[str]:
+        # the namespaces share the host's /dev/shm: zenoh's shared-memory transport would pass
+        # payloads between them by reference, past the links; each namespace stands for a host
+        conf: dict[str, Any] = {"transport": {"shared_memory": {"enabled": False}}}
         lease = self.topology.router_lease_ms
-        if lease is None:
-            return []
+        if lease is not None:
+            conf["transport"]["link"] = {"tx": {"lease": int(lease)}}
         path = self.workdir / "router.json5"
-        path.write_text(json.dumps({"transport": {"link": {"tx": {"lease": int(lease)}}}}))
+        path.write_text(json.dumps(conf))
         return ["--config", str(path)]
 
     def start_router(self, node: str, *, timeout: float = 30.0) -> Proc:
@@ -373,7 +397,7 @@ class Net:
             ["--mode", "client", "--connect", self.endpoint("server")],
             federation=self.federation, strategy=strategy, rounds=rounds,
             min_clients=min_clients, state=state, round_timeout=round_timeout,
-            join_timeout=join_timeout, extra=extra,
+            join_timeout=join_timeout, extra=["--no-shm", *extra],  # no shortcut past the links
         )
         self.server = self.spawn(name, "server", args)
         return self.server
@@ -393,7 +417,7 @@ class Net:
         if node not in self.factories:
             raise KeyError(f"no factory {node!r} in this topology")
         args = client_argv(node, self.endpoint(node), federation=self.federation, data=data,
-                           app=app, join_timeout=join_timeout, extra=extra)
+                           app=app, join_timeout=join_timeout, extra=["--no-shm", *extra])
         return self.spawn(name or node, node, args)
 
     def wait_server(self, timeout: float) -> int:
