@@ -165,6 +165,11 @@ def main_command(
         True, "--cache/--no-cache",
         help="Keep the built images in <state>/cache/ and reuse them while the data is unchanged.",
     ),
+    dp_budget: float = typer.Option(
+        None, "--dp-budget",
+        help="Refuse fits once this client's epsilon (delta 1e-5) would pass this; spent"
+        " privacy is kept in <data>/kcfed-client/privacy.json (docs/privacy.md).",
+    ),
     log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING, ERROR."),
 ) -> None:
     """Serve this factory's model in the federation until the server finishes."""
@@ -183,7 +188,21 @@ def main_command(
     factory = import_app(app_spec) if app_spec is not None else None
     app_args = parse_pairs(app_arg, "--app-arg")
 
+    if dp_budget is not None and not folders:
+        fail("--dp-budget needs --data FOLDER (the spent privacy is kept in <data>/kcfed-client/)")
+    if dp_budget is not None and not dp_budget > 0:
+        fail(f"--dp-budget must be > 0, got {dp_budget:g}")
+
     def make_client(folder: Path | None) -> Any:
+        client = _make_client(folder)
+        if folder is not None:  # the DP fits' ledger, kept across restarts
+            from kcfed.data import CLIENT_DIR_NAME
+            from kcfed.privacy.ledger import ClientPrivacy, attach
+
+            attach(client, ClientPrivacy(folder / CLIENT_DIR_NAME, budget=dp_budget))
+        return client
+
+    def _make_client(folder: Path | None) -> Any:
         if factory is not None:
             return build_app_client(factory, str(app_spec), folder, app_args)
         from kcfed.client.fault import FaultDiagnosisClient

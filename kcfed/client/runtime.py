@@ -119,11 +119,16 @@ def _run(client: Any, task: Task, client_id: str) -> tuple[Reply, dict[int, np.n
     results: dict[str, ModelResult] = {}
     pending: dict[int, np.ndarray] = {}
     try:
+        from kcfed.privacy.ledger import privacy_for  # DP: docs/privacy.md
+
+        privacy = privacy_for(client)
         if task.op == "get_parameters":
+            privacy.check_upload(task.op, config)
             params = check_parameters(client.get_parameters(config))
             results["global"] = ModelResult(num_examples=0, arrays=params, arrays_kind="parameters")
         for model, sent in task.models.items():
             if task.op == "fit":
+                dp = privacy.before_fit(config)
                 new, n, metrics = check_fit_return(client.fit(_for_client(client, sent), config))
                 missing = sorted(set(sent) - set(new))
                 if missing:
@@ -137,6 +142,10 @@ def _run(client: Any, task: Task, client_id: str) -> tuple[Reply, dict[int, np.n
                             f"fit() returned {name} with shape {value.shape}, received {old.shape}"
                         )
                     pending[id(old)] = value
+                if dp is not None:  # clip and noise what the deltas are computed from
+                    noisy, dp_metrics = privacy.after_fit(dp, sent, {k: new[k] for k in sent})
+                    pending.update((id(old), noisy[k]) for k, old in sent.items())
+                    metrics = {**metrics, **dp_metrics}
                 results[model] = ModelResult(
                     num_examples=n, metrics=metrics, arrays=dict(sent), arrays_kind="delta"
                 )

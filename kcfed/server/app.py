@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from kcfed import malloc
 from kcfed.errors import StateError
@@ -19,6 +20,9 @@ from kcfed.server.registry import BaseModelRegistry
 from kcfed.server.state import ServerState
 from kcfed.server.strategy import Strategy, load_strategy
 from kcfed.server.strategy.base import Arrays
+
+if TYPE_CHECKING:
+    from kcfed.privacy.mechanism import DPSettings
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +56,7 @@ def run_server(
     max_inflight_bytes: int | str | None = "auto",
     shm: bool = True,
     data_layout: DataLayout | None = KCFED_LAYOUT,
+    dp: DPSettings | None = None,
 ) -> dict[str, Arrays]:
     """Run a federation and return the final global model(s) by name.
 
@@ -75,12 +80,20 @@ def run_server(
     (``None``: not checked; the default is kcfed's factory-folder layout). The process keeps
     freed model-sized buffers for the next round (:func:`kcfed.malloc.tune`). A run whose rounds
     brought not one successful fit raises :class:`~kcfed.server.engine.NoFitError` at its end
-    (the state folder keeps what it recorded).
+    (the state folder keeps what it recorded). ``dp`` wraps the strategy in differential
+    privacy (:class:`~kcfed.server.strategy.dp.DPStrategy`; recorded with the strategy's
+    arguments as ``dp``, so a resume must give the same).
     """
     malloc.tune()
     strat = load_strategy(strategy, strategy_args)
+    if dp is not None:
+        from kcfed.server.strategy.dp import DPStrategy
+
+        strat = DPStrategy(strat, dp)
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
     args = dict(strategy_args or {}) if isinstance(strategy, str) else None
+    if args is not None and dp is not None:
+        args["dp"] = dataclasses.asdict(dp)
     state = ServerState(state_dir, keep_checkpoints=keep_checkpoints) if state_dir else None
     if reset and state is None:
         raise StateError("reset needs a state folder (--state)")

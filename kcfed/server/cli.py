@@ -121,6 +121,11 @@ def main_command(
     fit_config: list[str] = typer.Option(
         None, "--fit-config", help="key=value sent to clients with every fit (repeatable)."
     ),
+    dp: str = typer.Option(
+        None, "--dp",
+        help="Differential privacy: noise_multiplier=1.0,clip_norm=0.5[,placement=client|server]"
+        "[,delta=1e-5] (docs/privacy.md).",
+    ),
     share: str = typer.Option(
         None,
         "--share",
@@ -224,6 +229,14 @@ def main_command(
         args["fit_config"] = cfg
     if reset and state is None:
         fail("--reset needs --state DIR (the folder to start afresh)")
+    dp_settings = None
+    if dp is not None:
+        from kcfed.privacy.mechanism import parse_dp
+
+        try:
+            dp_settings = parse_dp(dp)
+        except ValueError as exc:
+            fail(f"--dp: {exc}")
     from kcfed.server.app import run_server
 
     display = _Display(rounds, progress)
@@ -268,6 +281,7 @@ def main_command(
                     reset=reset,
                     shm=shm,
                     data_layout=layout,
+                    dp=dp_settings,
                     **network,
                 )
             finally:
