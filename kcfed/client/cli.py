@@ -180,6 +180,10 @@ def main_command(
     if app_spec is None and not folders:
         fail("give --data FOLDER (the factory's recordings), or --app for your own client")
     ids = _ids(folders, list(client_id or []))
+    if dp_budget is not None and not folders:
+        fail("--dp-budget needs --data FOLDER (the spent privacy is kept in <data>/kcfed-client/)")
+    if dp_budget is not None and not dp_budget > 0:
+        fail(f"--dp-budget must be > 0, got {dp_budget:g}")
     network = net.session_args("client", ctx.params)  # the net.* flags above
     terminate_as_interrupt()
     from kcfed.client.app import run_client
@@ -188,10 +192,6 @@ def main_command(
     factory = import_app(app_spec) if app_spec is not None else None
     app_args = parse_pairs(app_arg, "--app-arg")
 
-    if dp_budget is not None and not folders:
-        fail("--dp-budget needs --data FOLDER (the spent privacy is kept in <data>/kcfed-client/)")
-    if dp_budget is not None and not dp_budget > 0:
-        fail(f"--dp-budget must be > 0, got {dp_budget:g}")
 
     def make_client(folder: Path | None) -> Any:
         client = _make_client(folder)

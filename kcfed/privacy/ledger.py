@@ -9,8 +9,9 @@
 - after it, :meth:`ClientPrivacy.after_fit` clips and noises the new arrays
   (:func:`~kcfed.privacy.mechanism.privatize_update`), records the release and returns the
   metrics that go into the reply: ``dp_epsilon`` (this client's epsilon after this fit, all its
-  DP fits composed, at ``dp_delta``), ``dp_fits``, ``dp_noise_multiplier``, ``dp_clip_norm``,
-  ``dp_clipped`` (whether the delta was scaled down);
+  DP fits composed, at ``dp_delta``; left out if infinite), ``dp_fits``,
+  ``dp_noise_multiplier``, ``dp_clip_norm``, ``dp_clipped`` (whether the delta was scaled
+  down);
 - :meth:`ClientPrivacy.check_upload` refuses, for a client with a budget, a ``get_parameters``
   that would send its un-noised model (KCFed's ``model="best"`` upload, or any once it has
   trained).
@@ -141,8 +142,9 @@ class ClientPrivacy:
             self.releases[nm] = self.releases.get(nm, 0) + 1
             self._save()
             eps = self.spent()
+        metrics: dict[str, Any] = {"dp_epsilon": eps} if math.isfinite(eps) else {}
         return out, {
-            "dp_epsilon": eps,
+            **metrics,  # an infinite epsilon (negligible noise) is not a metric: left out
             "dp_delta": self.delta,
             "dp_fits": self.fits,
             "dp_noise_multiplier": nm,

@@ -61,8 +61,10 @@ class DPSettings:
     delta: float = DEFAULT_DELTA
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.noise_multiplier) and self.noise_multiplier >= 0):
-            raise ValueError(f"noise_multiplier must be >= 0, got {self.noise_multiplier!r}")
+        if not (math.isfinite(self.noise_multiplier) and self.noise_multiplier > 0):
+            raise ValueError(f"noise_multiplier must be > 0 (0 gives no privacy; to clip"
+                             f" alone use the strategy's clip_norm), got"
+                             f" {self.noise_multiplier!r}")
         if not (math.isfinite(self.clip_norm) and self.clip_norm > 0):
             raise ValueError(f"clip_norm must be > 0, got {self.clip_norm!r}")
         if self.placement not in PLACEMENTS:

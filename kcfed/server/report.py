@@ -163,6 +163,9 @@ def round_summary(record: RoundRecord | Mapping[str, Any]) -> dict[str, Any]:
         "accuracy_source": source if client_acc else None,
         "client_accuracy": client_acc,
         "client_best": best,
+        "client_epsilon": {cid: v for cid, (_, m) in fit.items()
+                           if (v := _num(m.get("dp_epsilon"))) is not None},
+        "dp_epsilon": _num((r.fit or {}).get("dp/epsilon")),
         "client_model": client_model,
         "failures": dict(r.failures),
         "rejections": dict(r.rejections),
@@ -428,9 +431,10 @@ def render_html(view: FederationView, *, title: str, state_meta: Mapping[str, An
     parts.append("<h2>Clusters, tags and base-model accuracy (SCM)</h2>")
     scm, bases, member = view.scm(), view.base_order(), view.membership()
     last = view.rounds[-1] if view.rounds else None
-    best_final = {}
+    best_final, epsilon = {}, {}
     for r in view.rounds:
         best_final.update(r["client_best"])
+        epsilon.update(r["client_epsilon"])  # a client's epsilon only grows: its latest
     rows = []
     for cid in sorted(set(member) | set(scm)):
         row = scm.get(cid, {"acc": {}})
@@ -445,9 +449,12 @@ def render_html(view: FederationView, *, title: str, state_meta: Mapping[str, An
         rows.append(f"<tr><td>{_e(cid)}</td><td>{_e(member.get(cid, row.get('cluster')))}</td>"
                     f"{tag_cell}<td class='num'>{_f(row.get('threshold'))}</td>{''.join(cells)}"
                     f"<td class='num'>{_f(last_acc)}</td><td class='num'>"
-                    f"{_f(best_final.get(cid))}</td><td>{_e(row.get('round', ''))}</td></tr>")
+                    f"{_f(best_final.get(cid))}</td><td>{_e(row.get('round', ''))}</td>"
+                    + (f"<td class='num'>{_f(epsilon.get(cid), 3)}</td>" if epsilon else "")
+                    + "</tr>")
     head = ["client", "cluster", "Tag", "threshold", *(f"acc on {b}" for b in bases),
-            "last accuracy", "best (A_max)", "clustered in round"]
+            "last accuracy", "best (A_max)", "clustered in round",
+            *(["epsilon (DP, spent)"] if epsilon else [])]
     parts.append("<table><tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"
                  + "".join(rows) + "</table>")
     if not scm:
@@ -457,11 +464,19 @@ def render_html(view: FederationView, *, title: str, state_meta: Mapping[str, An
 
     parts.append("<h2>Rounds</h2>")
     models = sorted({m for r in view.rounds for m in r["accuracy"]})
+
+    def round_epsilon(r: Mapping[str, Any]) -> float | None:  # the server's, else clients' max
+        return r["dp_epsilon"] if r["dp_epsilon"] is not None else max(
+            r["client_epsilon"].values(), default=None)
+
+    dp = any(round_epsilon(r) is not None for r in view.rounds)
     parts.append(_table(
-        ["round", "clients", "duration (s)", *(f"acc {m}" for m in models), "failures",
-         "rejected", "new base models", "finished"],
+        ["round", "clients", "duration (s)", *(f"acc {m}" for m in models),
+         *(["epsilon (DP)"] if dp else []), "failures", "rejected", "new base models",
+         "finished"],
         [[str(r["round"]), str(r["num_clients"]), _f(r["duration_s"], 2),
           *(_f(r["accuracy"].get(m)) for m in models),
+          *([_f(round_epsilon(r), 3)] if dp else []),
           ", ".join(f"{k} {v}" for k, v in sorted(r["failures"].items())),
           ", ".join(f"{k} {v}" for k, v in sorted(r["rejections"].items())),
           ", ".join(r["new_base_models"]), _when(r["time"])] for r in view.rounds]))
