@@ -462,6 +462,24 @@ def test_kcfed_with_dp_clusters_trains_and_resumes(tmp_path: Path, placement: st
             assert last["fit"][f"dp/{c}/noise_std"] == pytest.approx(0.5 / len(members))
 
 
+def test_the_report_shows_each_clients_spent_epsilon(tmp_path: Path) -> None:
+    from kcfed.server.report import FederationView, build_report, read_records
+
+    state = tmp_path / "state"
+    _run(DPStrategy(FedAvg(evaluate_every=0), DP), {"a": Mover(1.0), "b": Mover(2.0)},
+         rounds=2, state=ServerState(state))
+    view = FederationView(read_records(state))
+    assert [r["client_epsilon"]["a"] for r in view.rounds] == pytest.approx(
+        [epsilon([(1.0, n)], 1e-5) for n in (1, 2)])
+    assert view.rounds[0]["dp_epsilon"] is None  # the client placement: the server has none
+    page = build_report(state, tmp_path / "report.html").read_text()
+    assert "epsilon (DP, spent)" in page and "epsilon (DP)" in page
+    assert f"{epsilon([(1.0, 2)], 1e-5):.3f}" in page
+    plain = tmp_path / "plain"
+    _run(FedAvg(evaluate_every=0), {"a": Mover(1.0)}, rounds=1, state=ServerState(plain))
+    assert "epsilon" not in build_report(plain, tmp_path / "plain.html").read_text()
+
+
 # ----------------------------------------------------------------------------- command line
 
 def _cli(module: str, *args: str) -> subprocess.CompletedProcess[str]:
