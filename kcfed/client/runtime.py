@@ -154,7 +154,12 @@ def _run(client: Any, task: Task, client_id: str) -> tuple[Reply, dict[int, np.n
                 loss, n, metrics = check_evaluate_return(ret)
                 results[model] = ModelResult(num_examples=n, loss=loss, metrics=metrics)
     except Exception as exc:
-        log.exception("task %s (%s) failed", task.task_id, task.op)
+        from kcfed.privacy.ledger import PrivacyBudgetError
+
+        if isinstance(exc, PrivacyBudgetError):  # expected, and said in full in the reply
+            log.warning("task %s (%s) refused: %s", task.task_id, task.op, exc)
+        else:
+            log.exception("task %s (%s) failed", task.task_id, task.op)
         return Reply(
             task_id=task.task_id,
             server_round=task.server_round,
