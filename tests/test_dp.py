@@ -527,6 +527,21 @@ def test_two_client_fedavg_with_client_dp_over_zenoh(fed, tmp_path: Path) -> Non
     assert start["strategy_args"]["dp"]["noise_multiplier"] == 1.0
 
 
+def _budget_federation(fed, state: Path, folders: dict[str, Path], rounds: int,
+                       budget: float, name: str = "server") -> list[dict]:
+    """FedAvg with client DP over zenoh: ``a`` without a budget, ``b`` with ``budget``; the
+    round records."""
+    fed.start_server(strategy="fedavg", rounds=rounds, min_clients=2, state=state,
+                     round_timeout=60, join_timeout=60,
+                     extra=["--dp", "noise_multiplier=1.0,clip_norm=0.5"], name=name)
+    fed.start_client("a", app="apps:make_client", data=folders["a"])
+    fed.start_client("b", app="apps:make_client", data=folders["b"],
+                     extra=["--dp-budget", f"{budget:.6f}"])
+    fed.wait_server(timeout=180)
+    assert fed.wait_clients(timeout=30) == {"a": 0, "b": 0}
+    return [r for r in read_metrics(state) if r["event"] == "round"]
+
+
 @pytest.mark.slow
 def test_a_client_over_its_budget_refuses_over_zenoh_also_after_a_restart(
         fed, tmp_path: Path) -> None:
@@ -534,16 +549,7 @@ def test_a_client_over_its_budget_refuses_over_zenoh_also_after_a_restart(
     for f in folders.values():
         f.mkdir()
     budget = _budget_between(1)  # b may fit once
-    dp = ["--dp", "noise_multiplier=1.0,clip_norm=0.5"]
-    state = tmp_path / "state"
-    fed.start_server(strategy="fedavg", rounds=3, min_clients=2, state=state,
-                     round_timeout=60, join_timeout=60, extra=dp)
-    fed.start_client("a", app="apps:make_client", data=folders["a"])
-    fed.start_client("b", app="apps:make_client", data=folders["b"],
-                     extra=["--dp-budget", f"{budget:.6f}"])
-    fed.wait_server(timeout=180)
-    assert fed.wait_clients(timeout=30) == {"a": 0, "b": 0}
-    rounds = [r for r in read_metrics(state) if r["event"] == "round"]
+    rounds = _budget_federation(fed, tmp_path / "state", folders, 3, budget)
     assert set(rounds[0]["fit_clients"]) == {"a", "b"} and rounds[0]["failures"] == {}
     for r in rounds[1:]:
         assert set(r["fit_clients"]) == {"a"}
@@ -551,15 +557,7 @@ def test_a_client_over_its_budget_refuses_over_zenoh_also_after_a_restart(
     assert "privacy budget exhausted" in fed.procs["b"].output()
     assert "Traceback" not in fed.procs["b"].output()  # an expected refusal: one log line
     # b restarted in a new federation: its ledger says it has spent its budget
-    state2 = tmp_path / "state2"
-    fed.start_server(strategy="fedavg", rounds=1, min_clients=2, state=state2,
-                     round_timeout=60, join_timeout=60, extra=dp, name="server2")
-    fed.start_client("a", app="apps:make_client", data=folders["a"])
-    fed.start_client("b", app="apps:make_client", data=folders["b"],
-                     extra=["--dp-budget", f"{budget:.6f}"])
-    fed.wait_server(timeout=120)
-    assert fed.wait_clients(timeout=30) == {"a": 0, "b": 0}
-    rounds = [r for r in read_metrics(state2) if r["event"] == "round"]
+    rounds = _budget_federation(fed, tmp_path / "state2", folders, 1, budget, name="server2")
     assert set(rounds[0]["fit_clients"]) == {"a"}
     assert rounds[0]["failures"] == {"client_error": 1}
     assert json.loads((folders["b"] / "kcfed-client" / "privacy.json").read_text())[
