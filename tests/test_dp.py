@@ -507,11 +507,11 @@ def test_two_client_fedavg_with_client_dp_over_zenoh(fed, tmp_path: Path) -> Non
     fed.start_server(strategy="fedavg", rounds=3, min_clients=2, state=state,
                      round_timeout=60, join_timeout=60,
                      extra=["--dp", "noise_multiplier=1.0,clip_norm=0.5"])
-    for name, folder in folders.items():
-        fed.start_client(name, app="apps:make_client", data=folder,
-                         extra=["--dp-budget", "50"])
+    # one fleet (a parent forking a client per folder): each child keeps its own ledger
+    fed.start_fleet(list(folders.values()),
+                    extra=["--app", "apps:make_client", "--dp-budget", "50"])
     fed.wait_server(timeout=180)
-    assert fed.wait_clients(timeout=30) == {"a": 0, "b": 0}
+    assert fed.wait_clients(timeout=30) == {"fleet": 0}
     rounds = [r for r in read_metrics(state) if r["event"] == "round"]
     assert [r["round"] for r in rounds] == [1, 2, 3]
     for n, r in enumerate(rounds, 1):
