@@ -491,6 +491,12 @@ def test_cli_flags_say_one_line_errors(tmp_path: Path) -> None:
     out = _cli("kcfed.server.cli", "--dp", "noise_multiplier=1.0", "--rounds", "1")
     assert out.returncode != 0
     assert out.stderr.strip() == "error: --dp: clip_norm=... is required"
+    out = _cli("kcfed.server.cli", "--strategy", "kcfed", "--rounds", "1",
+               "--dp", "noise_multiplier=1.0,clip_norm=0.5")  # refused before zenoh opens
+    assert out.returncode != 0
+    assert out.stderr.strip().splitlines()[-1] == (
+        "error: --dp: KCFed's knowledge accumulation uploads a client's un-noised best model;"
+        " give --strategy-arg kam=false")
     out = _cli("kcfed.client.cli", "--app", "apps:make_client", "--dp-budget", "8")
     assert out.returncode != 0
     assert out.stderr.strip().startswith("error: --dp-budget needs --data FOLDER")
