@@ -158,8 +158,8 @@ def _task_head(**over: typing.Any) -> dict[str, typing.Any]:
         (_frame([1, 2, 3]), DecodeError, "not_msgpack"),
         (_frame({"kind": "bogus", "protocol": 1}), ValidationError, "unknown_kind"),
         (_frame({"protocol": 1}), ValidationError, "unknown_kind"),
-        (_frame({**_task_head(), "protocol": 4}), VersionError, "version"),  # an older peer
-        (_frame({**_task_head(), "protocol": 6}), VersionError, "version"),
+        (_frame({**_task_head(), "protocol": 5}), VersionError, "version"),  # an older peer
+        (_frame({**_task_head(), "protocol": 7}), VersionError, "version"),
         (_frame({k: v for k, v in _task_head().items() if k != "protocol"}), VersionError,
          "version"),
         (_frame({**_task_head(), "extra_field": 1}), ValidationError, "invalid_fields"),
@@ -253,7 +253,7 @@ def test_the_wire_has_no_place_for_recordings() -> None:
     holders = set()
     for cls in MESSAGE_TYPES.values():
         holders |= {f"{cls.__name__}.{p}" for p in _array_fields(cls)}
-    assert holders == {"Task.models", "Reply.results.arrays"}
+    assert holders == {"Task.models", "Reply.results.arrays", "Reply.results.indices"}
     # ...and no field is named for raw data.
     banned = {"data", "recording", "recordings", "samples", "runs", "signal", "x", "images"}
     for cls in [*MESSAGE_TYPES.values(), ModelResult]:

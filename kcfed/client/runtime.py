@@ -38,6 +38,12 @@ from kcfed import __version__
 from kcfed.client.api import check_evaluate_return, check_fit_return, check_parameters
 from kcfed.errors import KcfedError, TransportError
 from kcfed.protocol.codec import encode, encode_reserved
+from kcfed.protocol.compress import (
+    CompressionError,
+    ErrorFeedback,
+    compressible,
+    parse_codec,
+)
 from kcfed.protocol.messages import (
     DUPLICATE_ID,
     LAYOUT_MISMATCH,
@@ -170,11 +176,51 @@ def _delta(value: np.ndarray, old: np.ndarray, out: np.ndarray) -> np.ndarray:
     return np.subtract(value, old, dtype=old.dtype, casting="unsafe", out=out)
 
 
-def handle_task(client: Any, task: Task, client_id: str) -> Reply:
-    """Run ``task`` on ``client`` and build the reply (an error reply if the client raised)."""
+def _compressed(reply: Reply, pending: dict[int, np.ndarray], task: Task,
+                feedback: ErrorFeedback) -> Reply:
+    """A fit's reply with its deltas compressed by ``task.compress`` (float arrays only; error
+    feedback from ``feedback``), or an error reply if this client cannot do it."""
+    try:
+        codec = parse_codec(task.compress)
+        results = {}
+        for model, r in reply.results.items():
+            arrays: dict[str, np.ndarray] = {}
+            scales: dict[str, float] = {}
+            indices: dict[str, np.ndarray] = {}
+            for name, old in r.arrays.items():
+                delta = _delta(pending[id(old)], old, np.empty(old.shape, old.dtype))
+                if not compressible(old.dtype.str):
+                    arrays[name] = delta
+                    continue
+                packed = feedback.compress(codec, model, name, delta)
+                arrays[name] = packed.data
+                if packed.scale is not None:
+                    scales[name] = packed.scale
+                if packed.indices is not None:
+                    indices[name] = packed.indices
+            results[model] = r.model_copy(update={
+                "arrays": arrays, "scales": scales, "indices": indices,
+                "compression": codec.spec})
+    except CompressionError as exc:
+        log.error("task %s: cannot compress the delta: %s", task.task_id, exc)
+        return reply.model_copy(update={
+            "status": "error", "results": {},
+            "error": f"this client cannot send its delta as {task.compress!r}: {exc}"[:4096]})
+    return reply.model_copy(update={"results": results})
+
+
+def handle_task(client: Any, task: Task, client_id: str,
+                feedback: ErrorFeedback | None = None) -> Reply:
+    """Run ``task`` on ``client`` and build the reply (an error reply if the client raised).
+
+    A fit task with ``compress`` gets its deltas compressed, with the error feedback kept in
+    ``feedback`` (``None``: none kept beyond this task)."""
     reply, pending = _run(client, task, client_id)
     if not pending:
         return reply
+    if task.compress:
+        return _compressed(reply, pending, task,
+                           feedback if feedback is not None else ErrorFeedback())
     results = {}
     for model, r in reply.results.items():
         deltas = {name: _delta(pending[id(old)], old, np.empty(old.shape, old.dtype))
@@ -186,14 +232,24 @@ def handle_task(client: Any, task: Task, client_id: str) -> Reply:
 def answer_task(
     client: Any, task: Task, client_id: str,
     into: Callable[[int], memoryview | None] | None = None,
+    feedback: ErrorFeedback | None = None,
 ) -> bytes | bytearray | memoryview:
     """:func:`handle_task`, encoded: the frame to send. A fit's deltas are computed straight
     into the frame (:func:`kcfed.protocol.codec.encode_reserved`), not into arrays that are then
     copied in: the same bytes, two model-sized memory passes fewer. ``into`` may give the buffer
-    to build that frame in (a lane slot, the transport's ``reply_buffer``)."""
+    to build that frame in (a lane slot, the transport's ``reply_buffer``). A compressed fit
+    (``task.compress``) is compressed first, as :func:`handle_task` does, then copied in."""
     reply, pending = _run(client, task, client_id)
     if not pending:
         return encode(reply)
+    if task.compress:
+        reply = _compressed(reply, pending, task,
+                            feedback if feedback is not None else ErrorFeedback())
+        frame, views = encode_reserved(reply, into)
+        for r in reply.results.values():
+            for a in (*r.arrays.values(), *r.indices.values()):
+                views[id(a)][...] = a
+        return frame
     frame, views = encode_reserved(reply, into)
     for r in reply.results.values():
         for old in r.arrays.values():
@@ -209,11 +265,15 @@ class HeldReplies:
     reply (the encoded answer is kept); or, for an ``upload`` task, the kept answer (an error
     reply if none is kept for that task id). A kept answer is dropped once it is sent, when its
     task's ``timeout_s`` has passed, or when a task of a later round arrives.
+
+    ``feedback`` holds the error feedback of compressed fits (:mod:`kcfed.protocol.compress`),
+    for as long as this process runs.
     """
 
     def __init__(self) -> None:
         # task id -> (frame, round, expiry)
         self._held: dict[str, tuple[bytes | bytearray | memoryview, int, float]] = {}
+        self.feedback = ErrorFeedback()
 
     def __len__(self) -> int:
         return len(self._held)
@@ -238,7 +298,8 @@ class HeldReplies:
                 error="no answer is held for this task (it expired or was never computed)",
             ))  # fmt: skip
         t0 = time.monotonic()
-        frame = answer_task(client, task, client_id, None if task.hold_reply else into)
+        frame = answer_task(client, task, client_id, None if task.hold_reply else into,
+                            self.feedback)
         if not task.hold_reply or len(frame) < HOLD_MIN_BYTES:
             return frame
         self._held[task.task_id] = (frame, task.server_round, now + task.timeout_s)

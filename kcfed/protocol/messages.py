@@ -56,13 +56,15 @@ from typing import Annotated, Any, Final, Literal
 import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
-PROTOCOL_VERSION: Final = 5
+PROTOCOL_VERSION: Final = 6
 """The protocol version this build speaks; a message with another one is refused. 2 added
 held replies (``Task.hold_reply``, ``Task.upload``, ``Reply.status="held"``,
 ``Reply.held_bytes``); 3 added same-host lanes (``Hello.lane``, ``Hello.lane_token``,
 ``Welcome.lane``; :mod:`kcfed.protocol.lane`); 4 added client instances (``Hello.instance``,
 ``Welcome.instance``, ``ErrorMsg.instance``, the ``duplicate_id`` refusal); 5 added data
-layouts (``Hello.layout``, the ``layout`` refusal)."""
+layouts (``Hello.layout``, the ``layout`` refusal); 6 added update compression
+(``Task.compress``, ``ModelResult.compression``, ``ModelResult.scales``,
+``ModelResult.indices``; :mod:`kcfed.protocol.compress`)."""
 
 ALLOWED_DTYPES = frozenset(
     {"<f2", "<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"}
@@ -128,7 +130,7 @@ class _Msg(BaseModel):
     model_config = ConfigDict(
         frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
     )
-    protocol: Literal[5] = PROTOCOL_VERSION
+    protocol: Literal[6] = PROTOCOL_VERSION
 
 
 _LANE_ID = r"^(kcfed-lane-\d{1,10}-[0-9a-f]{16})?$"
@@ -231,6 +233,8 @@ class Task(_Msg):
     ``timeout_s`` is the time the server waits for the reply, counted from when it sent it.
     With ``hold_reply``, the client keeps its answer and says so with a ``held`` reply; a
     later task with the same ``task_id`` and ``upload=True`` (no models) asks for it.
+    ``compress`` names the codec a fit's deltas must travel in (:mod:`kcfed.protocol.compress`;
+    empty: none); a client that does not know it answers with an error.
     """
 
     kind: Literal["task"] = "task"
@@ -242,10 +246,20 @@ class Task(_Msg):
     timeout_s: float = Field(gt=0, le=7 * 24 * 3600)
     hold_reply: bool = False
     upload: bool = False
+    compress: str = Field(default="", max_length=64)
+
+
+def _check_scales(value: dict[str, float]) -> dict[str, float]:
+    # NaN and Inf pass here: the server refuses them with the reason ``scale``
+    return _check_names(value)
 
 
 class ModelResult(BaseModel):
-    """What a client returns for one model of a task."""
+    """What a client returns for one model of a task.
+
+    A compressed delta (:mod:`kcfed.protocol.compress`) says its codec in ``compression``;
+    ``arrays`` then hold each float array in that codec's form, ``scales`` int8's per-array
+    scales and ``indices`` top-k's flat indices (both empty otherwise)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
     num_examples: int = Field(ge=0)
@@ -253,6 +267,10 @@ class ModelResult(BaseModel):
     metrics: ScalarDict = Field(default_factory=dict)
     arrays: ArrayDict = Field(default_factory=dict)
     arrays_kind: Literal["none", "delta", "parameters"] = "none"
+    compression: str = Field(default="", max_length=64)
+    scales: Annotated[dict[str, float], AfterValidator(_check_scales)] = Field(
+        default_factory=dict)
+    indices: ArrayDict = Field(default_factory=dict)
 
 
 class Reply(_Msg):

@@ -10,6 +10,7 @@ from typing import Any
 from kcfed import malloc
 from kcfed.errors import StateError
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
+from kcfed.protocol.compress import parse_codec
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
 from kcfed.protocol.link import NO_SHM, Session, build_config, open_session
 from kcfed.protocol.messages import KCFED_LAYOUT, DataLayout
@@ -52,6 +53,7 @@ def run_server(
     max_inflight_bytes: int | str | None = "auto",
     shm: bool = True,
     data_layout: DataLayout | None = KCFED_LAYOUT,
+    compress: str = "none",
 ) -> dict[str, Arrays]:
     """Run a federation and return the final global model(s) by name.
 
@@ -72,12 +74,15 @@ def run_server(
     it, clients hold their answers until pulled); ``shm=False`` turns off zenoh's shared-memory
     transport and kcfed's shared-memory payloads (many local sessions; see docs/cli.md).
     ``data_layout`` is the federation's: a client whose hello says another one is refused
-    (``None``: not checked; the default is kcfed's factory-folder layout). The process keeps
+    (``None``: not checked; the default is kcfed's factory-folder layout). ``compress`` is the
+    federation's update compression (``none``, ``fp16``, ``int8``, ``topk:F``;
+    :mod:`kcfed.protocol.compress`). The process keeps
     freed model-sized buffers for the next round (:func:`kcfed.malloc.tune`). A run whose rounds
     brought not one successful fit raises :class:`~kcfed.server.engine.NoFitError` at its end
     (the state folder keeps what it recorded).
     """
     malloc.tune()
+    codec = parse_codec(compress)  # a bad spec fails before anything is opened
     strat = load_strategy(strategy, strategy_args)
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
     args = dict(strategy_args or {}) if isinstance(strategy, str) else None
@@ -127,6 +132,7 @@ def run_server(
                 max_parallel=max_parallel,
                 max_inflight_bytes=max_inflight_bytes,
                 data_layout=data_layout,
+                compress=codec,
             )
             models = engine.run()
             why = engine.no_fit_reason()

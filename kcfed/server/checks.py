@@ -17,6 +17,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from kcfed.protocol.compress import NONE, Codec, check_result, split
 from kcfed.protocol.messages import Reply, all_finite
 
 __all__ = ["KEEP_EXCHANGES", "MAX_CLOSED_TASKS", "Pending", "Tasks", "check_reply"]
@@ -39,6 +40,7 @@ class Pending:
     op: str
     server_round: int
     sent: Sent
+    codec: Codec = NONE  # a fit's deltas come compressed with it
 
 
 def check_reply(
@@ -47,7 +49,10 @@ def check_reply(
     """The first problem of a reply against its task, as (reason, detail), or None.
 
     With ``checked``, the transport already looked for NaN/Inf in every float array while it
-    decoded the reply (on its own thread), and ``nonfinite`` names the first bad one.
+    decoded the reply (on its own thread), and ``nonfinite`` names the first bad one. A fit
+    of a compressing federation (``p.codec``) must say that codec and carry its form of each
+    array (:func:`kcfed.protocol.compress.check_result`: ``compression``, ``shape``,
+    ``dtype``, ``scale``, ``indices``).
     """
     if msg.op != p.op:
         return "wrong_op", f"reply is for {msg.op}, task was {p.op}"
@@ -56,6 +61,8 @@ def check_reply(
     if p.op == "get_parameters" and not msg.results:
         return "models", "no parameters returned"
     for model, r in msg.results.items():
+        if p.op != "fit" and (r.compression or r.scales or r.indices):
+            return "compression", f"{model}: only a fit's delta may be compressed"
         if p.op != "get_parameters" and r.num_examples <= 0:
             return "num_examples", f"{model}: num_examples must be > 0, got {r.num_examples}"
         if p.op == "evaluate":
@@ -70,12 +77,13 @@ def check_reply(
                 missing = sorted(set(sent) - set(r.arrays))
                 extra = sorted(set(r.arrays) - set(sent))
                 return "names", f"{model}: missing {missing[:5]}, unexpected {extra[:5]}"
-            for name, a in r.arrays.items():
-                shape, dtype = sent[name]
-                if tuple(a.shape) != shape:
-                    return "shape", f"{model}/{name}: shape {tuple(a.shape)}, expected {shape}"
-                if a.dtype.str != dtype:
-                    return "dtype", f"{model}/{name}: dtype {a.dtype.str}, expected {dtype}"
+            if r.compression != (p.codec.spec if p.codec.active else ""):
+                return "compression", (f"{model}: compressed as {r.compression or 'none'!r},"
+                                       f" the federation's is {p.codec.spec!r}")
+            problem = check_result(p.codec, split(r.arrays, r.scales, r.indices),
+                                   (set(r.scales) | set(r.indices)) - set(r.arrays), sent)
+            if problem is not None:
+                return problem[0], f"{model}/{problem[1]}"
         elif not r.arrays:
             return "models", f"{model}: no parameters returned"
         if checked:  # the transport checked every array as it decoded the reply

@@ -186,6 +186,11 @@ def main_command(
         help="The clients' data: kcfed (q1..q6,tau1..tau6 at 120 Hz), CH,CH,...@HZ, or any (not"
         " checked). A client whose data differs is refused at hello.",
     ),
+    compress: str = typer.Option(
+        "none", "--compress",
+        help="Fit deltas on the wire: none, fp16, int8 (per-array scale, error feedback) or"
+        " topk:F (the largest fraction F of each array, error feedback).",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     dashboard: str = typer.Option(
         None, "--dashboard", help="Serve a live read-only dashboard on HOST:PORT (e.g."
@@ -216,6 +221,12 @@ def main_command(
         layout = parse_data_layout(data_layout)
     except ValueError as exc:
         fail(f"--data-layout: {exc}")
+    from kcfed.protocol.compress import parse_codec
+
+    try:
+        codec = parse_codec(compress).spec
+    except ValueError as exc:
+        fail(f"--compress: {exc}")
     args: dict[str, Any] = dict(parse_pairs(strategy_arg, "--strategy-arg"))
     if share is not None:
         args["share"] = share
@@ -268,6 +279,7 @@ def main_command(
                     reset=reset,
                     shm=shm,
                     data_layout=layout,
+                    compress=codec,
                     **network,
                 )
             finally:

@@ -39,6 +39,7 @@ from typing import Any, Protocol
 
 from kcfed.errors import KcfedError
 from kcfed.protocol.codec import encode
+from kcfed.protocol.compress import NONE, Codec, decode_result, parse_codec, split, wire_nbytes
 from kcfed.protocol.keys import kind_of
 from kcfed.protocol.messages import (
     DUPLICATE_ID,
@@ -110,7 +111,7 @@ class _Group:
     payload: Any
     sent: Sent
     msg: Task
-    reply_bytes: int  # a fit's reply is a delta of the arrays sent: about as large
+    reply_bytes: int  # a fit's reply is a delta of the arrays sent (in the federation's codec)
     held_payload: Any = None
 
 
@@ -143,6 +144,11 @@ class RoundEngine:
         data_layout: the federation's data layout: a hello that says another one is refused
             with an ``error`` of code ``layout`` naming the difference (``None``: not checked;
             :class:`~kcfed.protocol.messages.DataLayout`).
+        compress: the federation's update compression (``none``, ``fp16``, ``int8``,
+            ``topk:F``; :mod:`kcfed.protocol.compress`): every fit task names it, and each reply's
+            delta is checked and decompressed before the strategy sees it (float arrays of the
+            shapes and dtypes sent). Each round record's ``compression`` has the fit replies'
+            bytes on the wire against their float bytes.
     """
 
     def __init__(
@@ -166,7 +172,10 @@ class RoundEngine:
         max_parallel: int | None = None,
         max_inflight_bytes: int | str | None = "auto",
         data_layout: DataLayout | None = None,
+        compress: str | Codec = "none",
     ) -> None:
+        self.codec = compress if isinstance(compress, Codec) else parse_codec(compress)
+        self._bytes: Counter[str] = Counter()  # this round's fit replies: count, wire, float
         self.flow = FlowControl(max_parallel, max_inflight_bytes)  # checks both
         self.data_layout = data_layout
         if num_rounds < 1:
@@ -271,6 +280,7 @@ class RoundEngine:
         t0 = time.monotonic()
         failures_before = Counter(self.failures)
         holds_before, lanes_before = self.holds, self.lane_replies
+        self._bytes = Counter()
         self._publish_status("running")
         assign_tasks = self.strategy.configure_assign(server_round, self.ready)
         assign_metrics: dict[str, Any] = {}
@@ -310,6 +320,7 @@ class RoundEngine:
             failures=dict(self.failures - failures_before),
             held_replies=self.holds - holds_before,
             lane_replies=self.lane_replies - lanes_before,
+            compression=self._compression_record(),
             rejections=dict(since),
             rejections_total=dict(self.rejections),
         )
@@ -498,12 +509,14 @@ class RoundEngine:
             models={m: dict(a) for m, a in t.models.items()},
             config=dict(t.config),
             timeout_s=self.round_timeout,
+            compress=self.codec.spec if t.op == "fit" and self.codec.active else "",
         )
         sent = {
             m: {n: (tuple(a.shape), a.dtype.str) for n, a in arrays.items()}
             for m, arrays in msg.models.items()
         }
-        size = sum(a.nbytes for m in msg.models.values() for a in m.values())
+        size = sum(wire_nbytes(self.codec, a.shape, a.dtype.str)
+                   for m in msg.models.values() for a in m.values())
         return _Group(task_id, t, self._payload(msg), sent, msg, size if t.op == "fit" else 0)
 
     def _dispatch(self, groups: list[_Group], failures: list[Failure]) -> None:
@@ -517,7 +530,8 @@ class RoundEngine:
                                         "not connected"))
                 continue
             self.tasks.pending[(group.task_id, turn.client_id)] = Pending(
-                group.task_id, turn.client_id, group.ins.op, group.msg.server_round, group.sent)
+                group.task_id, turn.client_id, group.ins.op, group.msg.server_round, group.sent,
+                self.codec if group.msg.compress else NONE)
             batches.setdefault((turn.group, turn.hold), []).append(turn.client_id)
         for (g, hold), targets in batches.items():
             group = groups[g]
@@ -646,12 +660,27 @@ class RoundEngine:
         if ev.lane:
             self.lane_replies += 1
         for model, r in msg.results.items():
+            arrays = dict(r.arrays)
+            if p.op == "fit":
+                packed = split(r.arrays, r.scales, r.indices)
+                self._bytes.update(replies=1, wire=sum(x.nbytes for x in packed.values()),
+                                   dense=sum(wire_nbytes(NONE, *p.sent[model][n])
+                                             for n in packed))
+                if p.codec.active:  # the strategy sees float deltas of the sent shapes
+                    arrays = decode_result(p.codec, packed, p.sent[model])
             res = ClientRes(cid, p.op, model, r.num_examples, dict(r.metrics),  # type: ignore[arg-type]
-                            r.loss, dict(r.arrays), r.arrays_kind)
+                            r.loss, arrays, r.arrays_kind)
             if p.op == "fit" and self.strategy.streaming:
                 self.strategy.accumulate_fit(p.server_round, res)
                 res = dataclasses.replace(res, arrays={})
             results.append(res)
+
+    def _compression_record(self) -> dict[str, Any]:
+        """The round's fit replies: codec, count, bytes on the wire, float bytes, their ratio."""
+        b = self._bytes
+        return {"codec": self.codec.spec, "replies": b["replies"], "bytes": b["wire"],
+                "dense_bytes": b["dense"],
+                "ratio": round(b["dense"] / b["wire"], 3) if b["wire"] else None}
 
     def _fail(
         self, key: tuple[str, str], reason: str, detail: str, failures: list[Failure]

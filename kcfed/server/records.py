@@ -94,6 +94,10 @@ class RoundRecord(Record):
     since the previous round record (those that arrive between rounds count in the next one),
     ``rejections_total`` the run's so far. ``held_replies`` counts the tasks sent with
     ``hold_reply``, ``lane_replies`` the replies that came by lane (same host).
+    ``compression`` is the federation's codec and this round's fit replies: ``replies``, their
+    deltas' ``bytes`` on the wire, ``dense_bytes`` (the same deltas as float arrays of the
+    sent dtypes) and ``ratio`` (dense over wire; ``None`` without a reply); empty (and left
+    out of the JSON) in lines that do not have it.
     """
 
     event: ClassVar[str] = "round"
@@ -110,8 +114,15 @@ class RoundRecord(Record):
     failures: dict[str, int] = field(default_factory=dict)
     held_replies: int = 0
     lane_replies: int = 0
+    compression: dict[str, Any] = field(default_factory=dict)
     rejections: dict[str, int] = field(default_factory=dict)
     rejections_total: dict[str, int] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        out = super().to_json()
+        if not self.compression:  # a line that did not have it is written back the same
+            del out["compression"]
+        return out
 
 
 @dataclass
