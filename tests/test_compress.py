@@ -9,9 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import read_metrics
 
+from kcfed.atomic import read_npz
 from kcfed.client import NumPyClient, handle_task
 from kcfed.client.runtime import HeldReplies, answer_task
+from kcfed.launch import Federation
 from kcfed.protocol import ModelResult, Reply, Task, decode, encode
 from kcfed.protocol.compress import (
     Codec,
@@ -387,3 +390,42 @@ def test_a_compressed_reply_survives_the_codec_bit_for_bit() -> None:
     np.testing.assert_array_equal(decode_array(parse_codec("topk:0.5"), p, (3, 4), "<f4"),
                                   np.where(np.abs(step) >= np.sort(np.abs(step).ravel())[6],
                                            step, 0))
+
+
+# -- over zenoh ------------------------------------------------------------------------------
+
+def _ramp_run(fed: Federation, state: Path, compress: str) -> np.ndarray:
+    fed.start_server(strategy="fedavg", rounds=3, min_clients=2, state=state,
+                     round_timeout=60, join_timeout=60,
+                     extra=["--compress", compress, "--strategy-arg", "evaluate_every=0"])
+    for name, scale in (("a", "1"), ("b", "3")):
+        fed.start_client(name, app="compress_apps:make_client",
+                         extra=["--app-arg", f"scale={scale}"])
+    assert fed.wait_server(timeout=120) == 0
+    assert fed.wait_clients(timeout=30) == {"a": 0, "b": 0}
+    return read_npz(state / "global_model.npz")["global/w"]
+
+
+@pytest.mark.slow
+def test_int8_federation_over_zenoh_ends_close_to_the_float32_one(
+    fed: Federation, tmp_path: Path,
+) -> None:
+    # the clients move w halfway to scale * linspace(-1, 2) (scales 1 and 3: |target| <= 6);
+    # float32 FedAvg gives w = mean target * (1 - 2**-3) after 3 rounds. With int8 and error
+    # feedback, each round's averaged delta is off by at most 2 max|v| / 254 (this round's and
+    # the last round's residual), |v| <= 3.1 here, and w's error halves each later round: the
+    # three rounds' sum, 3 * 2 * 3.1 / 254, bounds the gap
+    w32 = _ramp_run(fed, tmp_path / "f32", "none")
+    with Federation(tmp_path / "int8", env=fed.env) as fed8:
+        w8 = _ramp_run(fed8, tmp_path / "s8", "int8")
+    mean_target = 2.0 * np.linspace(-1.0, 2.0, 1000)
+    np.testing.assert_allclose(w32, mean_target * (1 - 2.0**-3), atol=1e-5)
+    gap = float(np.abs(w8 - w32).max())
+    assert 0 < gap <= 3 * 2 * 3.1 / 254, gap
+    rounds = [r for r in read_metrics(tmp_path / "s8") if r["event"] == "round"]
+    assert [r["failures"] for r in rounds] == [{}, {}, {}]
+    assert [r["compression"] for r in rounds] == [
+        {"codec": "int8", "replies": 2, "bytes": 2 * 1004, "dense_bytes": 2 * 4000,
+         "ratio": round(8000 / 2008, 3)}] * 3
+    plain = [r for r in read_metrics(tmp_path / "f32") if r["event"] == "round"]
+    assert plain[0]["compression"]["ratio"] == 1.0
