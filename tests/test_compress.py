@@ -65,6 +65,16 @@ def test_fp16_and_int8_round_trips_stay_within_the_documented_bounds(scale: floa
     assert encode_array(INT8, zero).scale == 0.0 and not _roundtrip(INT8, zero).any()
 
 
+def test_a_bad_compress_flag_is_a_one_line_error() -> None:
+    from typer.testing import CliRunner
+
+    from kcfed.server.cli import app
+
+    r = CliRunner().invoke(app, ["--compress", "topk:2"])
+    assert r.exit_code == 2 and "error: --compress: topk:2: the fraction kept" in r.output
+    assert "Traceback" not in r.output
+
+
 def test_fp16_refuses_a_delta_beyond_its_range() -> None:
     with pytest.raises(CompressionError, match="float16's range"):
         encode_array(FP16, np.array([1.0, 7e4], np.float32))

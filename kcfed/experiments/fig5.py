@@ -13,7 +13,9 @@ whose training runs no client has) with ``kcfed-client train-base`` and register
   accuracy of all clients.
 
 Also: the cluster of each client and its accuracy on each base model, and the clustering's purity
-against the true family (P → P2's cluster, G → G2's).
+against the true family (P → P2's cluster, G → G2's). The size knob ``compress`` (``none``,
+``fp16``, ``int8``, ``topk:F``) runs both federations with ``kcfed-server --compress``; the bytes
+of each round's fit replies are in the results either way.
 """
 
 from __future__ import annotations
@@ -38,10 +40,10 @@ from kcfed.experiments.table2 import TASKS8
 SIZES = {
     "quick": {"tasks": ["P1", "G1"], "copies": 1, "rounds": 2, "runs": 3,
               "test_pool": 1, "train_runs": 1, "test_runs": 1, "augment": 2, "base_epochs": 2,
-              "threshold_rule": "paper", "patience": 5},
+              "threshold_rule": "paper", "patience": 5, "compress": "none"},
     "default": {"tasks": TASKS8, "copies": 2, "rounds": 100, "runs": 30, "test_pool": 10,
                 "train_runs": 5, "test_runs": 5, "augment": 5, "base_epochs": 15,
-                "threshold_rule": "paper", "patience": 20},
+                "threshold_rule": "paper", "patience": 20, "compress": "none"},
 }
 
 PAPER = ("Fig. 5 (curves only): both clusters (Cluster0 = peg base model, Cluster1 = gear) reach "
@@ -71,16 +73,24 @@ def cluster_curves(res: Any, clusters: list[str]) -> dict[str, list[float | None
     return out
 
 
+def round_bytes(res: Any) -> list[int | None]:
+    """The bytes of each round's fit replies on the wire (the record's ``compression``)."""
+    return [(r.get("compression") or {}).get("bytes") for r in res.rounds]
+
+
 def run(ctx: Context) -> Report:
     clients, refs = setup(ctx)
     registry = ctx.out / "runs" / "fig5-registry"
     base_acc = train_references(ctx, refs, registry)
+    codec = str(ctx["compress"] or "none")
+    compress = [] if codec == "none" else ["--compress", codec]
     kc = federate(ctx, "fig5-kcfed", clients, strategy="kcfed", rounds=ctx["rounds"],
                   strategy_args={"threshold_rule": ctx["threshold_rule"],
                                  "patience": ctx["patience"], "kam": False},
-                  server_args=["--registry", str(registry)])
+                  server_args=["--registry", str(registry), *compress])
     fa = federate(ctx, "fig5-fedavg", clients, strategy="fedavg", rounds=ctx["rounds"],
-                  strategy_args={"share": "all", "evaluate_every": 0})  # = Fig. 3's ALL
+                  strategy_args={"share": "all", "evaluate_every": 0},  # = Fig. 3's ALL
+                  server_args=compress)
     scm = scm_table(kc)
     used = {row["cluster"] for row in scm.values() if "cluster" in row}
     clusters = [b for b in base_acc if b in used]  # registry order: Cluster0 = P2's, as the paper
@@ -118,4 +128,6 @@ def run(ctx: Context) -> Report:
                    "scm": scm, "clusters": clusters, "purity": purity,
                    "cluster_test_accuracy": curves, "kcfed_mean_test_accuracy": kc_all,
                    "fedavg_mean_test_accuracy": fed_curve, "rounds": len(fed_curve),
+                   "compress": codec, "kcfed_round_bytes": round_bytes(kc),
+                   "fedavg_round_bytes": round_bytes(fa),
                    "kcfed_rounds": len(kc.rounds), "paper": PAPER}, md, [figure])

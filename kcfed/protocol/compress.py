@@ -67,7 +67,8 @@ F32_MAX: Final = float(np.finfo(np.float32).max)
 MAX_TOPK_SIZE: Final = 2**31 - 1
 """top-k's indices are int32: an array of more values than this is refused."""
 MAX_SCALE: Final = F32_MAX / 128
-"""The largest int8 scale accepted: every decoded value stays a finite float32."""
+"""The largest int8 scale accepted (for a float16 array, float16's largest / 128): every
+decoded value stays finite."""
 
 
 class CompressionError(ValueError):
@@ -158,7 +159,8 @@ def encode_array(codec: Codec, v: np.ndarray) -> Packed:
             raise CompressionError(f"a delta value of {top:.3g} is beyond int8's scale range")
         if scale == 0.0 or not math.isfinite(scale):  # a NaN scale: the server refuses it
             return Packed(np.zeros(v.shape, np.int8), scale)
-        q = np.rint(np.multiply(v, 1.0 / scale, dtype=np.float64))
+        q = np.multiply(v, v.dtype.type(1.0 / scale))  # in v's dtype: |q| <= 127 (+ rounding)
+        np.rint(q, out=q)
         np.clip(q, -127, 127, out=q)
         return Packed(q.astype(np.int8), scale)
     if codec.kind == "topk":
@@ -213,8 +215,9 @@ def check_array(
             s = p.scale
             if s is None:
                 return "scale", "no scale"
-            if not (isinstance(s, float) and math.isfinite(s) and 0 <= s <= MAX_SCALE):
-                return "scale", f"scale {s!r} is not a finite non-negative float32"
+            limit = min(MAX_SCALE, float(np.finfo(dtype).max) / 128)
+            if not (isinstance(s, float) and math.isfinite(s) and 0 <= s <= limit):
+                return "scale", f"scale {s!r} is not finite, non-negative and at most {limit:.3g}"
             if p.data.size and int(np.min(p.data)) < -127:
                 return "compression", "int8 value -128 (levels are -127..127)"
         return None

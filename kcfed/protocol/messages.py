@@ -45,6 +45,10 @@ sample of its data is (:class:`DataLayout`: the channels, in order, and the samp
 server with a federation layout refuses a hello whose layout differs with an ``error`` of code
 ``layout`` that says what differs (models trained on other inputs cannot be averaged); a hello
 without a layout (an app with data of its own kind) is not checked.
+
+**Compression** (protocol 6): a fit task's ``compress`` names the federation's codec; the reply's
+results say it in ``compression`` and carry each float delta in its form, with int8's
+``scales`` and top-k's ``indices`` (:mod:`kcfed.protocol.compress`).
 """
 
 from __future__ import annotations
