@@ -439,3 +439,65 @@ def test_int8_federation_over_zenoh_ends_close_to_the_float32_one(
          "ratio": round(8000 / 2008, 3)}] * 3
     plain = [r for r in read_metrics(tmp_path / "f32") if r["event"] == "round"]
     assert plain[0]["compression"]["ratio"] == 1.0
+
+
+def test_random_compressed_payloads_are_refused_with_a_reason_or_decode_to_the_sent_form() -> None:
+    # the server's checks then decompression on 600 mangled replies: never an exception, and
+    # what passes decodes to float arrays of the sent shapes and dtypes
+    from kcfed.protocol.compress import decode_result, split
+
+    rng = np.random.default_rng(7)
+    reasons = {"compression", "shape", "dtype", "scale", "indices", "nonfinite", "names"}
+    dtypes = [np.int8, np.int32, np.int64, np.float16, np.float32, np.float64, np.uint8]
+    seen: set[str] = set()
+    for i in range(600):
+        spec = ["int8", "fp16", "topk:0.25", "none"][i % 4]
+        codec = parse_codec(spec)
+        good = handle_task(Stepper(rng.standard_normal((3, 4)).astype(np.float32)),
+                           _fit_task("" if spec == "none" else spec), "me")
+        r = good.results["global"]
+        arrays, scales, indices = dict(r.arrays), dict(r.scales), dict(r.indices)
+        name = ["w", "count", "zz"][int(rng.integers(3))]
+        what = int(rng.integers(5))
+        if what == 0:
+            arrays[name] = rng.integers(-200, 200, int(rng.integers(0, 14))).astype(
+                dtypes[int(rng.integers(len(dtypes)))])
+        elif what == 1:
+            scales[name] = float(rng.choice([np.nan, np.inf, -1.0, 0.0, 1e39, 0.5]))
+        elif what == 2:
+            indices[name] = rng.integers(-3, 15, int(rng.integers(0, 5))).astype(
+                [np.int32, np.int64][int(rng.integers(2))])
+        elif what == 3:
+            arrays.pop(name, None)
+        reply = _with(good, arrays=arrays, scales=scales, indices=indices)
+        pending = _pending(codec)
+        problem = check_reply(reply, pending)
+        if problem is not None:
+            assert problem[0] in reasons, problem
+            seen.add(problem[0])
+            continue
+        res = reply.results["global"]
+        out = decode_result(codec, split(res.arrays, res.scales, res.indices),
+                            pending.sent["global"])
+        for n, (shape, dtype) in pending.sent["global"].items():
+            assert out[n].shape == shape and out[n].dtype.str == dtype
+            assert np.isfinite(out[n]).all()
+    assert {"compression", "shape", "dtype", "scale", "indices", "names"} <= seen
+
+
+def test_a_compressed_reply_is_built_in_the_buffer_the_transport_gives() -> None:
+    given: list[memoryview] = []
+
+    def into(n: int) -> memoryview:
+        given.append(memoryview(bytearray(n)))
+        return given[-1]
+
+    step = np.linspace(-1, 1, 12, dtype=np.float32).reshape(3, 4)
+    frame = answer_task(Stepper(step), _fit_task("topk:0.5"), "me", into)
+    assert frame is given[0]
+    want = handle_task(Stepper(step), _fit_task("topk:0.5"), "me")
+    got = decode(bytes(frame))
+    np.testing.assert_array_equal(got.results["global"].indices["w"],
+                                  want.results["global"].indices["w"])
+    np.testing.assert_array_equal(got.results["global"].arrays["w"],
+                                  want.results["global"].arrays["w"])
