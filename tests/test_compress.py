@@ -501,3 +501,14 @@ def test_a_compressed_reply_is_built_in_the_buffer_the_transport_gives() -> None
                                   want.results["global"].indices["w"])
     np.testing.assert_array_equal(got.results["global"].arrays["w"],
                                   want.results["global"].arrays["w"])
+
+
+def test_the_budget_of_replies_in_flight_counts_a_fit_reply_in_the_federation_codec() -> None:
+    model = {"global": Stepper().get_parameters({})}  # 12 float32 values, 2 int64
+    sizes = {}
+    for spec in ("none", "fp16", "int8", "topk:0.25"):
+        eng = RoundEngine(Recorder(), MemoryTransport(), num_rounds=1, compress=spec)
+        sizes[spec] = eng._group(1, TaskIns("fit", ("a",), model)).reply_bytes
+        assert eng._group(1, TaskIns("evaluate", ("a",), model)).msg.compress == ""
+    assert sizes == {"none": 48 + 16, "fp16": 24 + 16, "int8": 12 + 4 + 16,
+                     "topk:0.25": 8 * 3 + 16}
