@@ -5,16 +5,16 @@ fit task (``Task.compress``); the client compresses each float delta it sends wi
 in the result (``ModelResult.compression``) and the server decompresses before any strategy sees
 the delta (so every strategy works unchanged on float deltas of the shapes and dtypes it sent).
 
-========== ============================================ =====================================
-codec      on the wire, per float array of ``n`` values bound (per element, ``v`` the value)
-========== ============================================ =====================================
-``none``   the delta in the sent dtype                  exact
-``fp16``   ``<f2`` of the sent shape                    ``|v - v'| <= 2**-11 |v| + 2**-25``
-``int8``   ``|i1`` of the sent shape and one scale      ``|v - v'| <= scale / 2``,
-           ``s = max|v| / 127`` (a float in the head)   ``scale / 2 = max|v| / 254``
-``topk:F`` ``k = ceil(F n)`` values (``<f4``) and their ``k`` largest ``|v|`` exact, the rest 0
-           flat indices (``<i4``, strictly increasing)
-========== ============================================ =====================================
+========== =============================================== ==========================
+codec      on the wire, per float array of ``n`` values    error per value ``v``
+========== =============================================== ==========================
+``none``   the delta in the sent dtype                     none
+``fp16``   ``<f2``, the sent shape                         ``2**-11 |v| + 2**-25``
+``int8``   ``|i1``, the sent shape; a scale                ``s / 2 = max|v| / 254``
+           ``s = max|v| / 127`` (a float in the head)
+``topk:F`` the ``k = ceil(F n)`` largest ``|v|`` (``<f4``) kept exact, the rest 0
+           and their flat indices (``<i4``, increasing)
+========== =============================================== ==========================
 
 int8 rounds to the nearest level (not stochastically: the error bound is half a level, and error
 feedback removes the bias nearest rounding has). ``int8`` and ``topk`` keep **error feedback** at
