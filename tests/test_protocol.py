@@ -62,6 +62,8 @@ def _all_messages() -> list[BaseModel]:
             timeout_s=30.0,
         ),
         Task(task_id="t-2", server_round=0, op="get_parameters", timeout_s=5),
+        Task(task_id="t-4", server_round=3, op="fit", timeout_s=5, compress="topk:0.01",
+             models={"global": {"w": arrays["scalar"]}}),
         Reply(
             task_id="t-1",
             server_round=2,
@@ -70,6 +72,20 @@ def _all_messages() -> list[BaseModel]:
             results={
                 "global": ModelResult(
                     num_examples=40, metrics={"acc": 0.9}, arrays=arrays, arrays_kind="delta"
+                )
+            },
+        ),
+        Reply(
+            task_id="t-4",
+            server_round=3,
+            client_id="factory-1",
+            op="fit",
+            results={
+                "global": ModelResult(
+                    num_examples=4, arrays={"w": np.arange(3, dtype=np.int8),
+                                            "v": np.ones(2, np.float32)}, arrays_kind="delta",
+                    compression="int8", scales={"w": 0.25},
+                    indices={"v": np.array([0, 9], np.int32)},
                 )
             },
         ),
