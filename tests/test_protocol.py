@@ -62,6 +62,8 @@ def _all_messages() -> list[BaseModel]:
             timeout_s=30.0,
         ),
         Task(task_id="t-2", server_round=0, op="get_parameters", timeout_s=5),
+        Task(task_id="t-4", server_round=3, op="fit", timeout_s=5, compress="topk:0.01",
+             models={"global": {"w": arrays["scalar"]}}),
         Reply(
             task_id="t-1",
             server_round=2,
@@ -70,6 +72,20 @@ def _all_messages() -> list[BaseModel]:
             results={
                 "global": ModelResult(
                     num_examples=40, metrics={"acc": 0.9}, arrays=arrays, arrays_kind="delta"
+                )
+            },
+        ),
+        Reply(
+            task_id="t-4",
+            server_round=3,
+            client_id="factory-1",
+            op="fit",
+            results={
+                "global": ModelResult(
+                    num_examples=4, arrays={"w": np.arange(3, dtype=np.int8),
+                                            "v": np.ones(2, np.float32)}, arrays_kind="delta",
+                    compression="int8", scales={"w": 0.25},
+                    indices={"v": np.array([0, 9], np.int32)},
                 )
             },
         ),
@@ -158,8 +174,8 @@ def _task_head(**over: typing.Any) -> dict[str, typing.Any]:
         (_frame([1, 2, 3]), DecodeError, "not_msgpack"),
         (_frame({"kind": "bogus", "protocol": 1}), ValidationError, "unknown_kind"),
         (_frame({"protocol": 1}), ValidationError, "unknown_kind"),
-        (_frame({**_task_head(), "protocol": 4}), VersionError, "version"),  # an older peer
-        (_frame({**_task_head(), "protocol": 6}), VersionError, "version"),
+        (_frame({**_task_head(), "protocol": 5}), VersionError, "version"),  # an older peer
+        (_frame({**_task_head(), "protocol": 7}), VersionError, "version"),
         (_frame({k: v for k, v in _task_head().items() if k != "protocol"}), VersionError,
          "version"),
         (_frame({**_task_head(), "extra_field": 1}), ValidationError, "invalid_fields"),
@@ -253,7 +269,7 @@ def test_the_wire_has_no_place_for_recordings() -> None:
     holders = set()
     for cls in MESSAGE_TYPES.values():
         holders |= {f"{cls.__name__}.{p}" for p in _array_fields(cls)}
-    assert holders == {"Task.models", "Reply.results.arrays"}
+    assert holders == {"Task.models", "Reply.results.arrays", "Reply.results.indices"}
     # ...and no field is named for raw data.
     banned = {"data", "recording", "recordings", "samples", "runs", "signal", "x", "images"}
     for cls in [*MESSAGE_TYPES.values(), ModelResult]:
