@@ -22,7 +22,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 KCFED = ROOT / "kcfed"
-HEAVY = ("zenoh", "torch", "pybullet", "matplotlib")
+HEAVY = ("zenoh", "torch", "pybullet", "matplotlib", "flwr")
 
 UTILITIES = frozenset({"errors", "buffers", "atomic", "malloc", "ratelog", "_lazy", "_plot"})
 """Top-level modules any layer may import; they import only each other and numpy."""
@@ -69,6 +69,10 @@ FRESH: dict[str, tuple[set[str], set[str]]] = {
     "kcfed.sim.demo": ({"launch", "errors"}, set()),
     "kcfed.cli.router": ({"cli", "errors"}, set()),
     "kcfed.sim.cli": (set(), set()),
+    "kcfed.flower": ({"flower", "errors"}, set()),
+    "kcfed.flower.client": ({"flower", "errors"}, {"flwr"}),
+    "kcfed.flower.server": ({"flower", "server", "server.strategy", "errors", "buffers"},
+                            {"flwr"}),
 }
 """What a ``from kcfed.x import name`` costs: ``kcfed.server.strategy`` is numpy only (no zenoh,
 no engine), the transport interfaces and the round engine load no zenoh (only the zenoh
@@ -92,6 +96,8 @@ def loaded(module: str) -> list[str]:
 @pytest.mark.parametrize("module", sorted(FRESH))
 def test_a_module_imported_alone_loads_only_its_layers(module: str) -> None:
     layers, heavy = FRESH[module]
+    if "flwr" in heavy:
+        pytest.importorskip("flwr")  # the optional extra kcfed[flower]
     mods = loaded(module)
     extra = sorted(m for m in mods if m.startswith("kcfed.")
                    and layer(m) not in layers | {"kcfed", "_lazy", layer(module)})
@@ -110,8 +116,9 @@ MAY_IMPORT: dict[str, set[str]] = {
     "data.cli": {"data", "cli", "protocol"} | UTILITIES,
     "nn": {"data", "errors", "atomic"},
     "server.strategy": {"errors", "buffers"},
-    "server": {"server.strategy", "protocol", "cli"} | UTILITIES,
-    "client": {"protocol", "nn", "data", "cli"} | UTILITIES,
+    "server": {"server.strategy", "protocol", "cli", "flower"} | UTILITIES,
+    "client": {"protocol", "nn", "data", "cli", "flower"} | UTILITIES,
+    "flower": {"server.strategy"} | UTILITIES,
     "cli": {"protocol"} | UTILITIES,
     "launch": {"server", "data"} | UTILITIES,
     "sim": {"launch", "data", "nn", "cli"} | UTILITIES,
@@ -126,9 +133,12 @@ HEAVY_IN: dict[str, set[str]] = {
     "torch": {"nn", "client", "sim"},
     "pybullet": {"sim"},
     "pybullet_data": {"sim"},
+    "flwr": {"flower"},
 }
 """The layers that may import each heavy module (``protocol`` is the only one that imports zenoh;
-torch stays out of ``protocol``, ``data``, ``server`` and the strategies)."""
+torch stays out of ``protocol``, ``data``, ``server`` and the strategies; flwr, an optional
+extra, is imported only in ``flower``, which the CLIs of ``server`` and ``client`` import when
+given a Flower strategy or app)."""
 
 
 def _modules() -> Iterator[tuple[str, Path]]:

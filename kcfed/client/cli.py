@@ -33,7 +33,8 @@ app = typer.Typer(
         "Join a kcfed federation with one factory's data folder.\n\n"
         "Example: kcfed-client --connect tcp/127.0.0.1:7447 --data ./factory1\n\n"
         "Only model parameters, deltas and metrics leave this process; the recordings stay in"
-        " --data. Your own client: --app mypkg.mymodule:make_client (a NumPyClient factory)."
+        " --data. Your own client: --app mypkg.mymodule:make_client (a NumPyClient factory), or a"
+        " Flower app unmodified: --app mypkg.client:client_fn or mypkg.client:app (a ClientApp)."
     ),
 )
 
@@ -82,6 +83,30 @@ def build_app_client(
         if not callable(getattr(client, hook, None)):
             fail(f"--app {spec!r} returned a {type(client).__name__} without {hook}()")
     return client
+
+
+def is_flower_target(obj: Any) -> bool:
+    """Whether an ``--app`` target is a Flower app: an object of ``flwr``'s (a ``ClientApp``) or
+    a ``client_fn(context)``; told without importing flwr."""
+    if type(obj).__module__.partition(".")[0] == "flwr":
+        return True
+    if isinstance(obj, type):
+        return False
+    try:
+        return list(inspect.signature(obj).parameters) == ["context"]
+    except (TypeError, ValueError):
+        return False
+
+
+def build_flower_app_client(
+    target: Any, spec: str, client_id: str, data: Path | None, app_args: dict[str, Any]
+) -> Any:
+    """A kcfed client around a Flower ``client_fn`` or ``ClientApp`` (:mod:`kcfed.flower`)."""
+    try:
+        from kcfed.flower.client import build_flower_client
+    except ImportError as exc:
+        fail(f"--app {spec!r} is a Flower app: install flwr (pip install 'kcfed[flower]'): {exc}")
+    return build_flower_client(target, client_id, data, app_args)
 
 
 def load_app(spec: str, data: Path | None, app_args: dict[str, Any]) -> Any:
@@ -138,7 +163,10 @@ def main_command(
     mtls: bool = net.MTLS,
     user: str = net.USER,
     password: str = net.PASSWORD,
-    app_spec: str = typer.Option(None, "--app", help="Your own client: package.module:factory."),
+    app_spec: str = typer.Option(
+        None, "--app",
+        help="Your own client: package.module:factory, or a Flower client_fn or ClientApp.",
+    ),
     app_arg: list[str] = typer.Option(None, "--app-arg", help="key=value for --app (repeatable)."),
     join_timeout: float = typer.Option(
         60.0, "--join-timeout", min=0, help="Seconds to wait for the server (0: forever)."
@@ -183,7 +211,14 @@ def main_command(
     factory = import_app(app_spec) if app_spec is not None else None
     app_args = parse_pairs(app_arg, "--app-arg")
 
+    flower = factory is not None and is_flower_target(factory)
+    id_of = dict(zip(folders, ids, strict=False))
+
     def make_client(folder: Path | None) -> Any:
+        if factory is not None and flower:
+            return build_flower_app_client(factory, str(app_spec),
+                                           id_of.get(folder, ids[0]) if folder else ids[0],
+                                           folder, app_args)
         if factory is not None:
             return build_app_client(factory, str(app_spec), folder, app_args)
         from kcfed.client.fault import FaultDiagnosisClient

@@ -123,7 +123,10 @@ def _run(client: Any, task: Task, client_id: str) -> tuple[Reply, dict[int, np.n
                 loss, n, metrics = check_evaluate_return(ret)
                 results[model] = ModelResult(num_examples=n, loss=loss, metrics=metrics)
     except Exception as exc:
-        log.exception("task %s (%s) failed", task.task_id, task.op)
+        if isinstance(exc, KcfedError):  # kcfed's own errors are one line that says it all
+            log.error("task %s (%s) failed: %s", task.task_id, task.op, exc)
+        else:
+            log.exception("task %s (%s) failed", task.task_id, task.op)
         return Reply(
             task_id=task.task_id,
             server_round=task.server_round,

@@ -101,6 +101,19 @@ class _Display:
         self.progress.update(self.task, completed=r, description=f"round {r}")
 
 
+def _flower_strategy(spec: str, args: dict[str, Any], share: str | None) -> Any:
+    """``--strategy flwr:...``: a Flower strategy in kcfed's engine (:mod:`kcfed.flower`)."""
+    if share is not None:
+        fail("--share applies to kcfed's strategies, not to a Flower strategy")
+    try:
+        from kcfed.flower.server import load_flower_strategy
+    except ImportError as exc:
+        fail(f"--strategy {spec}: install flwr (pip install 'kcfed[flower]'): {exc}")
+    fit_config = args.pop("fit_config", None)
+    with user_errors():
+        return load_flower_strategy(spec, args, fit_config=fit_config)
+
+
 @app.callback(invoke_without_command=True)
 def main_command(
     ctx: typer.Context,
@@ -109,7 +122,8 @@ def main_command(
         "--strategy",
         "-s",
         help="A built-in (fedavg, clustered, kcfed) or your own as package.module:ClassName"
-        " (imported from the current directory, then the Python path).",
+        " (imported from the current directory, then the Python path); a Flower strategy:"
+        " flwr:FedProx (flwr.server.strategy's) or flwr:package.module:object.",
     ),
     strategy_arg: list[str] = typer.Option(
         None, "--strategy-arg", "-a",
@@ -212,6 +226,10 @@ def main_command(
         args["fit_config"] = cfg
     if reset and state is None:
         fail("--reset needs --state DIR (the folder to start afresh)")
+    run_strategy: Any = strategy
+    run_args: dict[str, Any] | None = args
+    if strategy.lower().startswith("flwr:"):
+        run_strategy, run_args = _flower_strategy(strategy, args, share), None
     from kcfed.server.app import run_server
 
     display = _Display(rounds, progress)
@@ -238,8 +256,8 @@ def main_command(
         with user_errors():
             try:
                 models = run_server(
-                    strategy,
-                    strategy_args=args,
+                    run_strategy,
+                    strategy_args=run_args,
                     num_rounds=rounds,
                     min_clients=min_clients,
                     round_timeout=round_timeout,

@@ -1,0 +1,207 @@
+"""A Flower client (``client_fn``, ``NumPyClient``, ``Client`` or ``ClientApp``) as a kcfed client.
+
+``kcfed-client --app mod:client_fn`` and ``--app mod:app`` land here (:func:`is_flower_app`,
+:func:`build_flower_client`). The Flower code runs unmodified: a ``NumPyClient`` is called
+through Flower's own ``to_client()`` wrapper, so a wrong return value gets Flower's own error
+(on one line), and a ``ClientApp`` is called with the legacy messages a SuperNode would give it.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+import zlib
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from flwr.app.message.message import make_message
+from flwr.client import Client, ClientApp, NumPyClient
+from flwr.common import (
+    DEFAULT_TTL,
+    Code,
+    Context,
+    EvaluateIns,
+    EvaluateRes,
+    FitIns,
+    FitRes,
+    GetParametersIns,
+    GetParametersRes,
+    Message,
+    MessageType,
+    MessageTypeLegacy,
+    Metadata,
+    RecordDict,
+    ndarrays_to_parameters,
+    parameters_to_ndarrays,
+)
+from flwr.compat.common.recorddict_compat import (
+    evaluateins_to_recorddict,
+    fitins_to_recorddict,
+    getparametersins_to_recorddict,
+    recorddict_to_evaluateres,
+    recorddict_to_fitres,
+    recorddict_to_getparametersres,
+)
+
+from kcfed.flower.convert import (
+    FlowerError,
+    from_named,
+    from_scalars,
+    one_line,
+    to_named,
+    to_scalars,
+)
+
+__all__ = ["FlowerClient", "build_flower_client", "flower_context", "is_flower_app"]
+
+Arrays = dict[str, np.ndarray]
+
+
+def is_flower_app(obj: Any) -> bool:
+    """Whether an ``--app`` target is Flower's: a ``ClientApp``, or a function whose only
+    parameter is ``context`` (a ``client_fn``)."""
+    if isinstance(obj, ClientApp | NumPyClient | Client):
+        return True
+    if isinstance(obj, type) or not callable(obj):
+        return False
+    import inspect
+
+    try:
+        params = list(inspect.signature(obj).parameters)
+    except (TypeError, ValueError):
+        return False
+    return params == ["context"]
+
+
+def node_id_of(client_id: str) -> int:
+    """A stable Flower ``node_id`` for a kcfed client id."""
+    return zlib.crc32(client_id.encode()) + 1
+
+
+def flower_context(client_id: str, data: Path | None, app_args: Mapping[str, Any]) -> Context:
+    """The ``Context`` a ``client_fn`` gets: ``node_config`` holds ``data-path`` (the ``--data``
+    folder) and the ``--app-arg`` pairs, as ``flower-supernode --node-config`` gives them."""
+    node_config: dict[str, bool | int | float | str] = {}
+    for k, v in app_args.items():
+        if not isinstance(v, bool | int | float | str):
+            raise FlowerError(f"--app-arg {k}: a Flower node_config value is bool, int, float or"
+                              f" str, got {v!r}")
+        node_config[k] = v
+    if data is not None:
+        node_config["data-path"] = str(data)
+    return Context(run_id=0, node_id=node_id_of(client_id), node_config=node_config,
+                   state=RecordDict(), run_config={})
+
+
+def _call(what: str, fn: Callable[[], Any]) -> Any:
+    """Run one Flower call; Flower's own errors (its ``TypeError`` on a wrong return) become one
+    line, as a :class:`FlowerError` the runtime reports to the server without a traceback."""
+    try:
+        return fn()
+    except FlowerError:
+        raise
+    except TypeError as exc:
+        raise FlowerError(f"{what}: {one_line(exc)}") from exc
+
+
+def _check_status(what: str, res: Any) -> None:
+    status = getattr(res, "status", None)
+    if status is not None and status.code != Code.OK:
+        raise FlowerError(f"{what} returned status {status.code.name}: {status.message}")
+
+
+class FlowerClient:
+    """A kcfed client (``get_parameters``/``fit``/``evaluate`` on named arrays) around a Flower
+    ``Client`` (a ``NumPyClient`` is converted with Flower's ``to_client()``) or ``ClientApp``."""
+
+    copy_parameters = False  # the arrays are serialised into Flower's Parameters (a copy)
+
+    def __init__(self, target: Client | NumPyClient | ClientApp, context: Context) -> None:
+        self.context = context
+        self.app: ClientApp | None = target if isinstance(target, ClientApp) else None
+        self.client: Client | None = None
+        if isinstance(target, NumPyClient):
+            self.client = target.to_client()
+        elif isinstance(target, Client):
+            self.client = target
+        elif self.app is None:
+            raise FlowerError(
+                f"client_fn returned a {type(target).__name__}; Flower expects a Client or a"
+                " NumPyClient (return FlowerClient().to_client())"
+            )
+
+    # -- a ClientApp gets the legacy messages a SuperNode gives it ----------------------------
+    def _message(self, message_type: str, content: RecordDict, config: Mapping[str, Any]) -> Any:
+        app = self.app
+        assert app is not None
+        meta = Metadata(
+            run_id=0, message_id=uuid.uuid4().hex, src_node_id=0,
+            dst_node_id=self.context.node_id, reply_to_message_id="",
+            group_id=str(config.get("server_round", "")), created_at=time.time(),
+            ttl=DEFAULT_TTL, message_type=message_type,
+        )
+        reply = _call(f"ClientApp ({message_type})",
+                      lambda: app(make_message(meta, content), self.context))
+        if not isinstance(reply, Message):
+            raise FlowerError(f"ClientApp returned a {type(reply).__name__}, not a Message")
+        if reply.has_error():
+            raise FlowerError(f"ClientApp ({message_type}) failed: {reply.error.reason}")
+        return reply.content
+
+    # -- the kcfed client API -----------------------------------------------------------------
+    def get_parameters(self, config: Mapping[str, Any]) -> Arrays:
+        ins = GetParametersIns(config=from_scalars(config))
+        res: GetParametersRes
+        if self.client is not None:
+            client = self.client
+            res = _call("get_parameters", lambda: client.get_parameters(ins))
+        else:
+            content = self._message(MessageTypeLegacy.GET_PARAMETERS,
+                                    getparametersins_to_recorddict(ins), config)
+            res = recorddict_to_getparametersres(content, keep_input=False)
+        _check_status("get_parameters", res)
+        return to_named(parameters_to_ndarrays(res.parameters))
+
+    def fit(self, parameters: Arrays, config: Mapping[str, Any]) -> tuple[Arrays, int, Any]:
+        sent = from_named(parameters)
+        ins = FitIns(ndarrays_to_parameters(sent), from_scalars(config))
+        res: FitRes
+        if self.client is not None:
+            client = self.client
+            res = _call("fit", lambda: client.fit(ins))
+        else:
+            content = self._message(MessageType.TRAIN, fitins_to_recorddict(ins, keep_input=True),
+                                    config)
+            res = recorddict_to_fitres(content, keep_input=False)
+        _check_status("fit", res)
+        new = parameters_to_ndarrays(res.parameters)
+        if len(new) != len(sent):
+            raise FlowerError(f"fit returned {len(new)} arrays, it was given {len(sent)}")
+        return to_named(new), res.num_examples, to_scalars(res.metrics, "fit metric")
+
+    def evaluate(self, parameters: Arrays, config: Mapping[str, Any]) -> tuple[float, int, Any]:
+        ins = EvaluateIns(ndarrays_to_parameters(from_named(parameters)), from_scalars(config))
+        res: EvaluateRes
+        if self.client is not None:
+            client = self.client
+            res = _call("evaluate", lambda: client.evaluate(ins))
+        else:
+            content = self._message(MessageType.EVALUATE, evaluateins_to_recorddict(ins, True),
+                                    config)
+            res = recorddict_to_evaluateres(content)
+        _check_status("evaluate", res)
+        return res.loss, res.num_examples, to_scalars(res.metrics, "evaluate metric")
+
+
+def build_flower_client(
+    target: Any, client_id: str, data: Path | None, app_args: Mapping[str, Any]
+) -> FlowerClient:
+    """A kcfed client from an ``--app`` target that :func:`is_flower_app`: a ``ClientApp`` is
+    called as it is, a ``client_fn`` is called with its ``Context`` first."""
+    context = flower_context(client_id, data, app_args)
+    if isinstance(target, ClientApp | NumPyClient | Client):
+        return FlowerClient(target, context)
+    made = _call("client_fn", lambda: target(context))
+    return FlowerClient(made, context)

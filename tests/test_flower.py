@@ -1,0 +1,338 @@
+"""Flower apps and strategies over kcfed (:mod:`kcfed.flower`), against Flower's own loop.
+
+A deterministic Flower app (written here: linear regression by a few local gradient steps, a
+FedProx proximal term from the fit config) runs twice: under Flower's own legacy server loop
+(``flwr.server.Server.fit``, its clients called in-process) and over kcfed. The final global
+parameters must agree to 1e-12. The default suite drives kcfed's round engine over the in-memory
+transport; the slow tests run a ``kcfed-server`` and one ``kcfed-client`` process per client
+over zenoh on loopback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import textwrap
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+flwr = pytest.importorskip("flwr")
+
+from flwr.common import (  # noqa: E402
+    Context,
+    FitIns,
+    RecordDict,
+    ndarrays_to_parameters,
+    parameters_to_ndarrays,
+)
+from flwr.server import Server, SimpleClientManager  # noqa: E402
+from flwr.server.client_proxy import ClientProxy  # noqa: E402
+
+from kcfed.client import handle_task  # noqa: E402
+from kcfed.errors import StrategyError  # noqa: E402
+from kcfed.flower.client import FlowerClient, build_flower_client, flower_context  # noqa: E402
+from kcfed.flower.convert import FlowerError, from_scalars, to_scalars  # noqa: E402
+from kcfed.flower.server import FlowerStrategy, KcfedClientManager, load_flower_strategy  # noqa: E402
+from kcfed.server import MemoryTransport, RoundEngine  # noqa: E402
+
+APP = textwrap.dedent('''
+    """A deterministic Flower app: linear regression, local gradient steps, FedProx's term."""
+    import numpy as np
+    from flwr.client import ClientApp, NumPyClient
+    from flwr.common import Context
+
+    DIM = 5
+
+
+    class LinReg(NumPyClient):
+        def __init__(self, pid):
+            rng = np.random.default_rng(100 + pid)
+            self.x = rng.normal(size=(20 + 7 * pid, DIM))
+            w_true = np.arange(DIM, dtype=np.float64) / DIM
+            self.y = self.x @ w_true + 0.1 * rng.normal(size=len(self.x)) + 0.3 * pid
+
+        def get_parameters(self, config):
+            return [np.zeros(DIM), np.zeros(1)]
+
+        def fit(self, parameters, config):
+            w, b = (np.array(p, dtype=np.float64) for p in parameters)
+            w0, b0 = w.copy(), b.copy()
+            mu = float(config.get("proximal_mu", 0.0))
+            for _ in range(3):
+                err = self.x @ w + b[0] - self.y
+                w = w - 0.05 * (self.x.T @ err / len(self.y) + mu * (w - w0))
+                b = b - 0.05 * (np.array([err.mean()]) + mu * (b - b0))
+            return [w, b], len(self.y), {"train_loss": float(np.mean(err ** 2))}
+
+        def evaluate(self, parameters, config):
+            w, b = parameters
+            err = self.x @ w + b[0] - self.y
+            return float(np.mean(err ** 2)), len(self.y), {"mse": float(np.mean(err ** 2))}
+
+
+    class WrongTypes(LinReg):
+        def fit(self, parameters, config):
+            return {"w": parameters[0]}, len(self.y), {}
+
+
+    def client_fn(context: Context):
+        return LinReg(int(context.node_config["partition-id"])).to_client()
+
+
+    def wrong_fn(context: Context):
+        return WrongTypes(int(context.node_config["partition-id"])).to_client()
+
+
+    app = ClientApp(client_fn=client_fn)
+''')
+
+CLIENTS = 3
+ROUNDS = 4
+STRATEGIES: dict[str, dict[str, Any]] = {
+    "FedAvg": {},
+    "FedProx": {"proximal_mu": 0.1},
+    "FedAdam": {"eta": 0.05, "eta_l": 0.05, "beta_1": 0.9, "beta_2": 0.99, "tau": 1e-3},
+    "FedMedian": {},
+}
+
+
+@pytest.fixture
+def app_module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Any:
+    """The Flower app above, importable as ``flowerapp`` (here and in child processes)."""
+    (tmp_path / "flowerapp.py").write_text(APP)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    sys.modules.pop("flowerapp", None)
+    return importlib.import_module("flowerapp")
+
+
+def _context(pid: int) -> Context:
+    return Context(run_id=0, node_id=pid + 1, node_config={"partition-id": pid},
+                   state=RecordDict(), run_config={})
+
+
+class InProcessProxy(ClientProxy):
+    """A Flower client called directly by Flower's legacy server loop."""
+
+    def __init__(self, cid: str, client: Any) -> None:
+        super().__init__(cid)
+        self.client = client
+
+    def get_properties(self, ins, timeout, group_id):
+        return self.client.get_properties(ins)
+
+    def get_parameters(self, ins, timeout, group_id):
+        return self.client.get_parameters(ins)
+
+    def fit(self, ins, timeout, group_id):
+        return self.client.fit(ins)
+
+    def evaluate(self, ins, timeout, group_id):
+        return self.client.evaluate(ins)
+
+    def reconnect(self, ins, timeout, group_id):
+        raise NotImplementedError
+
+
+def flower_strategy(name: str, initial: list[np.ndarray] | None = None) -> Any:
+    cls = getattr(flwr.server.strategy, name)
+    kwargs = dict(STRATEGIES[name])
+    if initial is not None:
+        kwargs["initial_parameters"] = ndarrays_to_parameters(initial)
+    return cls(**kwargs)
+
+
+def flower_run(app: Any, name: str, rounds: int = ROUNDS) -> list[np.ndarray]:
+    """The final parameters after ``rounds`` of Flower's own legacy loop."""
+    manager = SimpleClientManager()
+    for pid in range(CLIENTS):
+        manager.register(InProcessProxy(f"c{pid}", app.client_fn(_context(pid))))
+    initial = [np.zeros(app.DIM), np.zeros(1)] if name == "FedAdam" else None
+    server = Server(client_manager=manager, strategy=flower_strategy(name, initial))
+    server.fit(num_rounds=rounds, timeout=None)
+    return parameters_to_ndarrays(server.parameters)
+
+
+def kcfed_memory_run(app: Any, strategy: FlowerStrategy, rounds: int = ROUNDS,
+                     target: Any = None, records: list | None = None) -> dict[str, Any]:
+    """Over kcfed's round engine and in-memory transport, Flower clients made by ``target``."""
+    t = MemoryTransport()
+    for pid in range(CLIENTS):
+        cid = f"c{pid}"
+        client = build_flower_client(target or app.client_fn, cid, None, {"partition-id": pid})
+        t.add_client(cid, lambda task, c=client, cid=cid: handle_task(c, task, cid))
+    engine = RoundEngine(strategy, t, num_rounds=rounds, min_clients=CLIENTS, round_timeout=10,
+                         join_timeout=10, on_record=None if records is None else records.append)
+    return engine.run()
+
+
+def final(models: dict[str, Any]) -> list[np.ndarray]:
+    arrays = models["global"]
+    return [arrays[k] for k in sorted(arrays)]
+
+
+def assert_same(a: list[np.ndarray], b: list[np.ndarray]) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------------ pure conversions
+
+def test_scalars_with_bytes_travel_as_kcfed_scalars_and_back() -> None:
+    cfg = {"lr": 0.1, "epochs": 2, "name": "x", "on": True, "blob": b"\x00\xff"}
+    wire = to_scalars(cfg)
+    assert all(isinstance(v, bool | int | float | str) for v in wire.values())
+    assert from_scalars(wire) == cfg
+    with pytest.raises(FlowerError, match="Flower's Scalar"):
+        to_scalars({"bad": [1, 2]})
+
+
+def test_client_fn_gets_a_context_with_data_path_and_app_args(tmp_path: Path) -> None:
+    ctx = flower_context("c0", tmp_path, {"partition-id": 3, "lr": 0.5})
+    assert ctx.node_config == {"partition-id": 3, "lr": 0.5, "data-path": str(tmp_path)}
+    assert ctx.node_id == flower_context("c0", None, {}).node_id != flower_context("c1", None,
+                                                                                  {}).node_id
+    with pytest.raises(FlowerError, match="node_config"):
+        flower_context("c0", None, {"k": [1]})
+
+
+def test_the_client_manager_never_blocks_and_samples_like_flowers() -> None:
+    m = KcfedClientManager()
+    m.set_clients(["b", "a", "c"])
+    assert m.num_available() == 3 and sorted(m.all()) == ["a", "b", "c"]
+    assert sorted(p.cid for p in m.sample(3)) == ["a", "b", "c"]
+    assert len(m.sample(2)) == 2
+    assert m.sample(4) == [] and m.sample(2, min_num_clients=5) == []
+    first = m.all()["a"]
+    m.set_clients(["a"])
+    assert m.all()["a"] is first  # one proxy per client id across rounds
+
+
+def test_a_flower_client_returning_wrong_types_gets_flowers_error_on_one_line(
+        app_module: Any) -> None:
+    client = build_flower_client(app_module.wrong_fn, "c0", None, {"partition-id": 0})
+    params = {"0000": np.zeros(5), "0001": np.zeros(1)}
+    with pytest.raises(FlowerError) as err:
+        client.fit(params, {})
+    assert "NumPyClient.fit did not return a tuple with 3 elements" in str(err.value)
+    assert "\n" not in str(err.value)
+    with pytest.raises(FlowerError, match="Client or a NumPyClient"):
+        build_flower_client(lambda context: object(), "c0", None, {})
+
+
+def test_the_runtime_reports_a_flower_error_to_the_server_as_that_line(app_module) -> None:
+    records: list[dict] = []
+    strategy = load_flower_strategy("flwr:FedAvg", {"min_fit_clients": 1,
+                                                    "min_available_clients": 1,
+                                                    "fraction_evaluate": 0.0})
+    t = MemoryTransport()
+    client = build_flower_client(app_module.wrong_fn, "c0", None, {"partition-id": 0})
+    t.add_client("c0", lambda task: handle_task(client, task, "c0"))
+    eng = RoundEngine(strategy, t, num_rounds=1, min_clients=1, round_timeout=10, join_timeout=10,
+                 on_record=records.append)
+    eng.run()
+    assert eng.no_fit_reason() is not None
+    assert "NumPyClient.fit did not return a tuple" in eng.no_fit_reason()
+
+
+# --------------------------------------------------------------- strategy loading at start-up
+
+def test_flwr_specs_build_flowers_strategies_and_bad_ones_are_one_line() -> None:
+    s = load_flower_strategy("flwr:FedProx", {"proximal_mu": 0.1})
+    assert type(s.flwr).__name__ == "FedProx" and s.flwr.proximal_mu == 0.1
+    deferred = load_flower_strategy("flwr:FedAdam", {"eta": 0.1})
+    assert deferred.flwr is None  # built once the first client's parameters are known
+    deferred.set_initial_parameters({"0000": np.zeros(2)})
+    assert type(deferred.flwr).__name__ == "FedAdam" and deferred.flwr.eta == 0.1
+    with pytest.raises(StrategyError, match=r"unknown Flower strategy 'FedNope'.*FedProx"):
+        load_flower_strategy("flwr:FedNope")
+    with pytest.raises(StrategyError, match="no argument proximal_nu"):
+        load_flower_strategy("flwr:FedProx", {"proximal_nu": 0.1})
+    with pytest.raises(StrategyError, match="proximal_mu must be float"):
+        load_flower_strategy("flwr:FedProx", {"proximal_mu": "x"})
+
+
+def test_a_flower_strategy_says_at_start_up_that_it_does_not_stream(caplog) -> None:
+    with caplog.at_level("INFO", logger="kcfed.flower.server"):
+        s = load_flower_strategy("flwr:FedMedian")
+    assert s.streaming is False
+    assert "no streaming" in caplog.text and "flwr:FedMedian" in caplog.text
+
+
+def test_a_user_object_spec_is_used_as_it_is(app_module, tmp_path) -> None:
+    (tmp_path / "flowerserver.py").write_text(
+        "from flwr.server.strategy import FedTrimmedAvg\nstrategy = FedTrimmedAvg(beta=0.1)\n")
+    s = load_flower_strategy("flwr:flowerserver:strategy")
+    assert type(s.flwr).__name__ == "FedTrimmedAvg" and s.flwr.beta == 0.1
+    with pytest.raises(StrategyError, match="takes no --strategy-arg"):
+        load_flower_strategy("flwr:flowerserver:strategy", {"beta": 0.2})
+
+
+# ------------------------------------------------------------- equality with Flower's own loop
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_kcfed_engine_equals_flowers_own_loop(app_module: Any, name: str) -> None:
+    want = flower_run(app_module, name)
+    got = final(kcfed_memory_run(app_module, load_flower_strategy(f"flwr:{name}",
+                                                                  STRATEGIES[name])))
+    assert_same(got, want)
+    # and the rounds did something: the model moved from its zeros
+    assert np.abs(want[0]).max() > 0.05
+
+
+def test_a_client_app_equals_its_client_fn(app_module: Any) -> None:
+    want = flower_run(app_module, "FedProx")
+    got = final(kcfed_memory_run(app_module, load_flower_strategy("flwr:FedProx",
+                                                                  STRATEGIES["FedProx"]),
+                                 target=app_module.app))
+    assert_same(got, want)
+
+
+def test_a_flower_strategy_raising_in_aggregate_fit_is_a_failed_round(app_module) -> None:
+    class Boom(flwr.server.strategy.FedAvg):
+        def aggregate_fit(self, server_round, results, failures):
+            if server_round == 2:
+                raise ValueError("aggregation exploded")
+            return super().aggregate_fit(server_round, results, failures)
+
+    records: list[dict] = []
+    models = kcfed_memory_run(app_module, FlowerStrategy(Boom(), name="flwr:Boom"), rounds=3,
+                              records=records)
+    rounds = [r for r in records if r["event"] == "round"]
+    assert [r["round"] for r in rounds] == [1, 2, 3]  # the server went on
+    assert "aggregation exploded" in rounds[1]["fit"]["flower_error"]
+    assert "flower_error" not in rounds[0]["fit"] and "flower_error" not in rounds[2]["fit"]
+    assert np.abs(final(models)[0]).max() > 0
+    with pytest.raises(StrategyError, match=r"flwr:Boom\.aggregate_fit failed in round 2: "
+                                            r"aggregation exploded"):
+        kcfed_memory_run(app_module, FlowerStrategy(Boom(), name="flwr:Boom", on_error="stop"),
+                         rounds=3)
+
+
+def test_fit_ins_reach_the_client_as_flower_sent_them(app_module) -> None:
+    seen: list[dict] = []
+
+    class Spy(app_module.LinReg):
+        def fit(self, parameters, config):
+            seen.append(dict(config))
+            return super().fit(parameters, config)
+
+    client = FlowerClient(Spy(0), flower_context("c0", None, {}))
+    ins = FitIns(ndarrays_to_parameters([np.ones(5), np.ones(1)]),
+                 {"blob": b"\x01", "proximal_mu": 0.5})
+    wire = to_scalars(ins.config)
+    new, n, metrics = client.fit({"0000": np.ones(5), "0001": np.ones(1)}, wire)
+    assert seen == [{"blob": b"\x01", "proximal_mu": 0.5}]
+    assert sorted(new) == ["0000", "0001"] and n == 20 and "train_loss" in metrics
+
+
+def test_the_strategies_compared_give_different_models(app_module: Any) -> None:
+    """The equality above is no accident of the app: each strategy ends somewhere else."""
+    ends = {name: np.concatenate(flower_run(app_module, name)) for name in STRATEGIES}
+    names = sorted(ends)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert np.abs(ends[a] - ends[b]).max() > 1e-6, (a, b)
