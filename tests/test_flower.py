@@ -21,6 +21,7 @@ import pytest
 
 flwr = pytest.importorskip("flwr")
 
+from conftest import read_metrics  # noqa: E402
 from flwr.common import (  # noqa: E402
     Context,
     FitIns,
@@ -87,6 +88,50 @@ APP = textwrap.dedent('''
 
 
     app = ClientApp(client_fn=client_fn)
+
+
+    def server_evaluate(server_round, parameters, config):
+        """Server-side loss on partition 0's data (QFedAvg needs one)."""
+        data = LinReg(0)
+        err = data.x @ parameters[0] + parameters[1][0] - data.y
+        return float(np.mean(err ** 2)), {}
+
+
+    def make_strategy(name):
+        """Each server-side legacy strategy of flwr 1.42, starting from zeros; numpy's global
+        generator (the DP wrappers' noise) seeded."""
+        import flwr.server.strategy as st
+        from flwr.common import ndarrays_to_parameters
+
+        np.random.seed(17)
+
+        def initial():
+            return ndarrays_to_parameters([np.zeros(DIM), np.zeros(1)])
+
+        return {
+            "FedAvg": lambda: st.FedAvg(initial_parameters=initial()),
+            "FedAvgM": lambda: st.FedAvgM(initial_parameters=initial(), server_momentum=0.9),
+            "FedProx": lambda: st.FedProx(initial_parameters=initial(), proximal_mu=0.1),
+            "FedAdam": lambda: st.FedAdam(initial_parameters=initial(), eta=0.05, eta_l=0.05),
+            "FedYogi": lambda: st.FedYogi(initial_parameters=initial(), eta=0.05),
+            "FedAdagrad": lambda: st.FedAdagrad(initial_parameters=initial(), eta=0.05),
+            "FedMedian": lambda: st.FedMedian(initial_parameters=initial()),
+            "FedTrimmedAvg": lambda: st.FedTrimmedAvg(initial_parameters=initial(), beta=0.34),
+            "Krum": lambda: st.Krum(initial_parameters=initial(), num_clients_to_keep=2),
+            "Bulyan": lambda: st.Bulyan(initial_parameters=initial(), min_fit_clients=3,
+                                        min_available_clients=3, to_keep=0),
+            "QFedAvg": lambda: st.QFedAvg(initial_parameters=initial(),
+                                          evaluate_fn=server_evaluate),
+            "FaultTolerantFedAvg": lambda: st.FaultTolerantFedAvg(initial_parameters=initial()),
+            "DifferentialPrivacyServerSideFixedClipping":
+                lambda: st.DifferentialPrivacyServerSideFixedClipping(
+                    st.FedAvg(initial_parameters=initial()), noise_multiplier=0.1,
+                    clipping_norm=0.5, num_sampled_clients=3),
+            "DifferentialPrivacyServerSideAdaptiveClipping":
+                lambda: st.DifferentialPrivacyServerSideAdaptiveClipping(
+                    st.FedAvg(initial_parameters=initial()), noise_multiplier=0.1,
+                    num_sampled_clients=3),
+        }[name]()
 ''')
 
 CLIENTS = 3
@@ -166,6 +211,21 @@ def kcfed_memory_run(app: Any, strategy: FlowerStrategy, rounds: int = ROUNDS,
     engine = RoundEngine(strategy, t, num_rounds=rounds, min_clients=CLIENTS, round_timeout=10,
                          join_timeout=10, on_record=None if records is None else records.append)
     return engine.run()
+
+
+BUILTINS = ["FedAvg", "FedAvgM", "FedProx", "FedAdam", "FedYogi", "FedAdagrad", "FedMedian",
+            "FedTrimmedAvg", "Krum", "Bulyan", "QFedAvg", "FaultTolerantFedAvg",
+            "DifferentialPrivacyServerSideFixedClipping",
+            "DifferentialPrivacyServerSideAdaptiveClipping"]
+
+
+def flower_object_run(app: Any, strategy: Any, rounds: int = ROUNDS) -> list[np.ndarray]:
+    manager = SimpleClientManager()
+    for pid in range(CLIENTS):
+        manager.register(InProcessProxy(f"c{pid}", app.client_fn(_context(pid))))
+    server = Server(client_manager=manager, strategy=strategy)
+    server.fit(num_rounds=rounds, timeout=None)
+    return parameters_to_ndarrays(server.parameters)
 
 
 def final(models: dict[str, Any]) -> list[np.ndarray]:
@@ -336,3 +396,79 @@ def test_the_strategies_compared_give_different_models(app_module: Any) -> None:
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             assert np.abs(ends[a] - ends[b]).max() > 1e-6, (a, b)
+
+
+def test_the_builtins_list_is_flowers() -> None:
+    """Every server-side legacy strategy of flwr 1.42 is in BUILTINS (the client-side DP ones,
+    the XGBoost and Android ones and the deprecated DPFedAvg ones need their own clients)."""
+    others = {"Strategy", "FedOpt", "FedAvgAndroid", "FedXgbBagging", "FedXgbCyclic",
+              "FedXgbNnAvg", "DPFedAvgAdaptive", "DPFedAvgFixed",
+              "DifferentialPrivacyClientSideAdaptiveClipping",
+              "DifferentialPrivacyClientSideFixedClipping"}
+    assert set(flwr.server.strategy.__all__) - others == set(BUILTINS)
+
+
+@pytest.mark.parametrize("name", BUILTINS)
+def test_every_builtin_strategy_equals_flowers_own_loop(app_module: Any, name: str) -> None:
+    want = flower_object_run(app_module, app_module.make_strategy(name))
+    got = final(kcfed_memory_run(app_module, FlowerStrategy(app_module.make_strategy(name),
+                                                            name=f"flwr:{name}")))
+    assert_same(got, want)
+    assert np.abs(want[0]).max() > 1e-3  # the model moved from its zeros
+
+
+# ---------------------------------------------------------- over zenoh, one process per client
+
+def zenoh_run(fed: Any, spec: str, args: list[str], app: str = "flowerapp:client_fn",
+              rounds: int = ROUNDS) -> list[np.ndarray]:
+    """``kcfed-server --strategy spec`` and one ``kcfed-client --app app`` per partition."""
+    state = fed.workdir / "state"
+    extra = [x for a in args for x in ("--strategy-arg", a)]
+    fed.start_server(strategy=spec, rounds=rounds, min_clients=CLIENTS, state=state,
+                     round_timeout=60, join_timeout=60, extra=extra)
+    for pid in range(CLIENTS):
+        fed.start_client(f"c{pid}", app=app, extra=["--app-arg", f"partition-id={pid}"])
+    fed.wait_server(timeout=180)
+    assert all(code == 0 for code in fed.wait_clients(timeout=60).values())
+    with np.load(state / "global_model.npz") as z:
+        return [z[k] for k in sorted(z.files) if k.startswith("global/")]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "app"), [
+    ("FedAvg", "flowerapp:client_fn"),
+    ("FedProx", "flowerapp:app"),  # a ClientApp
+    ("FedAdam", "flowerapp:client_fn"),
+    ("FedMedian", "flowerapp:client_fn"),
+])
+def test_over_zenoh_a_flwr_builtin_equals_flowers_own_loop(fed, app_module, name, app) -> None:
+    args = [f"{k}={v}" for k, v in STRATEGIES[name].items()]
+    got = zenoh_run(fed, f"flwr:{name}", args, app)
+    assert_same(got, flower_run(app_module, name))
+    assert "no streaming" in fed.server.output()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [n for n in BUILTINS
+                                  if n not in ("FedAvg", "FedProx", "FedAdam", "FedMedian")])
+def test_over_zenoh_every_builtin_equals_flowers_own_loop(fed, app_module, name) -> None:
+    got = zenoh_run(fed, "flwr:flowerapp:make_strategy", [f"name={name}"])
+    assert_same(got, flower_object_run(app_module, app_module.make_strategy(name)))
+
+
+@pytest.mark.slow
+def test_over_zenoh_a_client_with_wrong_types_is_one_flower_line_and_a_failure(fed, app_module):
+    state = fed.workdir / "state"
+    fed.start_server(strategy="flwr:FedAvg", rounds=2, min_clients=CLIENTS, state=state,
+                     round_timeout=60, join_timeout=60)
+    for pid in range(CLIENTS):
+        fed.start_client(f"c{pid}", app="flowerapp:wrong_fn" if pid == 0 else
+                         "flowerapp:client_fn", extra=["--app-arg", f"partition-id={pid}"])
+    fed.wait_server(timeout=120)
+    fed.wait_clients(timeout=60)
+    out = fed.procs["c0"].output()
+    assert "NumPyClient.fit did not return a tuple with 3 elements" in out
+    assert "Traceback" not in out
+    rounds = [r for r in read_metrics(state) if r["event"] == "round"]
+    assert [r["fit"]["num_results"] for r in rounds] == [2, 2]
+    assert all(sum(r["failures"].values()) == 1 for r in rounds)

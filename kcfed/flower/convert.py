@@ -33,7 +33,7 @@ class FlowerError(KcfedError):
 
 def one_line(exc: BaseException | str) -> str:
     """An exception's message (Flower's are multi-line) on one line."""
-    text = " ".join(str(exc).split())
+    text = " ".join(w for w in str(exc).split() if set(w) - {"-", "="})  # no rule lines
     return text or type(exc).__name__
 
 

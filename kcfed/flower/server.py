@@ -23,7 +23,9 @@ from __future__ import annotations
 import importlib
 import inspect
 import logging
+import os
 import random
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -340,6 +342,9 @@ def load_flower_strategy(
     on_error = str(args.pop("on_error", "continue"))
     target = spec.removeprefix("flwr:")
     module_name, _, attr = target.rpartition(":")
+    cwd = os.getcwd()  # a user's module is looked for here first, as for kcfed's own specs
+    if module_name and "" not in sys.path and cwd not in sys.path:
+        sys.path.insert(0, cwd)
     try:
         module = importlib.import_module(module_name or "flwr.server.strategy")
         obj = getattr(module, attr)
