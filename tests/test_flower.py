@@ -283,6 +283,17 @@ def test_a_flower_client_returning_wrong_types_gets_flowers_error_on_one_line(
         build_flower_client(lambda context: object(), "c0", None, {})
 
 
+def test_a_message_api_client_app_is_refused_at_start_up() -> None:
+    app = flwr.clientapp.ClientApp()
+
+    @app.train()
+    def train(msg, context):
+        return msg
+
+    with pytest.raises(FlowerError, match=r"@app\.train/@app\.evaluate"):
+        build_flower_client(app, "c0", None, {})
+
+
 def test_the_runtime_reports_a_flower_error_to_the_server_as_that_line(app_module) -> None:
     records: list[dict] = []
     strategy = load_flower_strategy("flwr:FedAvg", {"min_fit_clients": 1,
@@ -472,3 +483,20 @@ def test_over_zenoh_a_client_with_wrong_types_is_one_flower_line_and_a_failure(f
     rounds = [r for r in read_metrics(state) if r["event"] == "round"]
     assert [r["fit"]["num_results"] for r in rounds] == [2, 2]
     assert all(sum(r["failures"].values()) == 1 for r in rounds)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--strategy", "flwr:FedNope"], "error: unknown Flower strategy 'FedNope'"),
+    (["--strategy", "flwr:FedProx"], "missing a required argument: 'proximal_mu'"),
+    (["--strategy", "flwr:FedProx", "--strategy-arg", "proximal_mu=x"],
+     "error: strategy 'flwr:FedProx': argument proximal_mu must be float, got 'x'"),
+    (["--strategy", "flwr:FedAvg", "--share", "conv"], "error: --share applies to kcfed's"),
+])
+def test_a_bad_flwr_strategy_is_a_one_line_error_before_any_network(tmp_path, args, message):
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-m", "kcfed.server.cli", *args, "--no-progress"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode != 0
+    assert message in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr

@@ -121,6 +121,12 @@ class FlowerClient:
     def __init__(self, target: Client | NumPyClient | ClientApp, context: Context) -> None:
         self.context = context
         self.app: ClientApp | None = target if isinstance(target, ClientApp) else None
+        if self.app is not None and getattr(self.app, "_call", None) is None:
+            raise FlowerError(
+                "this ClientApp uses @app.train/@app.evaluate (Flower's Message API), which"
+                " pairs with flwr.serverapp strategies; kcfed runs ClientApp(client_fn=...) and"
+                " client_fn apps with flwr.server.strategy strategies"
+            )
         self.client: Client | None = None
         if isinstance(target, NumPyClient):
             self.client = target.to_client()
