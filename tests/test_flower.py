@@ -500,3 +500,119 @@ def test_a_bad_flwr_strategy_is_a_one_line_error_before_any_network(tmp_path, ar
     assert out.returncode != 0
     assert message in out.stderr, out.stderr
     assert "Traceback" not in out.stderr
+
+
+# ----------------------------------------- a Flower app as `flwr new` lays it out: ServerApp too
+
+PYPROJECT = textwrap.dedent('''
+    [project]
+    name = "linapp"
+    version = "1.0.0"
+
+    [tool.flwr.app]
+    publisher = "kcfed-tests"
+
+    [tool.flwr.app.components]
+    serverapp = "linapp_server:app"
+    clientapp = "linapp_client:app"
+
+    [tool.flwr.app.config]
+    num-server-rounds = 3
+    proximal-mu = 0.05
+    fraction-fit = 1.0
+    train.local-steps = 3
+''')
+
+LINAPP_CLIENT = textwrap.dedent('''
+    from flwr.client import ClientApp
+    from flowerapp import LinReg
+
+
+    def client_fn(context):
+        assert context.run_config["train.local-steps"] == 3
+        return LinReg(int(context.node_config["partition-id"])).to_client()
+
+
+    app = ClientApp(client_fn=client_fn)
+''')
+
+LINAPP_SERVER = textwrap.dedent('''
+    from flwr.server import ServerApp, ServerAppComponents, ServerConfig
+    from flwr.server.strategy import FedProx
+
+
+    def server_fn(context):
+        cfg = context.run_config
+        strategy = FedProx(proximal_mu=cfg["proximal-mu"], fraction_fit=cfg["fraction-fit"],
+                           min_available_clients=3)
+        return ServerAppComponents(strategy=strategy,
+                                   config=ServerConfig(num_rounds=cfg["num-server-rounds"]))
+
+
+    app = ServerApp(server_fn=server_fn)
+''')
+
+
+@pytest.fixture
+def linapp(app_module: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A Flower app folder (pyproject.toml, a ClientApp, a ServerApp), the current directory."""
+    (tmp_path / "pyproject.toml").write_text(PYPROJECT)
+    (tmp_path / "linapp_client.py").write_text(LINAPP_CLIENT)
+    (tmp_path / "linapp_server.py").write_text(LINAPP_SERVER)
+    for m in ("linapp_client", "linapp_server"):
+        sys.modules.pop(m, None)
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def _linapp_flower_run(proximal_mu: float) -> list[np.ndarray]:
+    """The app under Flower's own loop, its ServerApp's strategy and rounds."""
+    server = importlib.import_module("linapp_server")
+    client = importlib.import_module("linapp_client")
+    from kcfed.flower.client import flower_run_config
+
+    run_config = flower_run_config({"proximal-mu": proximal_mu})
+    comps = server.server_fn(Context(run_id=0, node_id=0, node_config={}, state=RecordDict(),
+                                     run_config=run_config))
+    manager = SimpleClientManager()
+    for pid in range(CLIENTS):
+        ctx = Context(run_id=0, node_id=pid + 1, node_config={"partition-id": pid},
+                      state=RecordDict(), run_config=run_config)
+        manager.register(InProcessProxy(f"c{pid}", client.client_fn(ctx)))
+    flower = Server(client_manager=manager, strategy=comps.strategy)
+    flower.fit(num_rounds=comps.config.num_rounds, timeout=None)
+    return parameters_to_ndarrays(flower.parameters)
+
+
+def test_run_config_is_the_apps_pyproject_config_flattened(linapp: Path) -> None:
+    ctx = flower_context("c0", None, {"partition-id": 1, "proximal-mu": 0.2})
+    assert ctx.run_config == {"num-server-rounds": 3, "proximal-mu": 0.2, "fraction-fit": 1.0,
+                              "train.local-steps": 3}
+    assert ctx.node_config == {"partition-id": 1, "proximal-mu": 0.2}
+    assert flower_context("c0", None, {}, project_dir=linapp / "nowhere").run_config == {}
+
+
+def test_a_server_app_gives_its_strategy_with_run_config_overrides(linapp: Path, caplog) -> None:
+    with caplog.at_level("INFO", logger="kcfed.flower.server"):
+        s = load_flower_strategy("flwr:linapp_server:app", {"proximal-mu": 0.2})
+    assert type(s.flwr).__name__ == "FedProx" and s.flwr.proximal_mu == 0.2
+    assert "ServerConfig(num_rounds=3) is not used" in caplog.text
+    with pytest.raises(StrategyError, match="proximal_mu is not in the app's run config"):
+        load_flower_strategy("flwr:linapp_server:app", {"proximal_mu": 0.2})
+    assert load_flower_strategy("flwr:linapp_server:server_fn").flwr.proximal_mu == 0.05
+
+
+def test_a_flower_app_folder_over_kcfed_equals_flowers_own_loop(linapp, app_module) -> None:
+    want = _linapp_flower_run(0.2)
+    client_app = importlib.import_module("linapp_client").app
+    got = final(kcfed_memory_run(
+        app_module, load_flower_strategy("flwr:linapp_server:app", {"proximal-mu": 0.2}),
+        rounds=3, target=client_app))
+    assert_same(got, want)
+
+
+@pytest.mark.slow
+def test_over_zenoh_a_flower_app_folder_equals_flowers_own_loop(fed, linapp, app_module):
+    got = zenoh_run(fed, "flwr:linapp_server:app", ["proximal-mu=0.2"], "linapp_client:app",
+                    rounds=3)
+    assert_same(got, _linapp_flower_run(0.2))

@@ -1,14 +1,16 @@
 """A Flower client (``client_fn``, ``NumPyClient``, ``Client`` or ``ClientApp``) as a kcfed client.
 
-``kcfed-client --app mod:client_fn`` and ``--app mod:app`` land here (:func:`is_flower_app`,
-:func:`build_flower_client`). The Flower code runs unmodified: a ``NumPyClient`` is called
+``kcfed-client --app mod:client_fn`` and ``--app mod:app`` land here
+(:func:`build_flower_client`). The Flower code runs unmodified: a ``NumPyClient`` is called
 through Flower's own ``to_client()`` wrapper, so a wrong return value gets Flower's own error
 (on one line), and a ``ClientApp`` is called with the legacy messages a SuperNode would give it.
 """
 
 from __future__ import annotations
 
+import os
 import time
+import tomllib
 import uuid
 import zlib
 from collections.abc import Callable, Mapping
@@ -36,6 +38,7 @@ from flwr.common import (
     ndarrays_to_parameters,
     parameters_to_ndarrays,
 )
+from flwr.common.config import flatten_dict
 from flwr.compat.common.recorddict_compat import (
     evaluateins_to_recorddict,
     fitins_to_recorddict,
@@ -54,25 +57,15 @@ from kcfed.flower.convert import (
     to_scalars,
 )
 
-__all__ = ["FlowerClient", "build_flower_client", "flower_context", "is_flower_app"]
+__all__ = [
+    "FlowerClient",
+    "build_flower_client",
+    "flower_context",
+    "flower_run_config",
+    "node_id_of",
+]
 
 Arrays = dict[str, np.ndarray]
-
-
-def is_flower_app(obj: Any) -> bool:
-    """Whether an ``--app`` target is Flower's: a ``ClientApp``, or a function whose only
-    parameter is ``context`` (a ``client_fn``)."""
-    if isinstance(obj, ClientApp | NumPyClient | Client):
-        return True
-    if isinstance(obj, type) or not callable(obj):
-        return False
-    import inspect
-
-    try:
-        params = list(inspect.signature(obj).parameters)
-    except (TypeError, ValueError):
-        return False
-    return params == ["context"]
 
 
 def node_id_of(client_id: str) -> int:
@@ -80,9 +73,37 @@ def node_id_of(client_id: str) -> int:
     return zlib.crc32(client_id.encode()) + 1
 
 
-def flower_context(client_id: str, data: Path | None, app_args: Mapping[str, Any]) -> Context:
+def flower_run_config(
+    overrides: Mapping[str, Any], project_dir: str | Path | None = None
+) -> dict[str, Any]:
+    """A Flower app's ``run_config``: ``[tool.flwr.app.config]`` of ``pyproject.toml`` in
+    ``project_dir`` (the current directory), flattened as Flower does (``a.b``), with the
+    ``overrides`` that name one of its keys (as ``flwr run --run-config`` would); ``{}`` when
+    there is no Flower ``pyproject.toml`` there."""
+    path = Path(project_dir or os.getcwd()) / "pyproject.toml"
+    if not path.is_file():
+        return {}
+    try:
+        with path.open("rb") as f:
+            project = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise FlowerError(f"{path}: {one_line(exc)}") from exc
+    app = project.get("tool", {}).get("flwr", {}).get("app")
+    if not isinstance(app, dict):
+        return {}
+    config = dict(flatten_dict(app.get("config", {})))
+    config.update({k: v for k, v in overrides.items() if k in config})
+    return config
+
+
+def flower_context(
+    client_id: str, data: Path | None, app_args: Mapping[str, Any],
+    project_dir: str | Path | None = None,
+) -> Context:
     """The ``Context`` a ``client_fn`` gets: ``node_config`` holds ``data-path`` (the ``--data``
-    folder) and the ``--app-arg`` pairs, as ``flower-supernode --node-config`` gives them."""
+    folder) and the ``--app-arg`` pairs, as ``flower-supernode --node-config`` gives them;
+    ``run_config`` is :func:`flower_run_config` (an ``--app-arg`` naming one of its keys
+    overrides it there too)."""
     node_config: dict[str, bool | int | float | str] = {}
     for k, v in app_args.items():
         if not isinstance(v, bool | int | float | str):
@@ -92,7 +113,7 @@ def flower_context(client_id: str, data: Path | None, app_args: Mapping[str, Any
     if data is not None:
         node_config["data-path"] = str(data)
     return Context(run_id=0, node_id=node_id_of(client_id), node_config=node_config,
-                   state=RecordDict(), run_config={})
+                   state=RecordDict(), run_config=flower_run_config(app_args, project_dir))
 
 
 def _call(what: str, fn: Callable[[], Any]) -> Any:

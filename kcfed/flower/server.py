@@ -2,9 +2,11 @@
 
 ``kcfed-server --strategy flwr:FedProx --strategy-arg proximal_mu=0.1`` builds one of Flower's
 built-ins, ``--strategy flwr:mymod:strategy`` imports a user's (an object, a class or a
-factory); :func:`load_flower_strategy` does both and checks the arguments against the
-constructor first. :class:`FlowerStrategy` then runs the Flower strategy's hooks as kcfed's
-engine calls its own:
+factory), and ``--strategy flwr:myapp.server_app:app`` takes the strategy of a Flower
+``ServerApp(server_fn=...)`` (or of a ``server_fn(context)``), whose ``run_config`` is the
+app's ``pyproject.toml`` config with ``--strategy-arg`` overriding its keys.
+:func:`load_flower_strategy` does all of these and checks the arguments first.
+:class:`FlowerStrategy` then runs the Flower strategy's hooks as kcfed's engine calls its own:
 
 - ``configure_fit``/``configure_evaluate`` get a :class:`KcfedClientManager` holding a
   :class:`KcfedClientProxy` per connected client; it never blocks (kcfed's engine has already
@@ -32,20 +34,23 @@ from typing import Any
 import numpy as np
 from flwr.common import (
     Code,
+    Context,
     EvaluateRes,
     FitRes,
     Parameters,
+    RecordDict,
     Status,
     ndarrays_to_parameters,
     parameters_to_ndarrays,
 )
+from flwr.server import ServerApp, ServerAppComponents
 from flwr.server.client_manager import ClientManager
 from flwr.server.client_proxy import ClientProxy
 from flwr.server.criterion import Criterion
 from flwr.server.strategy import Strategy as FlwrStrategy
 
 from kcfed.errors import StrategyError
-from kcfed.flower.client import node_id_of
+from kcfed.flower.client import flower_run_config, node_id_of
 from kcfed.flower.convert import from_named, from_scalars, one_line, to_named, to_scalars
 from kcfed.server.strategy import check_strategy_args
 from kcfed.server.strategy.base import (
@@ -333,6 +338,47 @@ def _needs_parameters(factory: Callable[..., Any]) -> bool:
     return p is not None and p.default is inspect.Parameter.empty
 
 
+def _takes_context(obj: Any) -> bool:
+    """Whether ``obj`` is a ``server_fn(context)`` (a function whose one parameter is it)."""
+    if isinstance(obj, type) or not callable(obj):
+        return False
+    try:
+        return list(inspect.signature(obj).parameters) == ["context"]
+    except (TypeError, ValueError):
+        return False
+
+
+def _from_server_fn(spec: str, obj: Any, args: Mapping[str, Any]) -> FlwrStrategy:
+    """The strategy of a ``ServerApp(server_fn=...)`` or of a ``server_fn(context)``: called
+    with a ``Context`` whose ``run_config`` is the app's ``pyproject.toml`` config, ``args``
+    overriding its keys (as ``flwr run --run-config``)."""
+    server_fn = getattr(obj, "_server_fn", None) if isinstance(obj, ServerApp) else obj
+    if server_fn is None:
+        raise StrategyError(f"strategy {spec!r}: this ServerApp uses @app.main (Flower's Message"
+                            " API); kcfed runs ServerApp(server_fn=...) and its strategy")
+    run_config = flower_run_config(args)
+    unknown = sorted(set(args) - set(run_config))
+    if unknown:
+        known = ", ".join(sorted(run_config)) or "none (no [tool.flwr.app.config] here)"
+        raise StrategyError(f"strategy {spec!r}: --strategy-arg {', '.join(unknown)} is not in"
+                            f" the app's run config; its keys: {known}")
+    context = Context(run_id=0, node_id=0, node_config={}, state=RecordDict(),
+                      run_config=run_config)
+    try:
+        made = server_fn(context)
+    except Exception as exc:
+        raise StrategyError(f"strategy {spec!r}: server_fn failed: {one_line(exc)}") from exc
+    strategy = made.strategy if isinstance(made, ServerAppComponents) else made
+    if not isinstance(strategy, FlwrStrategy):
+        raise StrategyError(f"strategy {spec!r}: server_fn gave a {type(strategy).__name__},"
+                            " not a flwr.server.strategy.Strategy")
+    config = getattr(made, "config", None)
+    if config is not None:
+        log.info("%s: its ServerConfig(num_rounds=%s) is not used; kcfed-server --rounds and"
+                 " --round-timeout set the rounds", spec, config.num_rounds)
+    return strategy
+
+
 def load_flower_strategy(
     spec: str, args: Mapping[str, Any] | None = None, *, fit_config: Mapping[str, Any] | None = None
 ) -> FlowerStrategy:
@@ -356,6 +402,9 @@ def load_flower_strategy(
             raise StrategyError(f"unknown Flower strategy {attr!r}: flwr.server.strategy has"
                                 f" {known}; or give flwr:module:object") from exc
         raise StrategyError(f"strategy {spec!r}: cannot import it ({one_line(exc)})") from exc
+    if isinstance(obj, ServerApp) or _takes_context(obj):
+        return FlowerStrategy(_from_server_fn(spec, obj, args), name=spec, fit_config=fit_config,
+                              on_error=on_error)
     if isinstance(obj, FlwrStrategy):
         if args:
             raise StrategyError(f"strategy {spec!r} is a built object: it takes no --strategy-arg")
