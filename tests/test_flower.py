@@ -616,3 +616,30 @@ def test_over_zenoh_a_flower_app_folder_equals_flowers_own_loop(fed, linapp, app
     got = zenoh_run(fed, "flwr:linapp_server:app", ["proximal-mu=0.2"], "linapp_client:app",
                     rounds=3)
     assert_same(got, _linapp_flower_run(0.2))
+
+
+def test_flower_metrics_are_the_rounds_and_a_resume_is_refused(app_module, tmp_path) -> None:
+    from kcfed.server import ServerState
+
+    def mean_loss(fit_metrics):
+        n = sum(k for k, _ in fit_metrics)
+        return {"train_loss": sum(k * m["train_loss"] for k, m in fit_metrics) / n}
+
+    def strategy() -> FlowerStrategy:
+        return FlowerStrategy(flwr.server.strategy.FedAvg(fit_metrics_aggregation_fn=mean_loss),
+                              name="flwr:FedAvg")
+
+    records: list[dict] = []
+    t = MemoryTransport()
+    for pid in range(CLIENTS):
+        client = build_flower_client(app_module.client_fn, f"c{pid}", None, {"partition-id": pid})
+        t.add_client(f"c{pid}", lambda task, c=client, cid=f"c{pid}": handle_task(c, task, cid))
+    RoundEngine(strategy(), t, num_rounds=2, min_clients=CLIENTS, round_timeout=10,
+                join_timeout=10, state=ServerState(tmp_path / "st"),
+                on_record=records.append).run()
+    rounds = [r for r in records if r["event"] == "round"]
+    assert all(r["fit"]["train_loss"] > 0 and r["evaluate"]["loss"] > 0 for r in rounds)
+    assert [r["fit"]["num_results"] for r in rounds] == [CLIENTS, CLIENTS]
+    with pytest.raises(StrategyError, match=r"cannot be resumed.*--reset"):
+        RoundEngine(strategy(), t, num_rounds=3, min_clients=CLIENTS, round_timeout=10,
+                    join_timeout=10, state=ServerState(tmp_path / "st")).run()

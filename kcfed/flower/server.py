@@ -15,6 +15,9 @@ app's ``pyproject.toml`` config with ``--strategy-arg`` overriding its keys.
   ``parameters = sent + delta``, and failures as exceptions, as in Flower.
 - A Flower strategy takes every result of a round at once, so it cannot stream: the server
   holds one model per replying client. That is said once, at start-up.
+- The Flower strategy's metrics (its ``fit_metrics_aggregation_fn``'s, ``aggregate_evaluate``'s
+  loss) are the round's metrics, in ``metrics.jsonl``. The global model is checkpointed in
+  ``--state`` as kcfed's own, but the strategy's own state is not: resuming is refused.
 - A Flower strategy that raises in ``aggregate_fit`` or ``aggregate_evaluate`` makes a failed
   round: its message is logged and recorded (``flower_error`` in the round's metrics) and the
   global model stays as it was; with ``on_error="stop"`` the server stops with that message.
@@ -228,9 +231,13 @@ class FlowerStrategy(Strategy):
         return {} if self.parameters is None else {MODEL: to_named(self.parameters)}
 
     def load_state_dict(self, state: Mapping[str, Any], models: Mapping[str, Arrays]) -> None:
-        if MODEL in models:
-            self.parameters = [np.array(a) for a in from_named(models[MODEL])]
-            self._strategy()
+        """Refused: a Flower strategy's own state (FedAdam's moments, FedAvgM's momentum) is not
+        in kcfed's checkpoints, so a resumed run would not be the run it continues."""
+        raise StrategyError(
+            f"{self.name}: a run of a Flower strategy cannot be resumed (its own state, e.g."
+            " FedAdam's moments, is not checkpointed); start the --state folder afresh with"
+            " --reset, or give another --state"
+        )
 
     # -- rounds --------------------------------------------------------------------------------
     def _tasks(self, op: str, pairs: Sequence[tuple[ClientProxy, Any]],
