@@ -326,6 +326,16 @@ def test_flwr_specs_build_flowers_strategies_and_bad_ones_are_one_line() -> None
         load_flower_strategy("flwr:FedProx", {"proximal_mu": "x"})
 
 
+def test_on_error_is_an_argument_of_the_adapter_and_the_cli_tells_flower_apps(app_module):
+    assert load_flower_strategy("flwr:FedAvg", {"on_error": "stop"}).on_error == "stop"
+    with pytest.raises(StrategyError, match="on_error must be one of continue, stop"):
+        load_flower_strategy("flwr:FedAvg", {"on_error": "later"})
+    from kcfed.client.cli import is_flower_target
+
+    assert is_flower_target(app_module.client_fn) and is_flower_target(app_module.app)
+    assert not is_flower_target(app_module.LinReg) and not is_flower_target(lambda data_dir: 0)
+
+
 def test_a_flower_strategy_says_at_start_up_that_it_does_not_stream(caplog) -> None:
     with caplog.at_level("INFO", logger="kcfed.flower.server"):
         s = load_flower_strategy("flwr:FedMedian")
