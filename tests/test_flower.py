@@ -97,6 +97,15 @@ APP = textwrap.dedent('''
         return float(np.mean(err ** 2)), {}
 
 
+    def make_dp_adaptive():
+        """The adaptive DP wrapper without noise (deterministic) around FedAvg."""
+        import flwr.server.strategy as st
+
+        return st.DifferentialPrivacyServerSideAdaptiveClipping(
+            st.FedAvg(), noise_multiplier=0.0, num_sampled_clients=3, clipped_count_stddev=0.0,
+            initial_clipping_norm=0.02)
+
+
     def make_strategy(name):
         """Each server-side legacy strategy of flwr 1.42, starting from zeros; numpy's global
         generator (the DP wrappers' noise) seeded."""
@@ -312,12 +321,15 @@ def test_the_runtime_reports_a_flower_error_to_the_server_as_that_line(app_modul
 # --------------------------------------------------------------- strategy loading at start-up
 
 def test_flwr_specs_build_flowers_strategies_and_bad_ones_are_one_line() -> None:
-    s = load_flower_strategy("flwr:FedProx", {"proximal_mu": 0.1})
-    assert type(s.flwr).__name__ == "FedProx" and s.flwr.proximal_mu == 0.1
-    deferred = load_flower_strategy("flwr:FedAdam", {"eta": 0.1})
-    assert deferred.flwr is None  # built once the first client's parameters are known
-    deferred.set_initial_parameters({"0000": np.zeros(2)})
-    assert type(deferred.flwr).__name__ == "FedAdam" and deferred.flwr.eta == 0.1
+    for name, args in [("FedProx", {"proximal_mu": 0.1}), ("FedAdam", {"eta": 0.1})]:
+        s = load_flower_strategy(f"flwr:{name}", args)
+        assert s.flwr is None  # built once the first client's parameters are known
+        s.set_initial_parameters({"0000": np.full(2, 3.0), "0001": np.zeros(1)})
+        assert type(s.flwr).__name__ == name
+        assert all(getattr(s.flwr, k) == v for k, v in args.items())
+        assert s.initialize_parameters()["global"]["0000"].tolist() == [3.0, 3.0]
+    with pytest.raises(StrategyError, match="cannot build strategy 'flwr:FedTrimmedAvg'"):
+        load_flower_strategy("flwr:FedTrimmedAvg", {"beta": 0.9})  # at start-up
     with pytest.raises(StrategyError, match=r"unknown Flower strategy 'FedNope'.*FedProx"):
         load_flower_strategy("flwr:FedNope")
     with pytest.raises(StrategyError, match="no argument proximal_nu"):
@@ -628,28 +640,68 @@ def test_over_zenoh_a_flower_app_folder_equals_flowers_own_loop(fed, linapp, app
     assert_same(got, _linapp_flower_run(0.2))
 
 
-def test_flower_metrics_are_the_rounds_and_a_resume_is_refused(app_module, tmp_path) -> None:
-    from kcfed.server import ServerState
-
-    def mean_loss(fit_metrics):
-        n = sum(k for k, _ in fit_metrics)
-        return {"train_loss": sum(k * m["train_loss"] for k, m in fit_metrics) / n}
-
-    def strategy() -> FlowerStrategy:
-        return FlowerStrategy(flwr.server.strategy.FedAvg(fit_metrics_aggregation_fn=mean_loss),
-                              name="flwr:FedAvg")
-
-    records: list[dict] = []
+def _memory(app_module: Any) -> MemoryTransport:
     t = MemoryTransport()
     for pid in range(CLIENTS):
         client = build_flower_client(app_module.client_fn, f"c{pid}", None, {"partition-id": pid})
         t.add_client(f"c{pid}", lambda task, c=client, cid=f"c{pid}": handle_task(c, task, cid))
-    RoundEngine(strategy(), t, num_rounds=2, min_clients=CLIENTS, round_timeout=10,
-                join_timeout=10, state=ServerState(tmp_path / "st"),
-                on_record=records.append).run()
+    return t
+
+
+def _engine(strategy: FlowerStrategy, t: MemoryTransport, rounds: int, state: Path | None,
+            records: list | None = None) -> RoundEngine:
+    from kcfed.server import ServerState
+
+    return RoundEngine(strategy, t, num_rounds=rounds, min_clients=CLIENTS, round_timeout=10,
+                       join_timeout=10, state=None if state is None else ServerState(state),
+                       on_record=None if records is None else records.append)
+
+
+def test_flower_metrics_are_the_rounds_metrics(app_module, tmp_path) -> None:
+    def mean_loss(fit_metrics):
+        n = sum(k for k, _ in fit_metrics)
+        return {"train_loss": sum(k * m["train_loss"] for k, m in fit_metrics) / n}
+
+    records: list[dict] = []
+    strategy = FlowerStrategy(flwr.server.strategy.FedAvg(fit_metrics_aggregation_fn=mean_loss))
+    _engine(strategy, _memory(app_module), 2, tmp_path / "st", records).run()
     rounds = [r for r in records if r["event"] == "round"]
     assert all(r["fit"]["train_loss"] > 0 and r["evaluate"]["loss"] > 0 for r in rounds)
     assert [r["fit"]["num_results"] for r in rounds] == [CLIENTS, CLIENTS]
-    with pytest.raises(StrategyError, match=r"cannot be resumed.*--reset"):
-        RoundEngine(strategy(), t, num_rounds=3, min_clients=CLIENTS, round_timeout=10,
-                    join_timeout=10, state=ServerState(tmp_path / "st")).run()
+    logged = [r for r in read_metrics(tmp_path / "st") if r["event"] == "round"]
+    assert [r["fit"]["train_loss"] for r in logged] == [r["fit"]["train_loss"] for r in rounds]
+
+
+RESUMED = {
+    "flwr:FedAdam": {"eta": 0.05, "eta_l": 0.05},  # built on the first parameters: m_t, v_t
+    "flwr:FedAvgM": {"server_momentum": 0.9},  # momentum_vector
+    "flwr:flowerapp:make_dp_adaptive": {},  # a wrapper: clipping_norm and the inner FedAvg
+}
+
+
+@pytest.mark.parametrize("spec", sorted(RESUMED))
+def test_a_resumed_flower_run_equals_an_uninterrupted_one(app_module, tmp_path, spec) -> None:
+    def run(rounds: int, state: Path | None) -> FlowerStrategy:
+        strategy = load_flower_strategy(spec, RESUMED[spec])
+        _engine(strategy, _memory(app_module), rounds, state).run()
+        return strategy
+
+    whole = run(4, None)
+    assert run(2, tmp_path / "st").state_dict()["state"]  # the strategy had state to save
+    resumed = run(4, tmp_path / "st")
+    assert_same(resumed.parameters, whole.parameters)  # (Flower samples in a random order)
+    two = run(2, None)
+    assert np.abs(np.concatenate(two.parameters)
+                  - np.concatenate(whole.parameters)).max() > 1e-6  # rounds 3, 4 moved it
+
+
+def test_a_resume_with_another_flower_strategy_or_arguments_is_refused(app_module, tmp_path):
+    _engine(load_flower_strategy("flwr:FedAvgM", {"server_momentum": 0.9}), _memory(app_module),
+            1, tmp_path / "st").run()
+    with pytest.raises(StrategyError, match=r"written by flwr:FedAvgM .* not flwr:FedAdam"):
+        _engine(load_flower_strategy("flwr:FedAdam"), _memory(app_module), 2,
+                tmp_path / "st").run()
+    with pytest.raises(StrategyError, match=r"with \{'server_momentum': 0\.9\}, not "
+                                            r"flwr:FedAvgM with \{'server_momentum': 0\.5\}"):
+        _engine(load_flower_strategy("flwr:FedAvgM", {"server_momentum": 0.5}),
+                _memory(app_module), 2, tmp_path / "st").run()

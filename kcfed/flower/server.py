@@ -16,8 +16,9 @@ app's ``pyproject.toml`` config with ``--strategy-arg`` overriding its keys.
 - A Flower strategy takes every result of a round at once, so it cannot stream: the server
   holds one model per replying client. That is said once, at start-up.
 - The Flower strategy's metrics (its ``fit_metrics_aggregation_fn``'s, ``aggregate_evaluate``'s
-  loss) are the round's metrics, in ``metrics.jsonl``. The global model is checkpointed in
-  ``--state`` as kcfed's own, but the strategy's own state is not: resuming is refused.
+  loss) are the round's metrics, in ``metrics.jsonl``. Its own state (FedAdam's moments, ...)
+  is checkpointed with the global model (:mod:`kcfed.flower.state`), so a run resumes where it
+  stopped; a resume with another Flower strategy or other arguments is refused.
 - A Flower strategy that raises in ``aggregate_fit`` or ``aggregate_evaluate`` makes a failed
   round: its message is logged and recorded (``flower_error`` in the round's metrics) and the
   global model stays as it was; with ``on_error="stop"`` the server stops with that message.
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import json
 import logging
 import os
 import random
@@ -55,6 +57,7 @@ from flwr.server.strategy import Strategy as FlwrStrategy
 from kcfed.errors import StrategyError
 from kcfed.flower.client import flower_run_config, node_id_of
 from kcfed.flower.convert import from_named, from_scalars, one_line, to_named, to_scalars
+from kcfed.flower.state import capture, restore
 from kcfed.server.strategy import check_strategy_args
 from kcfed.server.strategy.base import (
     Arrays,
@@ -165,10 +168,11 @@ class FlowerStrategy(Strategy):
     """Runs a ``flwr.server.strategy.Strategy`` in kcfed's engine (see the module's doc).
 
     Args:
-        strategy: the Flower strategy; or ``None`` with ``factory``: a class (or function) that
-            needs ``initial_parameters`` and is built when they are known (from the first
-            client, as Flower's server asks one), with ``kwargs``.
+        strategy: the Flower strategy; or ``None`` with ``factory``: a class (or function)
+            taking ``initial_parameters``, built with ``kwargs`` when they are known (from the
+            first client, as Flower's server asks one).
         name: how logs and records name it (``flwr:FedProx``).
+        args: the arguments it was built with, as given (a resume must give the same).
         fit_config: extra config sent with every fit (kcfed's ``--fit-config``).
         on_error: ``continue`` (a failed round, the model unchanged) or ``stop`` when the Flower
             strategy raises in an aggregation.
@@ -183,6 +187,7 @@ class FlowerStrategy(Strategy):
         factory: Callable[..., FlwrStrategy] | None = None,
         kwargs: Mapping[str, Any] | None = None,
         name: str = "",
+        args: Mapping[str, Any] | None = None,
         fit_config: Mapping[str, Any] | None = None,
         on_error: str = "continue",
     ) -> None:
@@ -194,6 +199,7 @@ class FlowerStrategy(Strategy):
         self._factory = factory
         self._kwargs = dict(kwargs or {})
         self.name = name or f"flwr:{type(strategy or factory).__name__}"
+        self.args = json.loads(json.dumps(dict(args or {}), sort_keys=True, default=repr))
         self.fit_config = dict(fit_config or {})
         self.on_error = on_error
         self.manager = KcfedClientManager()
@@ -209,6 +215,8 @@ class FlowerStrategy(Strategy):
             assert self._factory is not None and self.parameters is not None
             self.flwr = self._factory(**self._kwargs,
                                       initial_parameters=ndarrays_to_parameters(self.parameters))
+            self._initialised = True
+            self.flwr.initialize_parameters(self.manager)  # as Flower's server: FedAvg drops them
         return self.flwr
 
     def _params(self) -> Parameters:
@@ -230,14 +238,27 @@ class FlowerStrategy(Strategy):
     def global_models(self) -> dict[str, Arrays]:
         return {} if self.parameters is None else {MODEL: to_named(self.parameters)}
 
+    def state_dict(self) -> dict[str, Any]:
+        """The Flower strategy's own state (:mod:`kcfed.flower.state`), with its spec and
+        arguments, so that a resume continues the same strategy."""
+        return {"flower": self.name, "args": self.args,
+                "state": None if self.flwr is None else capture(self.flwr)}
+
     def load_state_dict(self, state: Mapping[str, Any], models: Mapping[str, Arrays]) -> None:
-        """Refused: a Flower strategy's own state (FedAdam's moments, FedAvgM's momentum) is not
-        in kcfed's checkpoints, so a resumed run would not be the run it continues."""
-        raise StrategyError(
-            f"{self.name}: a run of a Flower strategy cannot be resumed (its own state, e.g."
-            " FedAdam's moments, is not checkpointed); start the --state folder afresh with"
-            " --reset, or give another --state"
-        )
+        if "flower" not in state or "state" not in state:
+            raise StrategyError(f"{self.name}: the state folder was not written by a Flower"
+                                " strategy; give another --state or start it afresh with --reset")
+        if (state["flower"], state.get("args")) != (self.name, self.args):
+            raise StrategyError(
+                f"the state folder was written by {state['flower']} with {state.get('args')},"
+                f" not {self.name} with {self.args}; give another --state or start it afresh"
+                " with --reset"
+            )
+        if MODEL in models:
+            self.parameters = [np.array(a) for a in from_named(models[MODEL])]
+        self._initialised = True
+        if state["state"] is not None and self.parameters is not None:
+            restore(self._strategy(), state["state"])
 
     # -- rounds --------------------------------------------------------------------------------
     def _tasks(self, op: str, pairs: Sequence[tuple[ClientProxy, Any]],
@@ -337,12 +358,12 @@ class FlowerStrategy(Strategy):
         return {**_metrics(flwr_metrics or {}, "evaluate metric"), "loss": float(loss)}
 
 
-def _needs_parameters(factory: Callable[..., Any]) -> bool:
+def _takes_parameters(factory: Callable[..., Any]) -> bool:
+    """Whether ``factory`` takes ``initial_parameters`` (Flower's strategy classes do)."""
     try:
-        p = inspect.signature(factory).parameters.get("initial_parameters")
+        return "initial_parameters" in inspect.signature(factory).parameters
     except (TypeError, ValueError):
         return False
-    return p is not None and p.default is inspect.Parameter.empty
 
 
 def _takes_context(obj: Any) -> bool:
@@ -410,21 +431,20 @@ def load_flower_strategy(
                                 f" {known}; or give flwr:module:object") from exc
         raise StrategyError(f"strategy {spec!r}: cannot import it ({one_line(exc)})") from exc
     if isinstance(obj, ServerApp) or _takes_context(obj):
-        return FlowerStrategy(_from_server_fn(spec, obj, args), name=spec, fit_config=fit_config,
-                              on_error=on_error)
+        return FlowerStrategy(_from_server_fn(spec, obj, args), name=spec, args=args,
+                              fit_config=fit_config, on_error=on_error)
     if isinstance(obj, FlwrStrategy):
         if args:
             raise StrategyError(f"strategy {spec!r} is a built object: it takes no --strategy-arg")
         return FlowerStrategy(obj, name=spec, fit_config=fit_config, on_error=on_error)
     if not callable(obj):
         raise StrategyError(f"strategy {spec!r} is a {type(obj).__name__}, not a Flower strategy")
-    deferred = _needs_parameters(obj) and "initial_parameters" not in args
-    checked = dict(check_strategy_args(
-        obj, {**args, **({"initial_parameters": Parameters([], "")} if deferred else {})}, spec))
-    checked.pop("initial_parameters", None) if deferred else None
-    if deferred:
-        return FlowerStrategy(factory=obj, kwargs=checked, name=spec, fit_config=fit_config,
-                              on_error=on_error)
+    # without initial_parameters, a strategy is built on the first client's parameters (what
+    # Flower's server would fetch), which FedAdam, FedYogi, FedAdagrad and FedAvgM's momentum
+    # need; it is built once now, on none, so that a bad argument is said at start-up
+    deferred = _takes_parameters(obj) and "initial_parameters" not in args
+    none = {"initial_parameters": Parameters([], "")} if deferred else {}
+    checked = dict(check_strategy_args(obj, {**args, **none}, spec))
     try:
         built = obj(**checked)
     except (TypeError, ValueError) as exc:
@@ -432,4 +452,8 @@ def load_flower_strategy(
     if not isinstance(built, FlwrStrategy):
         raise StrategyError(f"strategy {spec!r} built a {type(built).__name__}, not a"
                             " flwr.server.strategy.Strategy")
-    return FlowerStrategy(built, name=spec, fit_config=fit_config, on_error=on_error)
+    if deferred:
+        checked.pop("initial_parameters")
+        return FlowerStrategy(factory=obj, kwargs=checked, name=spec, args=args,
+                              fit_config=fit_config, on_error=on_error)
+    return FlowerStrategy(built, name=spec, args=args, fit_config=fit_config, on_error=on_error)
