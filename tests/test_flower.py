@@ -83,6 +83,11 @@ APP = textwrap.dedent('''
         return LinReg(int(context.node_config["partition-id"])).to_client()
 
 
+    def folder_fn(context: Context):
+        """The partition is the --data folder's last character (p0, p1, ...)."""
+        return LinReg(int(context.node_config["data-path"][-1])).to_client()
+
+
     def wrong_fn(context: Context):
         return WrongTypes(int(context.node_config["partition-id"])).to_client()
 
@@ -336,6 +341,12 @@ def test_flwr_specs_build_flowers_strategies_and_bad_ones_are_one_line() -> None
         load_flower_strategy("flwr:FedProx", {"proximal_nu": 0.1})
     with pytest.raises(StrategyError, match="proximal_mu must be float"):
         load_flower_strategy("flwr:FedProx", {"proximal_mu": "x"})
+
+
+def test_fit_config_must_be_scalars_at_start_up() -> None:
+    assert load_flower_strategy("flwr:FedAvg", fit_config={"lr": 0.1}).fit_config == {"lr": 0.1}
+    with pytest.raises(FlowerError, match="--fit-config value 'lr' is a list"):
+        load_flower_strategy("flwr:FedAvg", fit_config={"lr": [0.1]})
 
 
 def test_on_error_is_an_argument_of_the_adapter_and_the_cli_tells_flower_apps(app_module):
@@ -705,3 +716,23 @@ def test_a_resume_with_another_flower_strategy_or_arguments_is_refused(app_modul
                                             r"flwr:FedAvgM with \{'server_momentum': 0\.5\}"):
         _engine(load_flower_strategy("flwr:FedAvgM", {"server_momentum": 0.5}),
                 _memory(app_module), 2, tmp_path / "st").run()
+
+
+@pytest.mark.slow
+def test_over_zenoh_a_fleet_of_flower_clients_equals_flowers_own_loop(fed, app_module):
+    """One kcfed-client --data p0 --data p1 --data p2: a parent forks one Flower client each."""
+    folders = []
+    for pid in range(CLIENTS):
+        folders.append(fed.workdir / f"p{pid}")
+        folders[-1].mkdir()
+    state = fed.workdir / "state"
+    fed.start_server(strategy="flwr:FedProx", rounds=ROUNDS, min_clients=CLIENTS, state=state,
+                     round_timeout=60, join_timeout=60,
+                     extra=["--strategy-arg", "proximal_mu=0.1"])
+    fed.start_fleet(folders, ids=[f"c{pid}" for pid in range(CLIENTS)],
+                    extra=["--app", "flowerapp:folder_fn"])
+    fed.wait_server(timeout=180)
+    assert all(code == 0 for code in fed.wait_clients(timeout=60).values())
+    with np.load(state / "global_model.npz") as z:
+        got = [z[k] for k in sorted(z.files) if k.startswith("global/")]
+    assert_same(got, flower_run(app_module, "FedProx"))

@@ -200,7 +200,7 @@ class FlowerStrategy(Strategy):
         self._kwargs = dict(kwargs or {})
         self.name = name or f"flwr:{type(strategy or factory).__name__}"
         self.args = json.loads(json.dumps(dict(args or {}), sort_keys=True, default=repr))
-        self.fit_config = dict(fit_config or {})
+        self.fit_config = to_scalars(fit_config or {}, "--fit-config")
         self.on_error = on_error
         self.manager = KcfedClientManager()
         self.parameters: list[np.ndarray] | None = None
