@@ -97,7 +97,7 @@ def loaded(module: str) -> list[str]:
 def test_a_module_imported_alone_loads_only_its_layers(module: str) -> None:
     layers, heavy = FRESH[module]
     if "flwr" in heavy:
-        pytest.importorskip("flwr")  # the optional extra kcfed[flower]
+        pytest.importorskip("flwr")  # optional: kcfed/flower/ only
     mods = loaded(module)
     extra = sorted(m for m in mods if m.startswith("kcfed.")
                    and layer(m) not in layers | {"kcfed", "_lazy", layer(module)})

@@ -105,7 +105,8 @@ def build_flower_app_client(
     try:
         from kcfed.flower.client import build_flower_client
     except ImportError as exc:
-        fail(f"--app {spec!r} is a Flower app: install flwr (pip install 'kcfed[flower]'): {exc}")
+        fail(f"--app {spec!r} is a Flower app: install flwr 1.42"
+             f" (pip install 'flwr==1.42.*'): {exc}", 1)
     return build_flower_client(target, client_id, data, app_args)
 
 
@@ -212,12 +213,11 @@ def main_command(
     app_args = parse_pairs(app_arg, "--app-arg")
 
     flower = factory is not None and is_flower_target(factory)
-    id_of = dict(zip(folders, ids, strict=False))
+    id_of: dict[Path | None, str] = dict(zip(folders, ids, strict=False))
 
     def make_client(folder: Path | None) -> Any:
         if factory is not None and flower:
-            return build_flower_app_client(factory, str(app_spec),
-                                           id_of.get(folder, ids[0]) if folder else ids[0],
+            return build_flower_app_client(factory, str(app_spec), id_of.get(folder, ids[0]),
                                            folder, app_args)
         if factory is not None:
             return build_app_client(factory, str(app_spec), folder, app_args)

@@ -14,7 +14,7 @@ Flower's positional arrays travel as kcfed's named arrays ``0000``, ``0001``, ..
 is their name); a Flower ``bytes`` config or metric value travels base64-encoded under a
 ``flwr-bytes:`` key (:mod:`kcfed.flower.convert`). Fit replies are deltas on the wire; the
 strategy adapter adds each back to what it sent, so the Flower strategy sees parameters.
-Importing this package imports ``flwr``: install it with ``pip install 'kcfed[flower]'``.
+Importing this package imports ``flwr`` (1.42; ``pip install 'flwr==1.42.*'``).
 """
 
 from kcfed.flower.convert import FlowerError

@@ -414,7 +414,7 @@ def load_flower_strategy(
     object, a class or a factory) with keyword ``args``; :class:`StrategyError` on one line."""
     args = dict(args or {})
     on_error = str(args.pop("on_error", "continue"))
-    target = spec.removeprefix("flwr:")
+    target = spec[len("flwr:"):] if spec.lower().startswith("flwr:") else spec
     module_name, _, attr = target.rpartition(":")
     cwd = os.getcwd()  # a user's module is looked for here first, as for kcfed's own specs
     if module_name and "" not in sys.path and cwd not in sys.path:

@@ -108,7 +108,7 @@ def _flower_strategy(spec: str, args: dict[str, Any], share: str | None) -> Any:
     try:
         from kcfed.flower.server import load_flower_strategy
     except ImportError as exc:
-        fail(f"--strategy {spec}: install flwr (pip install 'kcfed[flower]'): {exc}")
+        fail(f"--strategy {spec}: install flwr 1.42 (pip install 'flwr==1.42.*'): {exc}", 1)
     fit_config = args.pop("fit_config", None)
     with user_errors():
         return load_flower_strategy(spec, args, fit_config=fit_config)
