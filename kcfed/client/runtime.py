@@ -164,6 +164,8 @@ def _run(client: Any, task: Task, client_id: str) -> tuple[Reply, dict[int, np.n
 
         if isinstance(exc, PrivacyBudgetError):  # expected, and said in full in the reply
             log.warning("task %s (%s) refused: %s", task.task_id, task.op, exc)
+        elif isinstance(exc, KcfedError):  # kcfed's own errors are one line that says it all
+            log.error("task %s (%s) failed: %s", task.task_id, task.op, exc)
         else:
             log.exception("task %s (%s) failed", task.task_id, task.op)
         return Reply(
