@@ -77,12 +77,13 @@ def test_bad_data_folder_is_a_one_line_error(tmp_path: Path) -> None:
 def test_bad_flags_are_one_line_errors() -> None:
     for args, text in [
         (["--rounds", "x"], "error: Invalid value for '--rounds'"),
-        (["--bogus"], "error: No such option: --bogus"),
+        (["--bogus"], "error: No such option"),  # typer's wording, or click's (typer < 0.21)
     ]:
         r = _run("-m", "kcfed.server.cli", *args)
         assert r.returncode == 2
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(text), r.stderr
+        assert "--bogus" in lines[0] or "--rounds" in lines[0], r.stderr
 
 
 def test_the_network_flags_default_per_command(tmp_path: Path) -> None:

@@ -10,12 +10,13 @@ for SIGTERM and 130 for SIGINT (Ctrl-C).
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import logging
 import signal
 import sys
 from collections.abc import Iterator, Sequence
-from typing import Any, NoReturn
+from typing import Any, NoReturn, cast
 
 import typer
 
@@ -90,6 +91,18 @@ def parse_pairs(pairs: Sequence[str] | None, what: str) -> dict[str, Any]:
     return out
 
 
+def _usage_errors() -> type[Exception]:
+    """What a usage error raises: typer's own exception from typer 0.21 on (it vendors click),
+    click's before (``kcfed[flower]`` installs such a typer, as flwr 1.42 asks)."""
+    own: Any = getattr(typer, "TyperException", None)
+    if own is None:
+        own = importlib.import_module("click").ClickException
+    return cast(type[Exception], own)
+
+
+_USAGE_ERRORS = _usage_errors()
+
+
 def run_app(app: typer.Typer, prog: str) -> None:
     """Run a typer app; usage errors (bad flags, bad values) become one line on stderr."""
     try:
@@ -98,7 +111,7 @@ def run_app(app: typer.Typer, prog: str) -> None:
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt) as exc:
         sys.exit(_interrupted(exc))
-    except typer.TyperException as exc:  # typer's (vendored click) usage errors
+    except _USAGE_ERRORS as exc:  # bad flags and values (typer's or click's own exceptions)
         fmt = getattr(exc, "format_message", None)
         message = fmt() if callable(fmt) else str(exc)
         message = " ".join(message.split())
