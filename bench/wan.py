@@ -244,6 +244,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--rounds", type=int, default=2, help="timed round periods (after a warm-up)")
     ap.add_argument("--systems", default="kcfed,flwr-grpc")
     ap.add_argument("--codecs", default="fp16,int8", help="kcfed --compress arms")
+    ap.add_argument("--zenoh", action="append", default=[], metavar="KEY=JSON",
+                    help="a zenoh config key for every kcfed session, e.g."
+                    " transport/link/tx/queue/congestion_control/block/wait_before_close=60000000")
     ap.add_argument("--setup-flwr", action="store_true", help="create bench/.venv-flwr if missing")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--role", help=argparse.SUPPRESS)
@@ -266,11 +269,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     systems = args.systems.split(",")
     codecs = [c for c in args.codecs.split(",") if c] if _has_compress() else []
     py = flwr_python(setup=args.setup_flwr) if "flwr-grpc" in systems else None
+    overrides = {k: json.loads(v) for k, _, v in (z.partition("=") for z in args.zenoh)}
     rows: list[dict[str, Any]] = []
     work = Path(tempfile.mkdtemp(prefix="kcfed-wan-"))
     env = {"PYTHONPATH": str(ROOT)}
     for rate in [float(r) for r in args.rates.split(",")]:
-        with Net(work / f"r{rate:g}", _topology(sites, rate), env=env) as net:
+        with Net(work / f"r{rate:g}", _topology(sites, rate), env=env, zenoh=overrides) as net:
             net.route()
             net.start_routers()
             for size in args.sizes.split(","):

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -103,3 +105,16 @@ def test_bad_endpoints_and_negative_timeouts_are_one_line_errors(
     assert got == code, lines
     said = [line for line in lines if not line.startswith("note: ")]  # the server's note on --state
     assert len(said) == 1 and said[0].startswith(text), lines
+
+
+def test_a_blocked_link_is_closed_only_after_kcfeds_wait_unless_a_config_file_says(
+        tmp_path: Path) -> None:
+    from kcfed.protocol.link import BLOCK_CLOSE_US
+
+    key = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+    assert json.loads(build_config().get_json(key)) == BLOCK_CLOSE_US
+    own = tmp_path / "zenoh.json5"
+    own.write_text(json.dumps({"transport": {"link": {"tx": {"queue": {"congestion_control": {
+        "block": {"wait_before_close": 7_000_000}}}}}}}))
+    assert json.loads(build_config(config_file=own).get_json(key)) == 7_000_000
+    assert json.loads(build_config(overrides={key: 1_000_000}).get_json(key)) == 1_000_000

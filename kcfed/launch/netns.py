@@ -41,7 +41,7 @@ import sys
 import time
 import uuid
 import weakref
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -219,6 +219,8 @@ class Net:
         topology: what to build.
         env: extra environment of the processes (e.g. ``PYTHONPATH``).
         federation: the federation name (key prefix) of the server and the clients.
+        zenoh: zenoh config keys (``"transport/link/tx/lease": 3000``) for every session it
+            starts: routers, server and clients.
     """
 
     def __init__(
@@ -229,7 +231,9 @@ class Net:
         env: dict[str, str] | None = None,
         federation: str = "default",
         python: str = sys.executable,
+        zenoh: Mapping[str, Any] | None = None,
     ) -> None:
+        self.zenoh = dict(zenoh or {})
         # the launcher keeps the logs, the environment and the processes; only where each
         # process runs differs
         self.fed = Federation(workdir, federation=federation, env=env, python=python)
@@ -345,13 +349,28 @@ class Net:
     def _router_config(self) -> list[str]:
         # the namespaces share the host's /dev/shm: zenoh's shared-memory transport would pass
         # payloads between them by reference, past the links; each namespace stands for a host
-        conf: dict[str, Any] = {"transport": {"shared_memory": {"enabled": False}}}
-        lease = self.topology.router_lease_ms
-        if lease is not None:
-            conf["transport"]["link"] = {"tx": {"lease": int(lease)}}
-        path = self.workdir / "router.json5"
+        keys: dict[str, Any] = {"transport/shared_memory/enabled": False, **self.zenoh}
+        if self.topology.router_lease_ms is not None:
+            keys["transport/link/tx/lease"] = int(self.topology.router_lease_ms)
+        return ["--config", str(self._config_file("router.json5", keys))]
+
+    def _session_config(self) -> list[str]:
+        """``--config`` of the server and the clients, when :attr:`zenoh` has keys for them."""
+        if not self.zenoh:
+            return []
+        return ["--config", str(self._config_file("session.json5", self.zenoh))]
+
+    def _config_file(self, name: str, keys: Mapping[str, Any]) -> Path:
+        conf: dict[str, Any] = {}
+        for key, value in keys.items():
+            *parents, leaf = key.split("/")
+            node = conf
+            for part in parents:
+                node = node.setdefault(part, {})
+            node[leaf] = value
+        path = self.workdir / name
         path.write_text(json.dumps(conf))
-        return ["--config", str(path)]
+        return path
 
     def start_router(self, node: str, *, timeout: float = 30.0) -> Proc:
         """Start ``kcfed-router`` at ``hub`` or site ``node`` and wait (bounded) until it is up;
@@ -397,7 +416,8 @@ class Net:
             ["--mode", "client", "--connect", self.endpoint("server")],
             federation=self.federation, strategy=strategy, rounds=rounds,
             min_clients=min_clients, state=state, round_timeout=round_timeout,
-            join_timeout=join_timeout, extra=["--no-shm", *extra],  # no shortcut past the links
+            join_timeout=join_timeout,  # no shared memory: no shortcut past the links
+            extra=["--no-shm", *self._session_config(), *extra],
         )
         self.server = self.spawn(name, "server", args)
         return self.server
@@ -417,7 +437,8 @@ class Net:
         if node not in self.factories:
             raise KeyError(f"no factory {node!r} in this topology")
         args = client_argv(node, self.endpoint(node), federation=self.federation, data=data,
-                           app=app, join_timeout=join_timeout, extra=["--no-shm", *extra])
+                           app=app, join_timeout=join_timeout,
+                           extra=["--no-shm", *self._session_config(), *extra])
         return self.spawn(name or node, node, args)
 
     def wait_server(self, timeout: float) -> int:

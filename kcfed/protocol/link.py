@@ -26,7 +26,15 @@ log = logging.getLogger(__name__)
 Session = zenoh.Session
 """The zenoh session type, for annotations outside this package (which never import zenoh)."""
 
-__all__ = ["LINK_PROTOCOLS", "NO_SHM", "Session", "build_config", "check_endpoint", "open_session"]
+__all__ = [
+    "BLOCK_CLOSE_US",
+    "LINK_PROTOCOLS",
+    "NO_SHM",
+    "Session",
+    "build_config",
+    "check_endpoint",
+    "open_session",
+]
 
 LINK_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
 """The link protocols this zenoh build opens (``unixsock-stream/PATH``; the others
@@ -75,6 +83,17 @@ def check_endpoint(endpoint: str, *, listen: bool = False) -> str:
         raise ValueError(f"endpoint {endpoint!r}: {host!r} is not a host name or address: {hint}")
     return text
 
+
+BLOCK_CLOSE_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+ZENOH_BLOCK_CLOSE_US = 5_000_000
+"""zenoh's default: a link whose blocking (``CongestionControl.BLOCK``) queue has had no room
+for this long (µs) is closed, and every liveliness token behind it goes with it."""
+BLOCK_CLOSE_US = 600_000_000
+"""kcfed's value (10 min, the default round timeout). Behind a router, a model-sized message
+for one slow site keeps the router's queue full for as long as that site's uplink takes to
+drain it (tens of seconds at 10 Mbit/s), and zenoh's 5 s closed the links of healthy sites
+mid-round (``bench/wan.py``). A dead peer is still found by its lease; a config file that sets
+the key keeps its own value."""
 
 NO_SHM: dict[str, Any] = {"transport/shared_memory/enabled": False}
 """zenoh overrides that turn its shared-memory transport off. Each session that has it on gives
@@ -138,9 +157,18 @@ def build_config(
         put("scouting/multicast/enabled", bool(multicast_scouting))
     if lease_ms is not None:
         put("transport/link/tx/lease", int(lease_ms))
+    if _get(conf, BLOCK_CLOSE_KEY) == ZENOH_BLOCK_CLOSE_US:  # not set by a config file
+        put(BLOCK_CLOSE_KEY, BLOCK_CLOSE_US)
     for key, value in (overrides or {}).items():
         put(key, value)
     return conf
+
+
+def _get(conf: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # an older zenoh without the key
+        return None
 
 
 def open_session(conf: zenoh.Config, *, what: str = "") -> zenoh.Session:
