@@ -41,6 +41,8 @@ from bench import (  # noqa: E402
     scale,
     tables,
     train,
+    wan,
+    zenoh_fanout,
     zenoh_sessions,
 )
 from bench.common import (  # noqa: E402
@@ -399,6 +401,39 @@ def test_scale_bench_runs_through_a_router() -> None:
     assert len(heap["top_growth"]) == 5 and all(g["where"] for g in heap["top_growth"])
     # the 80 kB model the server starts from is among what it holds at the end
     assert any(g["kb"] >= 78 for g in heap["top_growth"]), heap["top_growth"]
+
+
+def _netns_problem() -> str | None:
+    from kcfed.launch.netns import unavailable
+
+    return unavailable()
+
+
+@pytest.mark.slow
+def test_wan_bench_runs_across_shaped_links(tmp_path: Path) -> None:
+    if (why := _netns_problem()) is not None:
+        pytest.skip(why)
+    res = wan.main(["--sites", "1x2", "--rates", "50", "--sizes", "cnn", "--rounds", "1",
+                    "--systems", "kcfed", "--codecs", "int8", "--json", str(tmp_path / "w.json")])
+    _ok(res["rows"], "median_s")
+    plain, int8 = res["rows"]
+    assert (plain["system"], int8["system"]) == ("kcfed", "kcfed-int8")
+    up = [sum(v["up"] for v in r["uplink_mb_per_round"].values()) for r in (plain, int8)]
+    assert up[0] > 2 * 2.5 * 0.9  # two clients' deltas went over the shaped uplink
+    assert up[1] < up[0] / 2  # int8 deltas: about a quarter
+    assert all(r["floor_s"] > 0 for r in res["rows"])
+
+
+@pytest.mark.slow
+def test_zenoh_fanout_bench_runs(tmp_path: Path) -> None:
+    if (why := _netns_problem()) is not None:
+        pytest.skip(why)
+    res = zenoh_fanout.main(["--sites", "1x2", "--rate", "50", "--sizes", "cnn", "--patterns",
+                             "site,chunks,broadcast", "--configs", "default", "--reps", "1",
+                             "--json", str(tmp_path / "f.json")])
+    rows = res["rows"]
+    assert {r["pattern"] for r in rows} == {"site", "chunks", "broadcast"}
+    assert all(r["median_s"] > 0 and r["floor_s"] > 0 for r in rows)
 
 
 @pytest.mark.slow
