@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from kcfed.client.cli import app as client_app
@@ -122,3 +123,12 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+@pytest.mark.parametrize("command", [
+    ["kcfed.server.cli"], ["kcfed.client.cli"], ["kcfed.sim.cli", "generate"],
+    ["kcfed.experiments.cli"], ["kcfed.cli.router"], ["kcfed.data.cli", "import"]])
+def test_help_shows_defaults_as_plain_brackets(command: list[str]) -> None:
+    r = _run("-m", *command, "--help")
+    assert r.returncode == 0, r.stderr
+    assert "[default:" in r.stdout and "\\[" not in r.stdout, r.stdout

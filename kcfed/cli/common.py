@@ -103,8 +103,18 @@ def _usage_errors() -> type[Exception]:
 _USAGE_ERRORS = _usage_errors()
 
 
+def plain_help() -> None:
+    """Help without rich: kcfed's apps ask for it (``rich_markup_mode=None``), but typer before
+    0.21 (the one ``kcfed[flower]`` installs) escapes ``[default: ...]`` for rich whenever rich
+    is installed, and the help then shows ``\\[default: ...]``."""
+    if getattr(typer, "TyperException", None) is None:
+        typer_core = importlib.import_module("typer.core")
+        typer_core.HAS_RICH = False  # type: ignore[attr-defined]
+
+
 def run_app(app: typer.Typer, prog: str) -> None:
     """Run a typer app; usage errors (bad flags, bad values) become one line on stderr."""
+    plain_help()
     try:
         rv = app(standalone_mode=False, prog_name=prog)
     except typer.Exit as exc:
