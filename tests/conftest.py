@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,6 +28,22 @@ def fed(tmp_path: Path) -> Iterator[Federation]:
         f.stop()
         for p in f.procs.values():
             assert not p.alive(), f"{p.name} (pid {p.pid}) still running"
+
+
+@pytest.fixture
+def sigint_default() -> Iterator[None]:
+    """Start the children with SIGINT's default action, also when this run inherited it ignored
+    (a shell starts background jobs so: ``bash .ci/run &``). An ignored SIGINT is inherited
+    across exec and Python keeps it ignored, so the child could not be tested for Ctrl-C; its
+    own behaviour (respect an inherited ignore, as Python does) is not what is under test."""
+    before = signal.getsignal(signal.SIGINT)
+    if before == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        if before == signal.SIG_IGN:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @pytest.fixture(scope="module")

@@ -362,7 +362,9 @@ def test_round_timeline_bench_runs(tmp_path: Path) -> None:
                                "--json", str(tmp_path / "t.json")])
     s = res["summary"]
     assert len(res["rounds"]) == 3 and (tmp_path / "t.json").exists()
-    assert 0 < s["first_reply_ms"] <= s["last_reply_ms"] < s["period_ms"]
+    # ordered within a round; a loaded machine can make one round's last reply later than
+    # the median period, so that is not asserted
+    assert 0 < s["first_reply_ms"] <= s["last_reply_ms"] and s["period_ms"] > 0
     assert s["accumulate_busy_ms"] > 0 and s["user_ms"] > 0 and s["system_ms"] >= 0
 
 

@@ -203,7 +203,7 @@ def robot() -> Iterator[tuple[Robot, int]]:
 
 
 def test_record_from_a_label_topic_writes_each_run_and_stops_on_sigint(
-    robot: tuple[Robot, int], tmp_path: Path
+    robot: tuple[Robot, int], tmp_path: Path, sigint_default: None
 ) -> None:
     bot, port = robot
     fed = Federation(tmp_path)

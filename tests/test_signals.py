@@ -12,7 +12,7 @@ import re
 import signal
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import psutil
@@ -27,20 +27,7 @@ SIGNALS = [(signal.SIGTERM, 143, "interrupted by SIGTERM"),
 _LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+ (DEBUG|INFO) ")
 
 
-@pytest.fixture(autouse=True)
-def _sigint_not_ignored() -> Iterator[None]:
-    """Start the children with SIGINT's default action, also when this run inherited it ignored
-    (a shell starts background jobs so: ``bash .ci/run &``). An ignored SIGINT is inherited
-    across exec and Python keeps it ignored, so the child could not be tested for Ctrl-C; its
-    own behaviour (respect an inherited ignore, as Python does) is not what is under test."""
-    before = signal.getsignal(signal.SIGINT)
-    if before == signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        yield
-    finally:
-        if before == signal.SIG_IGN:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
+pytestmark = pytest.mark.usefixtures("sigint_default")
 
 
 def _until(what: str, proc: Proc, ready: Callable[[], bool], timeout: float = 90) -> None:
