@@ -443,3 +443,20 @@ def test_a_client_checks_the_key_ring() -> None:
     with pytest.raises(SecAggMessageError) as e:
         server.receive_keys(ads[IDS[0]])
     assert e.value.reason == "stage"
+
+
+def test_low_order_public_keys_are_refused() -> None:
+    cfg = config()
+    server = SecAggServer(cfg, IDS)
+    clients = {u: SecAggClient(u, cfg) for u in IDS}
+    ads = {u: c.advertise() for u, c in clients.items()}
+    with pytest.raises(SecAggMessageError) as e:
+        server.receive_keys(replace(ads[IDS[0]], mask_key=bytes(32)))
+    assert e.value.sender == IDS[0] and e.value.reason == "malformed"
+    for u in IDS[1:]:
+        server.receive_keys(ads[u])
+    rings = server.key_rings()
+    keys = dict(rings[IDS[1]].keys)
+    keys[IDS[2]] = (keys[IDS[2]][0], (1).to_bytes(32, "little"))
+    with pytest.raises(SecAggError, match=f"key of '{IDS[2]}' is of low order"):
+        clients[IDS[1]].share_keys(replace(rings[IDS[1]], keys=keys))

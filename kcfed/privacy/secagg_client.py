@@ -76,6 +76,13 @@ class SecAggClient:
         pks = [k for pair in ring.keys.values() for k in pair] + [self._enc_pk, self._mask_pk]
         if any(len(k) != sc.KEY_BYTES for k in pks) or len(set(pks)) != len(pks):
             raise SecAggError("secure aggregation: the key ring's keys are malformed or repeat")
+        for v, pair in sorted(ring.keys.items()):
+            try:
+                for k in pair:
+                    sc.check_public_key(k)
+            except ValueError:
+                raise SecAggError(f"secure aggregation: a public key of {v!r} is of low order"
+                                  ) from None
         self._keys = dict(ring.keys)
         index = _index(members)
         holders = sorted(self._neighbours | {self.client_id})

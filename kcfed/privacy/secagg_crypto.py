@@ -40,6 +40,7 @@ __all__ = [
     "PRIME",
     "SHARE_BYTES",
     "agree",
+    "check_public_key",
     "combine",
     "mask_stream",
     "neighbour_graph",
@@ -82,6 +83,12 @@ def agree(secret_key: bytes, peer_public: bytes, purpose: bytes, context: bytes)
         X25519PublicKey.from_public_bytes(peer_public))
     return HKDF(algorithm=hashes.SHA256(), length=KEY_BYTES, salt=context,
                 info=b"kcfed-secagg/" + purpose).derive(shared)
+
+
+def check_public_key(public: bytes) -> None:
+    """``ValueError`` unless ``public`` is a 32-byte X25519 key that is not of low order (a
+    low-order point makes every shared secret all-zero, whatever the other key)."""
+    agree(X25519PrivateKey.generate().private_bytes_raw(), public, b"check", b"")
 
 
 def seal(key: bytes, plaintext: bytes, aad: bytes) -> bytes:

@@ -94,6 +94,11 @@ class SecAggServer:
         for k in (msg.enc_key, msg.mask_key, msg.self_mask_commit):
             if not isinstance(k, bytes) or len(k) != sc.KEY_BYTES:
                 raise self._refuse(msg.client_id, "size", "keys and commitment are 32 bytes")
+        try:
+            sc.check_public_key(msg.enc_key)
+            sc.check_public_key(msg.mask_key)
+        except ValueError:
+            raise self._refuse(msg.client_id, "malformed", "a public key is of low order") from None
         seen = {k for m in self._keys.values() for k in (m.enc_key, m.mask_key)}
         if msg.enc_key == msg.mask_key or {msg.enc_key, msg.mask_key} & seen:
             raise self._refuse(msg.client_id, "protocol", "a public key repeats")

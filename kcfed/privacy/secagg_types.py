@@ -76,6 +76,8 @@ class SecAggConfig:
     stochastic: bool = False
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "shapes", tuple((str(n), tuple(int(d) for d in s))
+                                                 for n, s in self.shapes))
         if self.threshold < 2:
             raise ValueError(f"threshold must be >= 2, got {self.threshold}")
         if not 2 <= self.mod_bits <= 64:

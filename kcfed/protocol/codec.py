@@ -27,7 +27,7 @@ code (``too_large``, ``not_msgpack``, ``bad_array``, ``dtype``, ``length_mismatc
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import msgpack
@@ -313,16 +313,17 @@ def _decode_array(meta_bytes: bytes, data: Any, base: int, n: int) -> _Decoded:
 
 
 def decode(
-    data: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+    data: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    types: Mapping[str, type[pydantic.BaseModel]] = MESSAGE_TYPES,
 ) -> Any:
-    """Decode and validate one frame into its message model.
+    """Decode and validate one frame into its message model (of ``types``, by ``kind``).
 
     Raises :class:`~kcfed.errors.DecodeError`, :class:`~kcfed.errors.VersionError` or
     :class:`~kcfed.errors.ValidationError`, each with a ``reason`` code.
     """
     obj = decode_head(data, max_bytes=max_bytes)
     kind = obj.get("kind")
-    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    cls = types.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise ValidationError(f"unknown message kind {kind!r}", reason="unknown_kind")
     version = obj.get("protocol")
