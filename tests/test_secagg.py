@@ -155,7 +155,7 @@ def test_stochastic_rounding_is_unbiased_and_nearest_is_not() -> None:
 
 
 def test_capacity_and_arguments_are_checked() -> None:
-    check_capacity(4095, 20, 32)
+    check_capacity(4096, 20, 32)
     with pytest.raises(ValueError, match="overflows 32-bit"):
         check_capacity(4097, 20, 32)
     with pytest.raises(ValueError, match="clip"):
@@ -418,7 +418,7 @@ def test_the_server_never_rebuilds_both_secrets_even_when_asked_twice() -> None:
     cfg, data = config(), deltas(12)
     run = Run(cfg, data, drop={2: IDS[:2]})
     run.all()
-    with pytest.raises(AssertionError, match="both secrets"):
+    with pytest.raises(SecAggError, match=f"both secrets of '{IDS[0]}' refused"):
         run.server._rebuild(IDS[0], "self_mask_shares")  # a dropped client's b: never
 
 

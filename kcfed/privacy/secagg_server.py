@@ -189,7 +189,8 @@ class SecAggServer:
         self._unmask[u] = msg
 
     def _rebuild(self, owner: str, kind: str) -> bytes:
-        assert self.revealed.get(owner, kind) == kind, "both secrets of one client"
+        if self.revealed.get(owner, kind) != kind:
+            raise SecAggError(f"secure aggregation: rebuilding both secrets of {owner!r} refused")
         index = _index(self._members)
         points = [(index[h], getattr(m, kind)[owner])
                   for h, m in sorted(self._unmask.items()) if owner in getattr(m, kind)]

@@ -58,7 +58,7 @@ KEY_BYTES: Final = 32
 SHARE_BYTES: Final = 66
 SEALED_SHARE_BYTES: Final = 2 * SHARE_BYTES + 12 + 16
 MAX_MEMBERS: Final = 4096
-"""The most clients one aggregation takes (20-bit values in 32-bit sums hold 4095)."""
+"""The most clients one aggregation takes (4096 values of 20 bits fit a 32-bit sum)."""
 
 
 def _unique(value: tuple[str, ...]) -> tuple[str, ...]:
