@@ -5,9 +5,10 @@ splits its runs into train/test per state before augmenting (section 4.1.3), bui
 images and the CNN of Table 1, and then answers the server:
 
 - ``fit``: merge the received arrays into the local model (the server may send only some layers;
-  the client keeps the others as its own, the paper's Fig. 3), train, then test the received
-  model (a copy taken before training) and the fine-tuned one, and keep the fine-tuned model if
-  its test accuracy beats the best so far (the A_max rule of Algorithm 1, lines 13-15) in
+  the client keeps the others as its own, the paper's Fig. 3), train (with FedProx's proximal
+  term towards the received layers when the config has ``proximal_mu`` > 0), then test the
+  received model (a copy taken before training) and the fine-tuned one, and keep the fine-tuned
+  model if its test accuracy beats the best so far (the A_max rule of Algorithm 1, lines 13-15) in
   ``<state_dir>/best_model.npz``. The test split is read only after local training.
 - ``evaluate``: test the given arrays on a copy of the local model, on the split the config
   names (``test`` when it names none, as a Flower-style evaluation expects); local state is not
@@ -235,9 +236,14 @@ class FaultDiagnosisClient(NumPyClient):
     def fit(self, parameters: Arrays, config: Config) -> tuple[Arrays, int, Metrics]:
         """Merge ``parameters`` into the local model, train, keep it if best; return the same names.
 
-        Config (all optional): ``local_epochs``, ``lr``, ``batch_size``, ``server_round``.
+        Config (all optional): ``local_epochs``, ``lr``, ``batch_size``, ``server_round``,
+        ``proximal_mu`` (FedProx's μ, as Flower's ``FedProx`` sends it: the local loss gets
+        ``μ/2 ‖w − w_received‖²`` over the received layers; 0 or absent: none).
         """
         epochs = _config_number(config, "local_epochs", self.defaults["local_epochs"], int)
+        mu = config.get("proximal_mu", 0.0)
+        if isinstance(mu, bool) or not isinstance(mu, int | float) or not 0 <= mu < math.inf:
+            raise ValueError(f"config 'proximal_mu' must be a number >= 0, got {mu!r}")
         lr = _config_number(config, "lr", self.defaults["lr"], float)
         batch_size = _config_number(config, "batch_size", self.defaults["batch_size"], int)
         round_ = config.get("server_round", self._fits + 1)
@@ -256,6 +262,8 @@ class FaultDiagnosisClient(NumPyClient):
             lr=lr,
             batch_size=batch_size,
             seed=train_seed,
+            proximal_mu=float(mu),
+            anchor=parameters,
         )
         train_loss, train_acc = evaluate(self.model, ds.x_train, ds.y_train)
         _, received_acc = self._test(self._received)
@@ -283,6 +291,7 @@ class FaultDiagnosisClient(NumPyClient):
             "best_test_accuracy": self._best,
             "improved": improved,
             "local_epochs": epochs,
+            **({"proximal_mu": float(mu)} if mu else {}),
         }
         self._record("fit", round_, metrics)
         arrays = get_arrays(self.model)

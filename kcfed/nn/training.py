@@ -4,10 +4,17 @@ Training is cross-entropy (softmax classifier, the KCFed paper's Table 1) with A
 mini-batches shuffled by a ``torch.Generator`` seeded with ``seed``; dropout (if any) also draws
 from ``seed`` inside a forked RNG, so a call is deterministic under its seed and does not touch
 torch's global RNG. Callers set ``torch.set_num_threads`` (the client does).
+
+FedProx (Li et al., "Federated Optimization in Heterogeneous Networks", MLSys 2020): with
+``proximal_mu`` > 0 the loss minimised is ``CE + μ/2 · Σ ‖w − w_global‖²`` over the trainable
+parameters, ``w_global`` the ``anchor`` arrays (by default the parameters the call starts from),
+so each step's gradient has the extra ``μ (w − w_global)``. With ``proximal_mu`` 0 nothing is
+added: the same steps, bit for bit, as without it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -38,18 +45,25 @@ def train_epochs(
     batch_size: int,
     seed: int,
     optimizer: str = "adam",
+    proximal_mu: float = 0.0,
+    anchor: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Train ``model`` in place for ``epochs`` passes over ``(x, y)``.
 
     ``optimizer`` is ``"adam"`` (default) or ``"sgd"``; a fresh optimizer is made for each call
-    (the usual federated client: no optimizer state carried across rounds). Returns
-    ``{"loss", "accuracy"}`` of the last epoch (running, measured during training, in train mode)
-    and ``{"epochs", "steps", "num_examples"}``.
+    (the usual federated client: no optimizer state carried across rounds). ``proximal_mu`` > 0
+    adds FedProx's proximal term towards ``anchor`` (parameter name → array; the trainable
+    parameters it names; ``None``: all of them, as the call starts). Returns ``{"loss",
+    "accuracy"}`` of the last epoch (running, measured during training, in train mode; the loss
+    is the cross-entropy, without the proximal term) and ``{"epochs", "steps",
+    "num_examples"}``.
     """
     if epochs < 1 or batch_size < 1 or not lr > 0:
         raise ValueError(
             f"need epochs >= 1, batch_size >= 1, lr > 0; got {epochs}, {batch_size}, {lr}"
         )
+    if not proximal_mu >= 0:
+        raise ValueError(f"proximal_mu must be >= 0, got {proximal_mu}")
     xt, yt = _tensors(x, y)
     n = len(xt)
     if n == 0:
@@ -61,6 +75,7 @@ def train_epochs(
         opt = torch.optim.SGD(params, lr=lr, momentum=0.9)
     else:
         raise ValueError(f"optimizer must be 'adam' or 'sgd', got {optimizer!r}")
+    prox = _proximal_pairs(model, anchor) if proximal_mu > 0 else []
     gen = torch.Generator().manual_seed(int(seed))
     was_training = model.training
     model.train()
@@ -77,7 +92,11 @@ def train_epochs(
                 opt.zero_grad(set_to_none=True)
                 logits = model(xb)
                 loss = functional.cross_entropy(logits, yb)
-                loss.backward()
+                if prox:
+                    term = sum(((w - g) ** 2).sum() for w, g in prox)
+                    (loss + (proximal_mu / 2) * term).backward()
+                else:
+                    loss.backward()
                 opt.step()
                 steps += 1
                 loss_sum += float(loss.detach()) * len(idx)
@@ -90,6 +109,25 @@ def train_epochs(
         "steps": steps,
         "num_examples": n,
     }
+
+
+def _proximal_pairs(
+    model: nn.Module, anchor: Mapping[str, np.ndarray] | None
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(parameter, its fixed global value) for each trainable parameter ``anchor`` names."""
+    pairs: list[tuple[torch.Tensor, torch.Tensor]] = []
+    for name, w in model.named_parameters():
+        if not w.requires_grad:
+            continue
+        if anchor is None:
+            pairs.append((w, w.detach().clone()))
+        elif name in anchor:
+            g = torch.as_tensor(np.array(anchor[name]), dtype=w.dtype)
+            if g.shape != w.shape:
+                raise ValueError(f"anchor {name}: shape {tuple(g.shape)} differs from"
+                                 f" {tuple(w.shape)}")
+            pairs.append((w, g))
+    return pairs
 
 
 EVAL_BATCH = 64

@@ -124,7 +124,8 @@ def main_command(
         "fedavg",
         "--strategy",
         "-s",
-        help="A built-in (fedavg, clustered, kcfed) or your own as package.module:ClassName"
+        help="A built-in (fedavg, fedavgm, fedadam, fedyogi, fedadagrad, fedprox, clustered,"
+        " kcfed) or your own as package.module:ClassName"
         " (imported from the current directory, then the Python path); a Flower strategy:"
         " flwr:FedProx (flwr.server.strategy's) or flwr:package.module:object.",
     ),

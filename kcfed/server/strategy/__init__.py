@@ -29,11 +29,25 @@ from kcfed.errors import StrategyError
 from kcfed.server.strategy.aggregate import WeightedMeanAccumulator, apply_delta, weighted_mean
 from kcfed.server.strategy.base import ClientRes, Failure, Strategy, TaskIns, weighted_metrics
 from kcfed.server.strategy.clustered import ClusteredFedAvg
-from kcfed.server.strategy.fedavg import FedAvg, FitSettings
+from kcfed.server.strategy.fedavg import (
+    FedAdagrad,
+    FedAdam,
+    FedAvg,
+    FedAvgM,
+    FedProx,
+    FedYogi,
+    FitSettings,
+)
 from kcfed.server.strategy.kcfed import KCFed
+from kcfed.server.strategy.serveropt import ServerOpt, ServerOptSpec
 
 BUILTINS: dict[str, str] = {
     "fedavg": "kcfed.server.strategy.fedavg:FedAvg",
+    "fedavgm": "kcfed.server.strategy.fedavg:FedAvgM",
+    "fedadam": "kcfed.server.strategy.fedavg:FedAdam",
+    "fedyogi": "kcfed.server.strategy.fedavg:FedYogi",
+    "fedadagrad": "kcfed.server.strategy.fedavg:FedAdagrad",
+    "fedprox": "kcfed.server.strategy.fedavg:FedProx",
     "clustered": "kcfed.server.strategy.clustered:ClusteredFedAvg",
     "kcfed": "kcfed.server.strategy.kcfed:KCFed",
 }
@@ -44,9 +58,16 @@ __all__ = [
     "ClientRes",
     "ClusteredFedAvg",
     "Failure",
+    "FedAdagrad",
+    "FedAdam",
     "FedAvg",
+    "FedAvgM",
+    "FedProx",
+    "FedYogi",
     "FitSettings",
     "KCFed",
+    "ServerOpt",
+    "ServerOptSpec",
     "Strategy",
     "TaskIns",
     "WeightedMeanAccumulator",

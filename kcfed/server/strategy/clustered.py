@@ -4,7 +4,9 @@ The assignment of clients to clusters is either given (a client → cluster map)
 round as in IFCA (Ghosh et al., "An Efficient Framework for Clustered Federated Learning",
 NeurIPS 2020, Algorithm 2): each client evaluates every cluster model on its data and joins the
 one with the lowest loss (ties: the first cluster). Inside a cluster, FedAvg (McMahan et al.
-2017): the members' deltas weighted by ``num_examples``, applied with ``server_lr``.
+2017): the members' deltas weighted by ``num_examples``, applied with ``server_lr`` or fed to
+the server optimiser (``server_opt``, :mod:`~kcfed.server.strategy.serveropt`), one per
+cluster: each cluster model has its own moments, checkpointed with the strategy's state.
 
 As FedJAX's ``hyp_cluster`` does, the two steps are separate and testable alone: the assignment
 (:meth:`ClusteredFedAvg.aggregate_assign` over evaluation results) and the per-cluster mean
@@ -44,6 +46,7 @@ from kcfed.server.strategy.base import (
 )
 from kcfed.server.strategy.fedavg import FitSettings, SettingsAttributes, shared_names
 from kcfed.server.strategy.fused import BlockPool, FusedMeanAccumulator, KeptBudget
+from kcfed.server.strategy.serveropt import ServerOpt, ServerOptName
 
 log = logging.getLogger(__name__)
 
@@ -95,9 +98,11 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
             base-model registry, starting from it.
         probe_split: the client data the IFCA assignment probe is evaluated on: ``train``
             (the default, as IFCA), ``test`` or ``all`` (both).
-        server_lr, share, evaluate_every, local_epochs, lr, batch_size, fit_config, seed: as
-            in :class:`~kcfed.server.strategy.fedavg.FedAvg` (:attr:`settings`, a
-            :class:`~kcfed.server.strategy.fedavg.FitSettings`).
+        server_lr, server_opt, server_momentum, eta, beta_1, beta_2, tau, proximal_mu, share,
+            evaluate_every, local_epochs, lr, batch_size, fit_config, seed: as in
+            :class:`~kcfed.server.strategy.fedavg.FedAvg` (:attr:`settings`, a
+            :class:`~kcfed.server.strategy.fedavg.FitSettings`); the server optimiser is kept
+            per cluster (:attr:`opts`).
     """
 
     name = "clustered"
@@ -120,13 +125,21 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
         batch_size: int | None = None,
         fit_config: Mapping[str, Scalar] | None = None,
         seed: int = 0,
+        server_opt: ServerOptName = "sgd",
+        server_momentum: float | None = None,
+        eta: float | None = None,
+        beta_1: float | None = None,
+        beta_2: float | None = None,
+        tau: float | None = None,
+        proximal_mu: float | None = None,
     ) -> None:
         if num_clusters < 1:
             raise ValueError(f"num_clusters must be > 0, got {num_clusters}")
         self.settings = FitSettings.of(
             server_lr=server_lr, share=share, evaluate_every=evaluate_every,
             local_epochs=local_epochs, lr=lr, batch_size=batch_size, fit_config=fit_config,
-            seed=seed,
+            seed=seed, server_opt=server_opt, server_momentum=server_momentum, eta=eta,
+            beta_1=beta_1, beta_2=beta_2, tau=tau, proximal_mu=proximal_mu,
         )
         if init not in ("random", "registry"):
             raise ValueError(f"init must be 'random' or 'registry', got {init!r}")
@@ -149,6 +162,7 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
         self._pool = BlockPool()  # the aggregation's threads, started on first use
         self._acc: dict[str, FusedMeanAccumulator] = {}
         self._warned: set[str] = set()
+        self.opts: dict[str, ServerOpt] = {}  # cluster -> its server optimiser
 
     def close(self) -> None:
         """Stop the aggregation's threads."""
@@ -170,6 +184,23 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
     def active_clusters(self) -> list[str]:
         """Clusters that still train."""
         return [c for c in self.clusters if c in self.models]
+
+    def opt(self, cluster: str) -> ServerOpt:
+        """The server optimiser of ``cluster`` (made, with zero moments, on first use)."""
+        if cluster not in self.opts:
+            self.opts[cluster] = self.settings.new_opt()
+        return self.opts[cluster]
+
+    def opts_state(self) -> dict[str, Any]:
+        """``{"server_opt": {cluster: its optimiser's state}}``, or ``{}`` if none has any."""
+        states = {c: s for c, o in self.opts.items() if (s := o.state_dict())}
+        return {"server_opt": states} if states else {}
+
+    def load_opts_state(self, state: Mapping[str, Any]) -> None:
+        """Restore the per-cluster optimisers of a :meth:`opts_state` in ``state``."""
+        self.opts = {}
+        for c, s in state.get("server_opt", {}).items():
+            self.opt(c).load_state_dict(s)
 
     def probe_config(self, server_round: int, purpose: str) -> dict[str, Scalar]:
         """The config of a decision probe: an evaluate whose results choose clusters."""
@@ -254,8 +285,8 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
                 metrics[f"{c}/{k}"] = v
             metrics[f"{c}/num_results"] = len(mine)
             metrics[f"{c}/num_contributing"] = acc.count
-            if acc.count:  # an empty cluster keeps its model
-                self.models[c] = acc.apply_mean(self.models[c], self.server_lr)
+            if acc.count:  # an empty cluster keeps its model (and its optimiser's state)
+                self.models[c] = self.opt(c).apply_mean(self.models[c], acc)
         self._acc = {}
         return metrics
 
@@ -282,9 +313,11 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
         return dict(self.models)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"assignment": dict(self.assignment), "clusters": list(self.clusters)}
+        return {"assignment": dict(self.assignment), "clusters": list(self.clusters),
+                **self.opts_state()}
 
     def load_state_dict(self, state: Mapping[str, Any], models: Mapping[str, Arrays]) -> None:
+        self.load_opts_state(state)
         self.assignment = dict(state.get("assignment", {}))
         self.clusters = list(state.get("clusters", self.clusters))
         self.models = {k: {n: np.array(a) for n, a in v.items()} for k, v in models.items()}

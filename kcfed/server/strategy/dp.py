@@ -61,6 +61,13 @@ class DPStrategy(Strategy):
                 "--dp: KCFed's knowledge accumulation uploads a client's un-noised best model;"
                 " give --strategy-arg kam=false")
         if settings.placement == "server":
+            opt = getattr(inner, "server_opt", "sgd")
+            momentum = getattr(inner, "server_momentum", 0.0)
+            if (isinstance(opt, str) and opt != "sgd") or momentum:
+                what = "server_momentum" if opt == "sgd" else f"server_opt={opt}"
+                raise StrategyError(
+                    f"--dp placement=server noises the updated model, so {what} would keep"
+                    " state of un-noised deltas: use placement=client")
             aggregator = getattr(inner, "aggregator", "mean")
             if aggregator != "mean" or getattr(inner, "max_norm_ratio", None) is not None:
                 what = (f"aggregator={aggregator}" if aggregator != "mean"

@@ -22,13 +22,21 @@ Against valid but harmful updates (:mod:`kcfed.server.strategy.aggregate`): ``ag
 multiple of the round's median norm, and ``clip_norm`` scales every delta down to an L2 bound.
 All but ``clip_norm`` need every delta of the round at once: the strategy then sets
 ``streaming = False`` and the server holds one copy of the shared layers per client.
+
+``server_opt`` replaces the ``server_lr`` step by a server optimiser fed with the round's mean
+delta (:mod:`~kcfed.server.strategy.serveropt`: momentum, Adam, Yogi, Adagrad), and
+``proximal_mu`` asks the clients for FedProx's proximal term. The built-in names ``fedavgm``,
+``fedadam``, ``fedyogi``, ``fedadagrad`` and ``fedprox`` are FedAvg with those fixed
+(:class:`FedAvgM`, :class:`FedAdam`, :class:`FedYogi`, :class:`FedAdagrad`, :class:`FedProx`),
+with Flower 1.42's argument names and defaults.
 """
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -51,7 +59,8 @@ from kcfed.server.strategy.base import (
     TaskIns,
     weighted_metrics,
 )
-from kcfed.server.strategy.fused import BlockPool, FusedMeanAccumulator, apply_delta
+from kcfed.server.strategy.fused import BlockPool, FusedMeanAccumulator
+from kcfed.server.strategy.serveropt import DEFAULTS, ServerOpt, ServerOptName, ServerOptSpec
 
 SHARE_ALIASES: dict[str, tuple[str, ...]] = {
     "all": (),
@@ -68,7 +77,12 @@ AGGREGATORS = ("mean", "median", "trimmed_mean")
 __all__ = [
     "AGGREGATORS",
     "SHARE_ALIASES",
+    "FedAdagrad",
+    "FedAdam",
     "FedAvg",
+    "FedAvgM",
+    "FedProx",
+    "FedYogi",
     "FitSettings",
     "build_fit_config",
     "parse_share",
@@ -82,9 +96,15 @@ def build_fit_config(
     local_epochs: int | None = None,
     lr: float | None = None,
     batch_size: int | None = None,
+    proximal_mu: float | None = None,
 ) -> dict[str, Scalar]:
-    """The config sent with every fit: ``fit_config`` plus the shortcuts that were given."""
+    """The config sent with every fit: ``fit_config`` plus the shortcuts that were given
+    (``proximal_mu``: FedProx's μ, under the key Flower's ``FedProx`` sends)."""
     cfg: dict[str, Scalar] = dict(fit_config or {})
+    if proximal_mu is not None:
+        if isinstance(proximal_mu, bool) or not proximal_mu >= 0:
+            raise ValueError(f"proximal_mu must be >= 0, got {proximal_mu}")
+        cfg["proximal_mu"] = float(proximal_mu)
     for key, val in (("local_epochs", local_epochs), ("lr", lr), ("batch_size", batch_size)):
         if val is not None:
             cfg[key] = val
@@ -114,14 +134,18 @@ class FitSettings:
 
     Attributes:
         server_lr: the server's step on the averaged delta (1.0 = plain FedAvg).
+        opt: the server optimiser (:class:`~kcfed.server.strategy.serveropt.ServerOptSpec`,
+            from ``server_opt``, ``server_lr``, ``server_momentum``, ``eta``, ``beta_1``,
+            ``beta_2``, ``tau``); :meth:`new_opt` builds one model's.
         share: the name prefixes of the federated layers (``()``: all), from :func:`parse_share`.
         evaluate_every: federated evaluation of the global model(s) every k rounds (0: never).
         fit_config: the config sent with every fit (``fit_config`` plus ``local_epochs``,
-            ``lr``, ``batch_size`` where given, by :func:`build_fit_config`).
+            ``lr``, ``batch_size``, ``proximal_mu`` where given, by :func:`build_fit_config`).
         seed: seeds the strategy's generators, with the round or the cluster index.
     """
 
     server_lr: float = 1.0
+    opt: ServerOptSpec = field(default_factory=ServerOptSpec)
     share: tuple[str, ...] = ()
     evaluate_every: int = 1
     fit_config: Mapping[str, Scalar] = field(default_factory=dict)
@@ -139,21 +163,34 @@ class FitSettings:
         batch_size: int | None = None,
         fit_config: Mapping[str, Scalar] | None = None,
         seed: int = 0,
+        server_opt: str = "sgd",
+        server_momentum: float | None = None,
+        eta: float | None = None,
+        beta_1: float | None = None,
+        beta_2: float | None = None,
+        tau: float | None = None,
+        proximal_mu: float | None = None,
     ) -> FitSettings:
         """The settings of a strategy's keyword arguments; ``ValueError`` names a bad one."""
-        if not server_lr > 0:
-            raise ValueError(f"server_lr must be > 0, got {server_lr}")
+        opt = ServerOptSpec.of(server_opt, server_lr=server_lr, server_momentum=server_momentum,
+                               eta=eta, beta_1=beta_1, beta_2=beta_2, tau=tau)
         if evaluate_every < 0:
             raise ValueError(f"evaluate_every must be >= 0, got {evaluate_every}")
         return cls(
             server_lr=float(server_lr),
+            opt=opt,
             share=parse_share(share),
             evaluate_every=int(evaluate_every),
             fit_config=build_fit_config(
-                fit_config, local_epochs=local_epochs, lr=lr, batch_size=batch_size
+                fit_config, local_epochs=local_epochs, lr=lr, batch_size=batch_size,
+                proximal_mu=proximal_mu,
             ),
             seed=int(seed),
         )
+
+    def new_opt(self) -> ServerOpt:
+        """A fresh server optimiser for one model (zero moments)."""
+        return self.opt.build()
 
     def evaluates(self, server_round: int) -> bool:
         """Whether ``server_round`` is a federated evaluation round."""
@@ -169,6 +206,14 @@ class SettingsAttributes:
     @property
     def server_lr(self) -> float:
         return self.settings.server_lr
+
+    @property
+    def server_opt(self) -> str:
+        return self.settings.opt.name
+
+    @property
+    def server_momentum(self) -> float:
+        return self.settings.opt.momentum
 
     @property
     def share(self) -> tuple[str, ...]:
@@ -195,11 +240,17 @@ def shared_names(names: Sequence[str], prefixes: tuple[str, ...]) -> list[str]:
 
 
 class FedAvg(SettingsAttributes, Strategy):
-    """Weighted federated averaging of deltas with a server learning rate.
+    """Weighted federated averaging of deltas with a server learning rate or optimiser.
 
     Args:
         initial_parameters: the starting model; ``None`` takes the first client's.
         server_lr: the server's step on the averaged delta (1.0 = plain FedAvg).
+        server_opt: the server optimiser the averaged delta feeds
+            (:mod:`~kcfed.server.strategy.serveropt`): ``sgd`` (``server_lr``, with
+            ``server_momentum``: FedAvgM), ``adam``, ``yogi`` or ``adagrad`` (``eta``,
+            ``beta_1``, ``beta_2``, ``tau``; Flower's defaults where not given).
+        proximal_mu: FedProx's μ, sent in every fit config as ``proximal_mu`` (``None``: not
+            sent); kcfed's fault-diagnosis client adds ``μ/2 ‖w − w_global‖²`` to its loss.
         share: which layers to federate: ``all``, ``conv``/``full0``, ``full1``, ``full2`` or
             comma-separated name prefixes.
         fraction_fit: the fraction of connected clients sampled each round (at least
@@ -207,9 +258,9 @@ class FedAvg(SettingsAttributes, Strategy):
         evaluate_every: federated evaluation of the global model every k rounds (0: never).
         local_epochs, lr, batch_size: passed to clients in the fit config when given.
         fit_config: more config values sent with every fit.
-        (``server_lr``, ``share``, ``evaluate_every``, ``local_epochs``, ``lr``,
-        ``batch_size``, ``fit_config`` and ``seed`` become :attr:`settings`, a
-        :class:`FitSettings`.)
+        (``server_lr``, the server optimiser's arguments, ``share``, ``evaluate_every``,
+        ``local_epochs``, ``lr``, ``batch_size``, ``proximal_mu``, ``fit_config`` and ``seed``
+        become :attr:`settings`, a :class:`FitSettings`.)
         aggregator: ``mean`` (weighted by ``num_examples``, streaming), ``median`` or
             ``trimmed_mean`` (coordinate-wise, unweighted, not streaming).
         trim_fraction: for ``trimmed_mean``, the fraction cut at each end per coordinate.
@@ -241,11 +292,19 @@ class FedAvg(SettingsAttributes, Strategy):
         trim_fraction: float = 0.2,
         clip_norm: float | None = None,
         max_norm_ratio: float | None = None,
+        server_opt: ServerOptName = "sgd",
+        server_momentum: float | None = None,
+        eta: float | None = None,
+        beta_1: float | None = None,
+        beta_2: float | None = None,
+        tau: float | None = None,
+        proximal_mu: float | None = None,
     ) -> None:
         self.settings = FitSettings.of(
             server_lr=server_lr, share=share, evaluate_every=evaluate_every,
             local_epochs=local_epochs, lr=lr, batch_size=batch_size, fit_config=fit_config,
-            seed=seed,
+            seed=seed, server_opt=server_opt, server_momentum=server_momentum, eta=eta,
+            beta_1=beta_1, beta_2=beta_2, tau=tau, proximal_mu=proximal_mu,
         )
         if not 0 < fraction_fit <= 1:
             raise ValueError(f"fraction_fit must be in (0, 1], got {fraction_fit}")
@@ -281,6 +340,7 @@ class FedAvg(SettingsAttributes, Strategy):
         )
         self._pool = BlockPool()  # the aggregation's threads, started on first use
         self._acc = self._accumulator()
+        self.opt = self.settings.new_opt()
 
     def close(self) -> None:
         """Stop the aggregation's threads."""
@@ -355,14 +415,14 @@ class FedAvg(SettingsAttributes, Strategy):
         new: Arrays | None = None
         if self.streaming:
             acc, self._acc = self._acc, self._accumulator()
-            if acc.count:  # mean and update in one pass: apply_delta(params, acc.mean(), lr)
+            if acc.count:  # plain: mean and update in one pass (apply_delta(p, mean, lr))
                 assert self.parameters is not None
-                new = acc.apply_mean(self.parameters, self.server_lr)
+                new = self.opt.apply_mean(self.parameters, acc)
         else:
             delta = self._robust_delta(results, metrics)
             if delta is not None:
                 assert self.parameters is not None
-                new = apply_delta(self.parameters, delta, self.server_lr)
+                new = self.opt.step(self.parameters, delta)
         if self.clip_norm is not None:
             metrics["num_clipped"] = self._clipped
         self._clipped = 0
@@ -383,8 +443,87 @@ class FedAvg(SettingsAttributes, Strategy):
         return {} if self.parameters is None else {self.model_name: self.parameters}
 
     def state_dict(self) -> dict[str, Any]:
-        return {"model_name": self.model_name}
+        opt = self.opt.state_dict()
+        return {"model_name": self.model_name, **({"server_opt": opt} if opt else {})}
 
     def load_state_dict(self, state: Mapping[str, Any], models: Mapping[str, Arrays]) -> None:
+        self.opt.load_state_dict(state.get("server_opt", {}))
         if self.model_name in models:
             self.parameters = {k: np.array(v) for k, v in models[self.model_name].items()}
+
+
+def _signature(drop: Sequence[str] = (), **defaults: Any) -> inspect.Signature:
+    """FedAvg's signature without ``drop``, with ``defaults`` (``...``: required, a float)."""
+    params = []
+    for p in inspect.signature(FedAvg, eval_str=True).parameters.values():
+        if p.name in drop:
+            continue
+        if p.name in defaults:
+            value = defaults[p.name]
+            if value is ...:
+                p = p.replace(default=inspect.Parameter.empty, annotation=float)
+            else:
+                p = p.replace(default=value, annotation=type(value))
+        params.append(p)
+    return inspect.Signature(params)
+
+
+class _Preset(FedAvg):
+    """FedAvg with its server optimiser fixed (:attr:`fixed_opt`, if given) and some defaults
+    changed: the signature (``__signature__``, which ``--strategy-arg`` is checked against)
+    says which arguments it takes."""
+
+    fixed_opt: ClassVar[str] = ""
+    __signature__: ClassVar[inspect.Signature]
+
+    def __init__(self, **kwargs: Any) -> None:
+        bound = self.__signature__.bind(**kwargs)
+        bound.apply_defaults()
+        fixed: dict[str, Any] = {"server_opt": self.fixed_opt} if self.fixed_opt else {}
+        super().__init__(**fixed, **bound.arguments)
+
+
+_ADAPTIVE = ("server_opt", "server_lr", "server_momentum")
+
+
+class FedAvgM(_Preset):
+    """FedAvg with server momentum (Hsu et al. 2019; Flower's ``FedAvgM``):
+    ``server_opt=sgd`` with ``server_momentum`` (0.0 by default, as Flower) and ``server_lr``
+    (Flower's ``server_learning_rate``)."""
+
+    name = "fedavgm"
+    fixed_opt = "sgd"
+    __signature__ = _signature(("server_opt", "eta", "beta_1", "beta_2", "tau"),
+                               server_momentum=0.0)
+
+
+class FedAdam(_Preset):
+    """FedAvg with the Adam server optimiser (Reddi et al. 2021; Flower's ``FedAdam``)."""
+
+    name = "fedadam"
+    fixed_opt = "adam"
+    __signature__ = _signature(_ADAPTIVE, **DEFAULTS["adam"])
+
+
+class FedYogi(_Preset):
+    """FedAvg with the Yogi server optimiser (Reddi et al. 2021; Flower's ``FedYogi``)."""
+
+    name = "fedyogi"
+    fixed_opt = "yogi"
+    __signature__ = _signature(_ADAPTIVE, **DEFAULTS["yogi"])
+
+
+class FedAdagrad(_Preset):
+    """FedAvg with the Adagrad server optimiser (Reddi et al. 2021; Flower's ``FedAdagrad``)."""
+
+    name = "fedadagrad"
+    fixed_opt = "adagrad"
+    __signature__ = _signature((*_ADAPTIVE, "beta_2"), **DEFAULTS["adagrad"])
+
+
+class FedProx(_Preset):
+    """FedAvg whose fit config carries FedProx's ``proximal_mu`` (Li et al., MLSys 2020;
+    Flower's ``FedProx``), which is required as in Flower."""
+
+    name = "fedprox"
+    __signature__ = _signature(proximal_mu=...)

@@ -45,6 +45,7 @@ from kcfed.server.strategy.clustered import (
     random_like,
 )
 from kcfed.server.strategy.scm import RULES, assign_clusters, scm, tag_clients
+from kcfed.server.strategy.serveropt import ServerOptName
 
 log = logging.getLogger(__name__)
 
@@ -66,9 +67,11 @@ class KCFed(ClusteredFedAvg):
         kam: upload Tag=0 clients' best models as new base models after training.
         scm_split: the client data the SCM probe tests base models on: ``train`` (the
             default), ``test`` or ``all`` (both).
-        server_lr, share, evaluate_every, local_epochs, lr, batch_size, fit_config, seed: as
-            in :class:`~kcfed.server.strategy.fedavg.FedAvg` (:attr:`settings`, a
-            :class:`~kcfed.server.strategy.fedavg.FitSettings`).
+        server_lr, server_opt, server_momentum, eta, beta_1, beta_2, tau, proximal_mu, share,
+            evaluate_every, local_epochs, lr, batch_size, fit_config, seed: as in
+            :class:`~kcfed.server.strategy.fedavg.FedAvg` (:attr:`settings`, a
+            :class:`~kcfed.server.strategy.fedavg.FitSettings`); the server optimiser is kept
+            per cluster, over its Tag=1 clients' mean delta.
     """
 
     name = "kcfed"
@@ -94,12 +97,21 @@ class KCFed(ClusteredFedAvg):
         batch_size: int | None = None,
         fit_config: Mapping[str, Scalar] | None = None,
         seed: int = 0,
+        server_opt: ServerOptName = "sgd",
+        server_momentum: float | None = None,
+        eta: float | None = None,
+        beta_1: float | None = None,
+        beta_2: float | None = None,
+        tau: float | None = None,
+        proximal_mu: float | None = None,
     ) -> None:
         super().__init__(
             num_clusters=1, ifca=False, probe_split=check_probe_split("scm_split", scm_split),
             server_lr=server_lr, share=share,
             evaluate_every=evaluate_every, local_epochs=local_epochs, lr=lr,
-            batch_size=batch_size, fit_config=fit_config, seed=seed,
+            batch_size=batch_size, fit_config=fit_config, seed=seed, server_opt=server_opt,
+            server_momentum=server_momentum, eta=eta, beta_1=beta_1, beta_2=beta_2, tau=tau,
+            proximal_mu=proximal_mu,
         )  # fmt: skip
         if threshold_rule not in RULES:
             raise ValueError(f"threshold_rule must be one of {RULES}, got {threshold_rule!r}")
@@ -315,9 +327,11 @@ class KCFed(ClusteredFedAvg):
             "stale": dict(self.stale),
             "stopped": dict(self.stopped),
             "kam_done": self.kam_done,
+            **self.opts_state(),
         }
 
     def load_state_dict(self, state: Mapping[str, Any], models: Mapping[str, Arrays]) -> None:
+        self.load_opts_state(state)
         self.assignment = dict(state.get("assignment", {}))
         self.clusters = list(state.get("clusters", []))
         self.tags = {k: int(v) for k, v in state.get("tags", {}).items()}
