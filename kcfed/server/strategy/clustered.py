@@ -185,7 +185,7 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
         """Clusters that still train."""
         return [c for c in self.clusters if c in self.models]
 
-    def opt(self, cluster: str) -> ServerOpt:
+    def cluster_opt(self, cluster: str) -> ServerOpt:
         """The server optimiser of ``cluster`` (made, with zero moments, on first use)."""
         if cluster not in self.opts:
             self.opts[cluster] = self.settings.new_opt()
@@ -200,7 +200,7 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
         """Restore the per-cluster optimisers of a :meth:`opts_state` in ``state``."""
         self.opts = {}
         for c, s in state.get("server_opt", {}).items():
-            self.opt(c).load_state_dict(s)
+            self.cluster_opt(c).load_state_dict(s)
 
     def probe_config(self, server_round: int, purpose: str) -> dict[str, Scalar]:
         """The config of a decision probe: an evaluate whose results choose clusters."""
@@ -286,7 +286,7 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
             metrics[f"{c}/num_results"] = len(mine)
             metrics[f"{c}/num_contributing"] = acc.count
             if acc.count:  # an empty cluster keeps its model (and its optimiser's state)
-                self.models[c] = self.opt(c).apply_mean(self.models[c], acc)
+                self.models[c] = self.cluster_opt(c).apply_mean(self.models[c], acc)
         self._acc = {}
         return metrics
 
