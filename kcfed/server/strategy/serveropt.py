@@ -23,7 +23,7 @@ server round, as Flower counts it, whenever every round has results.
 :class:`ServerOpt` is one model's optimiser and its state. A strategy with several models
 (ClusteredFedAvg, KCFed) keeps one :class:`ServerOpt` per model, so each cluster has its own
 moments. ``sgd`` without momentum holds no state and takes the fused path of
-:mod:`~kcfed.server.strategy.fused` (the same bits as FedAvg always had). The state
+:mod:`~kcfed.server.strategy.fused` (FedAvg's plain step, bit for bit). The state
 (:meth:`ServerOpt.state_dict`) is JSON with each array as base64 ``.npy`` bytes, for
 ``state.json``.
 """
