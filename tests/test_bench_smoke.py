@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from loopback import free_port, session
 
 from kcfed.protocol import codec
 from kcfed.protocol.codec import decode, encode
@@ -182,15 +183,6 @@ def test_shm_payloads_small_disabled_and_too_large_fall_back() -> None:
     assert shm.payload(huge) is huge and shm.fallbacks == 1
 
 
-def _session(mode: str, port: int) -> zenoh.Session:
-    from kcfed.protocol.link import build_config, open_session
-
-    ep = [f"tcp/127.0.0.1:{port}"]
-    if mode == "router":
-        return open_session(build_config(mode="router", listen=ep))
-    return open_session(build_config(mode="client", connect=ep, connect_timeout_s=5))
-
-
 def _next_message(t: Any, timeout: float = 10.0) -> Any:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -203,12 +195,12 @@ def _next_message(t: Any, timeout: float = 10.0) -> Any:
 
 
 def test_large_frames_through_shared_memory_arrive_bit_for_bit() -> None:
-    port = round_overhead._free_port()
+    port = free_port()
     keys = Keys("shmtest")
     arrays = cnn_arrays(256, seed=11)  # 2.5 MB: over SHM_MIN_BYTES
-    with _session("router", port) as s0, _session("client", port) as s1, \
-            _session("client", port) as s2:
-        server = ZenohServerTransport(s0, keys)
+    with session("router", port) as s0, session("client", port) as s1, \
+            session("client", port) as s2:
+        server = ZenohServerTransport(s0, keys, chunk_bytes=0)  # whole, through shm
         clients = [ZenohClientTransport(s, keys, f"c{i}") for i, s in enumerate((s1, s2))]
         try:
             time.sleep(0.5)  # subscriptions propagate

@@ -174,8 +174,8 @@ def _task_head(**over: typing.Any) -> dict[str, typing.Any]:
         (_frame([1, 2, 3]), DecodeError, "not_msgpack"),
         (_frame({"kind": "bogus", "protocol": 1}), ValidationError, "unknown_kind"),
         (_frame({"protocol": 1}), ValidationError, "unknown_kind"),
-        (_frame({**_task_head(), "protocol": 5}), VersionError, "version"),  # an older peer
-        (_frame({**_task_head(), "protocol": 7}), VersionError, "version"),
+        (_frame({**_task_head(), "protocol": 6}), VersionError, "version"),  # an older peer
+        (_frame({**_task_head(), "protocol": 8}), VersionError, "version"),
         (_frame({k: v for k, v in _task_head().items() if k != "protocol"}), VersionError,
          "version"),
         (_frame({**_task_head(), "extra_field": 1}), ValidationError, "invalid_fields"),

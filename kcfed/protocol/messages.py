@@ -49,6 +49,10 @@ without a layout (an app with data of its own kind) is not checked.
 **Compression** (protocol 6): a fit task's ``compress`` names the federation's codec; the reply's
 results say it in ``compression`` and carry each float delta in its form, with int8's
 ``scales`` and top-k's ``indices`` (:mod:`kcfed.protocol.compress`).
+
+**Chunks** (protocol 7): a frame larger than two chunks that goes through zenoh (not by lane)
+travels as chunks, the server's to several clients round-robin (:mod:`kcfed.protocol.chunks`);
+the messages themselves are unchanged.
 """
 
 from __future__ import annotations
@@ -60,7 +64,7 @@ from typing import Annotated, Any, Final, Literal
 import numpy as np
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
-PROTOCOL_VERSION: Final = 6
+PROTOCOL_VERSION: Final = 7
 """The protocol version this build speaks; a message with another one is refused. 2 added
 held replies (``Task.hold_reply``, ``Task.upload``, ``Reply.status="held"``,
 ``Reply.held_bytes``); 3 added same-host lanes (``Hello.lane``, ``Hello.lane_token``,
@@ -134,7 +138,7 @@ class _Msg(BaseModel):
     model_config = ConfigDict(
         frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
     )
-    protocol: Literal[6] = PROTOCOL_VERSION
+    protocol: Literal[7] = PROTOCOL_VERSION
 
 
 _LANE_ID = r"^(kcfed-lane-\d{1,10}-[0-9a-f]{16})?$"

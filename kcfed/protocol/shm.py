@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from kcfed.protocol.chunks import split
 from kcfed.protocol.codec import encode_parts, join_parts
 from kcfed.protocol.lane import Lane, encode_ref
 from kcfed.protocol.transport import SHM_MIN_BYTES
@@ -154,12 +155,20 @@ class Prepared:
         self._shm, self._lane = shm, lane
         self._payload: Any = None
         self._ref: bytes | None = None
+        self._chunks: list[Any] | None = None
 
     def payload(self) -> Any:
         if self._payload is None:
             shared = self._shm.from_parts(self.size, self._parts)
             self._payload = join_parts(self._parts) if shared is None else shared
         return self._payload
+
+    def chunks(self, chunk_bytes: int) -> list[Any]:
+        """The frame in chunks (:func:`kcfed.protocol.chunks.split`), as zenoh payloads, each
+        made once however many clients receive it."""
+        if self._chunks is None:
+            self._chunks = [zenoh.ZBytes(c) for c in split(join_parts(self._parts), chunk_bytes)]
+        return self._chunks
 
     def ref(self) -> bytes | None:
         """The lane ref, or ``None`` if the frame is small or the lane failed."""

@@ -22,6 +22,15 @@ import pydantic
 import zenoh
 
 from kcfed.errors import ProtocolError
+from kcfed.protocol.chunks import (
+    CHUNK_BYTES,
+    CHUNK_HEADER_BYTES,
+    MAX_CHUNK_BYTES,
+    Reassembler,
+    is_chunk,
+    should_chunk,
+    split,
+)
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode
 from kcfed.protocol.inbox import Inbox
 from kcfed.protocol.keys import Keys
@@ -62,7 +71,7 @@ class _Lanes:
 
 def _decode_event(
     q: Inbox, keys: Keys, sample: zenoh.Sample, max_bytes: int, *, from_client: bool,
-    lanes: _Lanes | None = None, seen: Any = None,
+    lanes: _Lanes | None = None, seen: Any = None, chunks: Reassembler | None = None,
 ) -> None:
     key = str(sample.key_expr)
     cid = keys.client_of(key) if from_client else None
@@ -89,6 +98,18 @@ def _decode_event(
             shm = lane = True
         else:
             q.reserve(size)
+    elif chunks is not None and size <= MAX_CHUNK_BYTES + CHUNK_HEADER_BYTES:
+        data = _payload(sample)  # at most a chunk's size is copied before it is reserved
+        if is_chunk(data):
+            try:
+                whole = chunks.feed(key, data)
+            except ProtocolError as exc:
+                q.put(Event("rejected", cid, reason=exc.reason, detail=str(exc), key=key))
+                return
+            if whole is None:
+                return
+            data, size, shm = whole, len(whole), False
+        q.reserve(size)
     else:
         q.reserve(size)
         data = _payload(sample)
@@ -131,6 +152,7 @@ class ZenohServerTransport(ServerTransport):
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         shm: bool = True,
         inbox_bytes: int | None = None,
+        chunk_bytes: int = CHUNK_BYTES,
     ) -> None:
         self.keys = keys
         self.shm = shared_payloads() if shm else ShmPayloads(False)
@@ -139,6 +161,8 @@ class ZenohServerTransport(ServerTransport):
         self._session = session
         self.inbox = Inbox(inbox_bytes)
         self._max = max_message_bytes
+        self.chunk_bytes = int(chunk_bytes)
+        self.chunks = Reassembler(max_message_bytes)
         self._claims = InstanceClaims()  # a refused duplicate's hello must not move the lane
         self._declared: list[Any] = []
         self._declared.append(
@@ -160,13 +184,14 @@ class ZenohServerTransport(ServerTransport):
             self._claims.joined(cid)
         else:  # gone: its next hello, if it comes back, says again which lane it has
             self._claims.left(cid)
+            self.chunks.forget(self.keys.reply(cid))
             if self._lanes is not None:
                 self._lanes.expected.pop(cid, None)
         self.inbox.put(Event(kind, cid, key=str(sample.key_expr)))
 
     def _on_message(self, sample: zenoh.Sample) -> None:
         _decode_event(self.inbox, self.keys, sample, self._max, from_client=True,
-                      lanes=self._lanes, seen=self._seen)
+                      lanes=self._lanes, seen=self._seen, chunks=self.chunks)
 
     def _seen(self, cid: str | None, msg: Any) -> None:
         # a hello on a client's own key offering a lane: read its probe (same tmpfs and user?)
@@ -219,13 +244,35 @@ class ZenohServerTransport(ServerTransport):
             return
         if isinstance(frame, Prepared):
             expected = self._lanes.expected if self._lanes is not None else {}
+            through_zenoh = []
             for cid in client_ids:
                 ref = frame.ref() if cid in expected else None
-                self._put(cid, ref if ref is not None else frame.payload())
+                if ref is not None:
+                    self._put(cid, ref)
+                else:
+                    through_zenoh.append(cid)
+            if not through_zenoh:
+                return
+            if should_chunk(frame.size, self.chunk_bytes):
+                self._put_chunks(through_zenoh, frame.chunks(self.chunk_bytes))
+                return
+            payload = frame.payload()
+        elif isinstance(frame, zenoh.ZBytes):
+            payload, through_zenoh = frame, list(client_ids)
+        elif should_chunk(len(frame), self.chunk_bytes):
+            self._put_chunks(client_ids, [zenoh.ZBytes(c) for c in split(frame, self.chunk_bytes)])
             return
-        payload = frame if isinstance(frame, zenoh.ZBytes) else self._frame_payload(frame)
-        for cid in client_ids:
+        else:
+            payload, through_zenoh = self._frame_payload(frame), list(client_ids)
+        for cid in through_zenoh:
             self._put(cid, payload)
+
+    def _put_chunks(self, client_ids: Sequence[str], parts: Sequence[Any]) -> None:
+        """Chunk 0 to every client, then chunk 1, and so on (:mod:`kcfed.protocol.chunks`):
+        a router forwarding them feeds every site's link at once."""
+        for part in parts:
+            for cid in client_ids:
+                self._put(cid, part)
 
     def publish_status(self, frame: bytes | bytearray) -> None:
         self._session.put(self.keys.status, frame,
@@ -252,9 +299,12 @@ class ZenohClientTransport(ClientTransport):
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         shm: bool = True,
         inbox_bytes: int | None = None,
+        chunk_bytes: int = CHUNK_BYTES,
     ) -> None:
         self.keys = keys
         self.client_id = client_id
+        self.chunk_bytes = int(chunk_bytes)
+        self.chunks = Reassembler(max_message_bytes)
         self.shm = shared_payloads() if shm else ShmPayloads(False)
         self.lane = _open_lane() if shm else None
         self._lanes = _Lanes(copy=False) if self.lane is not None else None
@@ -275,7 +325,7 @@ class ZenohClientTransport(ClientTransport):
 
     def _on_message(self, sample: zenoh.Sample) -> None:
         _decode_event(self.inbox, self.keys, sample, self._max, from_client=False,
-                      lanes=self._lanes, seen=self._seen)
+                      lanes=self._lanes, seen=self._seen, chunks=self.chunks)
 
     def _seen(self, cid: str | None, msg: Any) -> None:
         if self._lanes is None or self.lane is None:
@@ -314,6 +364,8 @@ class ZenohClientTransport(ClientTransport):
 
     def _on_server(self, sample: zenoh.Sample) -> None:
         up = sample.kind == zenoh.SampleKind.PUT
+        if not up:  # what was on its way from it will not come
+            self.chunks.forget(self.keys.task(self.client_id))
         self.inbox.put(Event("server_up" if up else "server_down", key=str(sample.key_expr)))
 
     def next_event(self, timeout: float) -> Event | None:
@@ -326,6 +378,10 @@ class ZenohClientTransport(ClientTransport):
         slot, self._slot = self._slot, None
         if slot is not None and frame is slot[0]:  # built in a lane slot: send its ref
             self._reply.put(encode_ref(slot[1], len(frame)))
+            return
+        if should_chunk(len(frame), self.chunk_bytes):  # (module docstring of chunks.py)
+            for part in split(frame, self.chunk_bytes):
+                self._reply.put(part)
             return
         self._reply.put(self.shm.payload(frame))
 
