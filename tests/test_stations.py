@@ -212,3 +212,29 @@ def test_experiments_carry_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
     size = {**sizes("fig5")["quick"], "stations": "same"}
     factories(Context("fig5", tmp_path, size), "x", ["P1"])
     assert seen["stations"] == "same"
+
+
+def test_the_demo_takes_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
+                                             tmp_path: Path) -> None:
+    import importlib
+
+    from kcfed.sim.demo import run_demo
+
+    gen = importlib.import_module("kcfed.sim.generate")  # the module, not the function
+
+    seen: list[str] = []
+
+    class _StopError(Exception):
+        pass
+
+    def fake_generate(*args: object, **kw: object) -> list[Path]:
+        seen.append(str(kw["stations"]))
+        raise _StopError
+
+    monkeypatch.setattr(gen, "generate", fake_generate)
+    for mode in ("distinct", "same"):
+        with pytest.raises(_StopError):
+            run_demo(tmp_path / mode, stations=mode)
+    assert seen == ["distinct", "same"]
+    res = CliRunner().invoke(app, ["demo", "--stations", "mixed", "--out", str(tmp_path)])
+    assert res.exit_code != 0 and "--stations" in res.output

@@ -58,13 +58,19 @@ def demo(
     strategy_arg: Annotated[list[str] | None, typer.Option(
         "--strategy-arg", help="key=value for the strategy (repeatable).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of simulation, splits and training.")] = 0,
+    stations: Annotated[str, typer.Option(
+        help="same: every factory the reference cell; distinct: each its own cell (workpiece"
+        " place, arm mounting, tool, torque sensing; docs/simulator.md#stations).")] = "same",
 ) -> None:
     """The whole federation in one command: simulate, train base models, federate, report."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from kcfed.cli.common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
     from kcfed.sim.demo import run_demo
+    from kcfed.sim.params import STATION_MODES
 
+    if stations not in STATION_MODES:
+        raise typer.BadParameter(f"must be {' or '.join(STATION_MODES)}", param_hint="--stations")
     setup_logging("WARNING")
     terminate_as_interrupt()
     args = parse_pairs(strategy_arg, "--strategy-arg")
@@ -90,7 +96,7 @@ def demo(
 
     with user_errors(), bars:
         res = run_demo(out, strategy=strategy, strategy_args=args or None, workers=workers,
-                       seed=seed, progress=progress, on_round=on_round, **kw)
+                       seed=seed, stations=stations, progress=progress, on_round=on_round, **kw)
     if res.cleared:
         typer.echo(f"started afresh: removed the kept models an earlier demo run left for"
                    f" {', '.join(res.cleared)} (image caches kept)")

@@ -137,6 +137,7 @@ def run_demo(
     augment: int = 10,
     workers: int = 2,
     seed: int = 0,
+    stations: str = "same",
     progress: StepProgress | None = None,
     on_round: Callable[[dict[str, Any]], None] | None = None,
 ) -> DemoResult:
@@ -147,7 +148,8 @@ def run_demo(
     more runs as its reference factory's ``reference_runs`` need, disjoint from its client
     copy's. ``newcomers`` are factory folders from elsewhere (real recordings, or another
     robot's) that join the federation as clients beside the simulated ones, ids their folder
-    names.
+    names. ``stations`` is :func:`~kcfed.sim.generate.generate`'s: ``same`` (every factory the
+    reference cell) or ``distinct`` (each its own).
     """
     from kcfed.sim.generate import factory_name, generate
 
@@ -172,13 +174,13 @@ def run_demo(
         ref_runs = test_pool + train_runs + reference_runs
         for p in generate(fdir, refs, runs=ref_runs, copies=2, test_pool=test_pool,
                           train_runs=(train_runs, reference_runs), test_runs=test_runs,
-                          seed=seed, workers=workers, progress=sim):
+                          seed=seed, workers=workers, stations=stations, progress=sim):
             folders[p.name] = p
     others = [t for t in tasks if t not in refs]
     if others:
         for p in generate(fdir, others, runs=runs, copies=1, train_runs=train_runs,
                           test_pool=test_pool, test_runs=test_runs, seed=seed, workers=workers,
-                          progress=sim):
+                          stations=stations, progress=sim):
             folders[p.name] = p
     clients = [folders[factory_name(t, 0)] for t in tasks] + [Path(f) for f in newcomers]
     cleared = _clear_kept_state(clients)
