@@ -20,7 +20,7 @@ from kcfed.protocol.chunks import (
 )
 from kcfed.protocol.codec import decode, encode
 from kcfed.protocol.keys import Keys
-from kcfed.protocol.messages import ModelResult, Reply, Task
+from kcfed.protocol.messages import Hello, ModelResult, Reply, Task
 from kcfed.protocol.zenoh_transport import ZenohClientTransport, ZenohServerTransport
 
 
@@ -174,6 +174,13 @@ def test_tasks_and_replies_travel_in_chunks_over_zenoh() -> None:
         spy = s0.declare_subscriber(keys.task("*"), lambda s: seen.append(str(s.key_expr)))
         try:
             time.sleep(0.5)  # subscriptions propagate
+            router = str(s0.info.zid())
+            assert clients[0].hello_fields() == {"router": router}  # no lane: shm is off
+            server._seen("c0", Hello(client_id="c0", router=router))
+            server._seen("c1", Hello(client_id="c1", router="ab" * 16))
+            assert server.routes == {"c0": router, "c1": "ab" * 16}
+            server._seen("c1", Hello(client_id="c0", router="cd" * 16))  # on another's key
+            assert server.routes == {"c0": router}
             server.send_many(["c0", "c1"], server.prepare_message(task))
             for c in clients:
                 ev = _next(c)
@@ -207,3 +214,19 @@ def test_tasks_and_replies_travel_in_chunks_over_zenoh() -> None:
             for c in clients:
                 c.close()
             server.close()
+
+
+def test_clients_behind_one_site_router_get_a_frame_one_after_another() -> None:
+    from kcfed.protocol.chunks import chunk_order
+
+    routes = {"a1": "aa", "a2": "aa", "b1": "bb", "b2": "bb", "h1": "11", "h2": "11"}
+    order = list(chunk_order(["a1", "a2", "b1", "b2", "h1", "h2", "x"], ["p0", "p1"], routes,
+                             own_routers={"11"}))
+    assert sorted(order) == sorted((c, p) for c in routes.keys() | {"x"} for p in ("p0", "p1"))
+    # a site's clients in turn; sites, clients of the sender's own router and clients that
+    # named no router side by side, chunk by chunk
+    assert order[:5] == [("a1", "p0"), ("b1", "p0"), ("h1", "p0"), ("h2", "p0"), ("x", "p0")]
+    assert [c for c, _ in order if c in ("a1", "a2")] == ["a1", "a1", "a2", "a2"]
+    assert [p for c, p in order if c == "h1"] == ["p0", "p1"]
+    # no routes: plain round-robin
+    assert list(chunk_order(["a", "b"], [0, 1], {})) == [("a", 0), ("b", 0), ("a", 1), ("b", 1)]

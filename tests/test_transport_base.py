@@ -209,7 +209,7 @@ def test_the_zenoh_server_forgets_a_departed_clients_lane_with_its_claim() -> No
     t = object.__new__(ZenohServerTransport)  # its bookkeeping only, no zenoh session
     t.keys, t.inbox, t._claims = keys, Inbox(), InstanceClaims()
     t.lane, t._lanes = SimpleNamespace(id="kcfed-lane-1-0123456789abcdef"), _Lanes(copy=True)
-    t.chunks = Reassembler(1 << 20)
+    t.chunks, t.routes = Reassembler(1 << 20), {"c1": "ab" * 16}
     t._on_alive(_alive(keys, "c1", zenoh.SampleKind.PUT))
     t.chunks.feed(keys.reply("c1"), split(b"x" * 5000, 1000)[0])  # a reply on its way
     assert t._claims.claim("c1", "1111aaaa1111aaaa")
@@ -219,7 +219,8 @@ def test_the_zenoh_server_forgets_a_departed_clients_lane_with_its_claim() -> No
     assert not t._claims.claim("c1", "2222bbbb2222bbbb")  # c1 is connected from another process
     t._on_alive(_alive(keys, "c1", zenoh.SampleKind.DELETE))
     assert t.lane_for("c1") == "" and t.lane_for("c2") == t.lane.id
-    assert t.chunks.pending() == 0  # and the part of its reply that came
+    assert t.chunks.pending() == 0  # and the part of its reply that came, and its route
+    assert t.routes == {}
     assert t._claims.claim("c1", "2222bbbb2222bbbb")
     assert [(e.kind, e.client_id) for e in iter(lambda: t.inbox.get(0), None)] == [
         ("joined", "c1"), ("left", "c1")]

@@ -368,11 +368,12 @@ class ClientLoop:
         self._warn(reason, msg, *args)
 
     def _hello(self) -> None:
-        offer = self.transport.lane_offer()
+        fields = self.transport.hello_fields()
         msg = Hello(
             client_id=self.client_id, properties=self.properties, software=f"kcfed {__version__}",
-            instance=self.instance, lane=offer.get("lane", ""),
-            lane_token=offer.get("lane_token", ""), layout=self.layout,
+            instance=self.instance, lane=fields.get("lane", ""),
+            lane_token=fields.get("lane_token", ""), router=fields.get("router", ""),
+            layout=self.layout,
         )
         self.transport.send_hello(encode(msg))
 

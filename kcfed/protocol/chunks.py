@@ -23,8 +23,9 @@ from __future__ import annotations
 import os
 import struct
 import threading
-from collections.abc import Hashable
+from collections.abc import Collection, Hashable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 from kcfed.errors import ProtocolError
 
@@ -34,6 +35,7 @@ __all__ = [
     "CHUNK_MAGIC",
     "MAX_CHUNK_BYTES",
     "Reassembler",
+    "chunk_order",
     "is_chunk",
     "should_chunk",
     "split",
@@ -81,6 +83,34 @@ def split(frame: bytes | bytearray | memoryview, chunk_bytes: int = CHUNK_BYTES,
 def is_chunk(data: bytes | bytearray | memoryview) -> bool:
     """Whether ``data`` is a chunk (by its magic)."""
     return len(data) >= CHUNK_HEADER_BYTES and bytes(data[:4]) == CHUNK_MAGIC
+
+
+_P = TypeVar("_P")
+
+
+def chunk_order(client_ids: Sequence[str], parts: Sequence[_P], routes: Mapping[str, str],
+                own_routers: Collection[str] = ()) -> Iterator[tuple[str, _P]]:
+    """The order of a chunked send of ``parts`` to ``client_ids``: ``(client, part)`` pairs.
+
+    Clients whose hellos named the same router (``routes``), other than a router the sender is
+    connected to itself, sit behind one site link: they get the frame one after another, so the
+    first of them can answer while the next still downloads. Each such group, and every other
+    client, takes its turn chunk by chunk, so all sites' links are busy at once.
+    """
+    groups: dict[str, list[str]] = {}
+    for cid in client_ids:
+        r = routes.get(cid, "")
+        groups.setdefault(f"r:{r}" if r and r not in own_routers else f"c:{cid}", []).append(cid)
+    streams: list[Iterator[tuple[str, _P]]] = [
+        iter([(cid, part) for cid in members for part in parts]) for members in groups.values()]
+    while streams:
+        going = []
+        for stream in streams:
+            item = next(stream, None)
+            if item is not None:
+                yield item
+                going.append(stream)
+        streams = going
 
 
 @dataclass

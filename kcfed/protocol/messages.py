@@ -210,7 +210,10 @@ class Hello(_Msg):
     ``lane`` and ``lane_token`` offer a same-host lane (:mod:`kcfed.protocol.lane`): the lane's
     id and the token its probe file holds (both empty: no lane). ``instance`` is the client
     process's random nonce (empty: not given, never refused as a duplicate). ``layout`` is what
-    one sample of the client's data is (``None``: not said, not checked)."""
+    one sample of the client's data is (``None``: not said, not checked). ``router`` is the zenoh
+    id of the router the client's session is connected to (empty: none, or not said): clients
+    behind one site router share its uplink, and the server sends them chunked tasks one after
+    another instead of side by side (:mod:`kcfed.protocol.chunks`)."""
 
     kind: Literal["hello"] = "hello"
     client_id: Id
@@ -219,6 +222,7 @@ class Hello(_Msg):
     software: str = Field(default="", max_length=128)
     lane: str = Field(default="", pattern=_LANE_ID)
     lane_token: str = Field(default="", pattern=r"^([0-9a-f]{32})?$")
+    router: str = Field(default="", pattern=r"^([0-9a-f]{1,32})?$")
     layout: DataLayout | None = None
 
 

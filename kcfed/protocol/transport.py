@@ -113,7 +113,7 @@ class ClientTransport(ABC):
 
     Abstract: :meth:`next_event`, :meth:`send_hello`, :meth:`send_reply`, :meth:`close`. The
     others have defaults for a transport without lanes and without key expressions:
-    :meth:`lane_offer` offers none, :meth:`reply_buffer` gives no buffer and
+    :meth:`hello_fields` says nothing, :meth:`reply_buffer` gives no buffer and
     :meth:`is_status_key` takes every key for the status key.
     """
 
@@ -134,9 +134,10 @@ class ClientTransport(ABC):
     def close(self) -> None:
         """Release what the transport declared; no event comes after."""
 
-    def lane_offer(self) -> dict[str, str]:
-        """The ``lane`` and ``lane_token`` fields of this client's hello. Default: empty (no
-        lane)."""
+    def hello_fields(self) -> dict[str, str]:
+        """The fields of this client's hello that the transport knows: ``lane`` and
+        ``lane_token`` (its same-host lane) and ``router`` (the router it reaches the server
+        through). Default: empty (no lane, no router)."""
         return {}
 
     def reply_buffer(self, nbytes: int) -> memoryview | None:

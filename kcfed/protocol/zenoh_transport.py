@@ -27,6 +27,7 @@ from kcfed.protocol.chunks import (
     CHUNK_HEADER_BYTES,
     MAX_CHUNK_BYTES,
     Reassembler,
+    chunk_order,
     is_chunk,
     should_chunk,
     split,
@@ -163,6 +164,7 @@ class ZenohServerTransport(ServerTransport):
         self._max = max_message_bytes
         self.chunk_bytes = int(chunk_bytes)
         self.chunks = Reassembler(max_message_bytes)
+        self.routes: dict[str, str] = {}  # client id -> the router its hello named
         self._claims = InstanceClaims()  # a refused duplicate's hello must not move the lane
         self._declared: list[Any] = []
         self._declared.append(
@@ -185,6 +187,7 @@ class ZenohServerTransport(ServerTransport):
         else:  # gone: its next hello, if it comes back, says again which lane it has
             self._claims.left(cid)
             self.chunks.forget(self.keys.reply(cid))
+            self.routes.pop(cid, None)
             if self._lanes is not None:
                 self._lanes.expected.pop(cid, None)
         self.inbox.put(Event(kind, cid, key=str(sample.key_expr)))
@@ -194,12 +197,19 @@ class ZenohServerTransport(ServerTransport):
                       lanes=self._lanes, seen=self._seen, chunks=self.chunks)
 
     def _seen(self, cid: str | None, msg: Any) -> None:
-        # a hello on a client's own key offering a lane: read its probe (same tmpfs and user?)
-        if self._lanes is None or cid is None or not isinstance(msg, Hello):
+        if cid is None or not isinstance(msg, Hello):
             return
         if msg.client_id == cid and not self._claims.claim(cid, msg.instance):
             return  # another process with a connected id: the engine refuses it
-        if msg.client_id == cid and msg.lane and check_probe(msg.lane, msg.lane_token):
+        ours = msg.client_id == cid
+        if ours and msg.router:
+            self.routes[cid] = msg.router
+        else:
+            self.routes.pop(cid, None)
+        # a hello on a client's own key offering a lane: read its probe (same tmpfs and user?)
+        if self._lanes is None:
+            return
+        if ours and msg.lane and check_probe(msg.lane, msg.lane_token):
             self._lanes.expected[cid] = msg.lane
         else:
             self._lanes.expected.pop(cid, None)
@@ -268,11 +278,11 @@ class ZenohServerTransport(ServerTransport):
             self._put(cid, payload)
 
     def _put_chunks(self, client_ids: Sequence[str], parts: Sequence[Any]) -> None:
-        """Chunk 0 to every client, then chunk 1, and so on (:mod:`kcfed.protocol.chunks`):
-        a router forwarding them feeds every site's link at once."""
-        for part in parts:
-            for cid in client_ids:
-                self._put(cid, part)
+        """Chunked sends in :func:`chunk_order` (:mod:`kcfed.protocol.chunks`)."""
+        info = self._session.info  # a client connected to this session itself is on its own link
+        own = {str(info.zid())} | {str(z) for z in info.routers_zid()}
+        for cid, part in chunk_order(client_ids, parts, self.routes, own):
+            self._put(cid, part)
 
     def publish_status(self, frame: bytes | bytearray) -> None:
         self._session.put(self.keys.status, frame,
@@ -303,6 +313,7 @@ class ZenohClientTransport(ClientTransport):
     ) -> None:
         self.keys = keys
         self.client_id = client_id
+        self._session = session
         self.chunk_bytes = int(chunk_bytes)
         self.chunks = Reassembler(max_message_bytes)
         self.shm = shared_payloads() if shm else ShmPayloads(False)
@@ -336,10 +347,12 @@ class ZenohClientTransport(ClientTransport):
             else:
                 self._lanes.expected.pop(None, None)
 
-    def lane_offer(self) -> dict[str, str]:
-        if self.lane is None:
-            return {}
-        return {"lane": self.lane.id, "lane_token": self.lane.token}
+    def hello_fields(self) -> dict[str, str]:
+        fields = {} if self.lane is None else {"lane": self.lane.id, "lane_token": self.lane.token}
+        routers = [str(z) for z in self._session.info.routers_zid()]
+        if len(routers) == 1:  # a client session behind one router (peers may have several)
+            fields["router"] = routers[0]
+        return fields
 
     def reply_buffer(self, nbytes: int) -> memoryview | None:
         """A lane slot, if the server reads this client's lane and the reply is large;
