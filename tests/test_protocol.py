@@ -174,8 +174,8 @@ def _task_head(**over: typing.Any) -> dict[str, typing.Any]:
         (_frame([1, 2, 3]), DecodeError, "not_msgpack"),
         (_frame({"kind": "bogus", "protocol": 1}), ValidationError, "unknown_kind"),
         (_frame({"protocol": 1}), ValidationError, "unknown_kind"),
-        (_frame({**_task_head(), "protocol": 6}), VersionError, "version"),  # an older peer
-        (_frame({**_task_head(), "protocol": 8}), VersionError, "version"),
+        (_frame({**_task_head(), "protocol": 7}), VersionError, "version"),  # an older peer
+        (_frame({**_task_head(), "protocol": 9}), VersionError, "version"),
         (_frame({k: v for k, v in _task_head().items() if k != "protocol"}), VersionError,
          "version"),
         (_frame({**_task_head(), "extra_field": 1}), ValidationError, "invalid_fields"),
@@ -264,12 +264,16 @@ def _array_fields(model: type[BaseModel], path: str = "") -> set[str]:
 
 def test_the_wire_has_no_place_for_recordings() -> None:
     # Exactly these kinds exist...
-    assert set(MESSAGE_TYPES) == {"hello", "welcome", "task", "reply", "error", "status"}
+    assert set(MESSAGE_TYPES) == {"hello", "welcome", "task", "reply", "error", "status",
+                                  "secagg_keyring", "secagg_shares", "secagg_forward",
+                                  "secagg_masked", "secagg_unmask", "secagg_reveal"}
     # ...arrays can only travel as a task's models or a reply's model results...
     holders = set()
     for cls in MESSAGE_TYPES.values():
         holders |= {f"{cls.__name__}.{p}" for p in _array_fields(cls)}
-    assert holders == {"Task.models", "Reply.results.arrays", "Reply.results.indices"}
+    # (a secure aggregation's masked vector: uniformly random without the other clients' masks)
+    assert holders == {"Task.models", "Reply.results.arrays", "Reply.results.indices",
+                       "SecAggMasked.masked"}
     # ...and no field is named for raw data.
     banned = {"data", "recording", "recordings", "samples", "runs", "signal", "x", "images"}
     for cls in [*MESSAGE_TYPES.values(), ModelResult]:

@@ -1,5 +1,6 @@
-"""The wire messages of secure aggregation (kcfed.protocol.secagg_messages): a whole aggregation
-with every message encoded and decoded, round trips, and the refusal of bad frames."""
+"""The wire messages of secure aggregation (kcfed.protocol.secagg_messages, kinds of the main
+union): a whole aggregation with every message encoded and decoded, round trips, and the refusal
+of bad frames."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from kcfed.errors import ValidationError, VersionError
 from kcfed.privacy import secagg as sa
 from kcfed.privacy import secagg_crypto as sc
 from kcfed.protocol.codec import decode, encode
-from kcfed.protocol.messages import Hello
+from kcfed.protocol.messages import MESSAGE_TYPES, ModelResult, Reply, Task
 from kcfed.protocol.secagg_messages import (
     KEY_BYTES,
     SEALED_SHARE_BYTES,
@@ -24,10 +25,9 @@ from kcfed.protocol.secagg_messages import (
     SecAggKeys,
     SecAggMasked,
     SecAggReveal,
-    SecAggSetup,
+    SecAggSettings,
     SecAggShares,
     SecAggUnmask,
-    decode_secagg,
 )
 
 IDS = [f"c{i}" for i in range(6)]
@@ -37,7 +37,7 @@ S = "fed/round-1/cluster-0"
 
 def wire(msg):
     """``msg`` through the codec, as the engine would carry it."""
-    out = decode_secagg(encode(msg))
+    out = decode(encode(msg))
     assert out.kind == msg.kind
     return out
 
@@ -54,11 +54,13 @@ def test_sizes_are_the_state_machines() -> None:
 
 
 def test_a_whole_aggregation_over_the_codec_gives_the_sum() -> None:
-    setup = SecAggSetup(client_id="c0", server_round=1, session=S, shapes=SHAPES, threshold=3,
-                        clip=0.5, bits=16, mod_bits=32)
-    got = wire(setup)
-    cfg = sa.SecAggConfig(**{k: v for k, v in got.model_dump().items()
-                             if k in {f.name for f in dataclasses.fields(sa.SecAggConfig)}})
+    settings = SecAggSettings(session=S, threshold=3, clip=0.5, bits=16, mod_bits=32)
+    task = wire(Task(task_id="t", server_round=1, op="fit", timeout_s=9, secagg=settings))
+    got = task.secagg
+    assert got == settings
+    cfg = sa.SecAggConfig(shapes=SHAPES, **{
+        k: v for k, v in got.model_dump().items()
+        if k in {f.name for f in dataclasses.fields(sa.SecAggConfig)}})
     assert cfg == sa.SecAggConfig(S, SHAPES, 3, 0.5, 16, 32)
     rng = np.random.default_rng(0)
     data = {u: {n: rng.normal(0, 0.1, s).astype(np.float32) for n, s in SHAPES} for u in IDS}
@@ -66,8 +68,12 @@ def test_a_whole_aggregation_over_the_codec_gives_the_sum() -> None:
     clients = {u: sa.SecAggClient(u, cfg) for u in IDS}
     for c in clients.values():
         a = c.advertise()
-        m = wire(SecAggKeys(session=S, **dataclasses.asdict(a)))
-        server.receive_keys(sa.AdvertiseKeys(**fields(m, sa.AdvertiseKeys)))
+        keys = SecAggKeys(**{k: v for k, v in dataclasses.asdict(a).items() if k != "client_id"})
+        reply = wire(Reply(task_id="t", server_round=1, client_id=a.client_id, op="fit",
+                           results={"m": ModelResult(num_examples=3)}, secagg_keys=keys))
+        assert reply.secagg_keys is not None
+        server.receive_keys(sa.AdvertiseKeys(client_id=reply.client_id,
+                                             **reply.secagg_keys.model_dump()))
     for u, ring in server.key_rings().items():
         m = wire(SecAggKeyRing(client_id=u, session=S, members=ring.members, keys=ring.keys))
         out = clients[u].share_keys(sa.KeyRing(**fields(m, sa.KeyRing)))
@@ -75,7 +81,7 @@ def test_a_whole_aggregation_over_the_codec_gives_the_sum() -> None:
         server.receive_shares(sa.EncryptedShares(**fields(m2, sa.EncryptedShares)))
     dropped = IDS[-1]
     for u, fw in server.forwarded_shares().items():
-        m = wire(SecAggForward(client_id=u, session=S, shares=fw.shares))
+        m = wire(SecAggForward(client_id=u, session=S, shares=fw.shares, scale=0.25))
         out = clients[u].masked_input(sa.ForwardedShares(**fields(m, sa.ForwardedShares)), data[u])
         if u == dropped:
             continue
@@ -101,8 +107,6 @@ def _key(i: int) -> bytes:
 
 
 GOOD = {
-    "keys": SecAggKeys(client_id="c1", session=S, enc_key=_key(1), mask_key=_key(2),
-                       self_mask_commit=_key(3)),
     "ring": SecAggKeyRing(client_id="c1", session=S, members=("c1", "c2"),
                           keys={"c2": (_key(4), _key(5))}),
     "masked": SecAggMasked(client_id="c1", session=S, masked=np.arange(7, dtype="<u8"),
@@ -115,7 +119,7 @@ GOOD = {
 @pytest.mark.parametrize("name", sorted(GOOD))
 def test_round_trips(name) -> None:
     msg = GOOD[name]
-    out = decode_secagg(encode(msg))
+    out = decode(encode(msg))
     if name == "masked":
         np.testing.assert_array_equal(out.masked, msg.masked)
         assert out.model_copy(update={"masked": msg.masked}).complaints == msg.complaints
@@ -135,11 +139,9 @@ def _frame(msg, **change) -> bytes:
 
 
 @pytest.mark.parametrize(("name", "change", "where"), [
-    ("keys", {"enc_key": b"short"}, "enc_key"),
-    ("keys", {"mask_key": "a" * 32}, "mask_key"),  # a string is not bytes
-    ("keys", {"client_id": "a/b"}, "client_id"),
-    ("keys", {"extra": 1}, "extra"),
-    ("keys", {"session": ""}, "session"),
+    ("ring", {"client_id": "a/b"}, "client_id"),
+    ("ring", {"extra": 1}, "extra"),
+    ("ring", {"session": ""}, "session"),
     ("ring", {"members": ["c1", "c1"]}, "repeat"),
     ("ring", {"keys": {"c2": [b"x" * 32]}}, "keys"),
     ("reveal", {"self_mask_shares": {"c2": bytes(65)}}, "self_mask_shares"),
@@ -147,38 +149,40 @@ def _frame(msg, **change) -> bytes:
 ])
 def test_bad_fields_are_refused(name, change, where) -> None:
     with pytest.raises(ValidationError, match=where) as e:
-        decode_secagg(_frame(GOOD[name], **change))
+        decode(_frame(GOOD[name], **change))
     assert e.value.reason == "invalid_fields"
 
 
 @pytest.mark.parametrize("masked", [np.arange(6, dtype="<f4"), np.zeros((2, 3), "<u4"),
                                     np.arange(4, dtype="<i8")])
 def test_a_masked_vector_of_another_kind_is_refused(masked) -> None:
-    msg = SecAggMasked.model_construct(kind="secagg_masked", protocol=6, client_id="c1",
+    msg = SecAggMasked.model_construct(kind="secagg_masked", protocol=8, client_id="c1",
                                        session=S, masked=masked, complaints=())
     with pytest.raises(ValidationError, match="masked") as e:
-        decode_secagg(encode(msg))
+        decode(encode(msg))
     assert e.value.reason == "invalid_fields"
 
 
-def test_kinds_stay_apart_and_versions_are_checked() -> None:
-    with pytest.raises(ValidationError) as e:
-        decode_secagg(encode(Hello(client_id="c1")))
-    assert e.value.reason == "unknown_kind"
-    with pytest.raises(ValidationError) as e:
-        decode(encode(GOOD["keys"]))  # not a kind of the main protocol (yet)
-    assert e.value.reason == "unknown_kind"
+def test_keys_are_checked() -> None:
+    good = dict(enc_key=_key(1), mask_key=_key(2), self_mask_commit=_key(3))
+    SecAggKeys(**good)
+    for bad in ({"enc_key": b"short"}, {"mask_key": "a" * 32}, {"extra": 1}):
+        with pytest.raises(ValueError):
+            SecAggKeys.model_validate({**good, **bad})
+
+
+def test_kinds_are_in_the_main_union_and_versions_are_checked() -> None:
+    assert set(SECAGG_MESSAGE_TYPES) <= set(MESSAGE_TYPES)
     with pytest.raises(VersionError):
-        decode_secagg(_frame(GOOD["keys"], protocol=5))
+        decode(_frame(GOOD["ring"], protocol=7))
     assert set(SECAGG_MESSAGE_TYPES) == {c.model_fields["kind"].default
                                          for c in SECAGG_MESSAGE_TYPES.values()}
 
 
-def test_setup_is_checked() -> None:
-    good = dict(client_id="c0", server_round=0, session=S, shapes=SHAPES, threshold=3, clip=1.0,
-                bits=16, mod_bits=32)
-    SecAggSetup(**good)
-    for bad in ({"shapes": ()}, {"shapes": (("w", (2,)), ("w", (3,)))}, {"clip": float("nan")},
-                {"threshold": 1}, {"bits": 0}, {"mod_bits": 65}, {"shapes": (("w", (-1,)),)}):
+def test_settings_are_checked() -> None:
+    good = dict(session=S, threshold=3, clip=1.0, bits=16, mod_bits=32)
+    SecAggSettings(**good)
+    for bad in ({"session": ""}, {"clip": float("nan")}, {"threshold": 1}, {"bits": 0},
+                {"mod_bits": 65}, {"neighbours": 1}):
         with pytest.raises(ValueError):
-            SecAggSetup(**{**good, **bad})
+            SecAggSettings(**{**good, **bad})

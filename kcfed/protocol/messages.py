@@ -1,6 +1,7 @@
 """Every message kcfed puts on the wire, as frozen pydantic v2 models.
 
-There are exactly six kinds, one discriminated union (:data:`Message`):
+There are exactly twelve kinds, one discriminated union (:data:`Message`): the six below and
+the six ``secagg_*`` kinds of secure aggregation (:mod:`kcfed.protocol.secagg_messages`).
 
 ======== ================ =================================================================
 kind     direction        purpose
@@ -53,93 +54,45 @@ results say it in ``compression`` and carry each float delta in its form, with i
 **Chunks** (protocol 7): a frame larger than two chunks that goes through zenoh (not by lane)
 travels as chunks, the server's to several clients round-robin (:mod:`kcfed.protocol.chunks`);
 the messages themselves are unchanged.
+
+**Secure aggregation** (protocol 8): a fit task of a secure federation names its aggregation
+(``Task.secagg``); its reply carries metrics, ``num_examples`` and the client's stage-0 keys
+(``Reply.secagg_keys``) but no arrays, and the ``secagg_*`` kinds carry stages 1-3, the
+server's on the client's task key, the client's on its reply key.
 """
 
 from __future__ import annotations
 
 import math
-import re
-from typing import Annotated, Any, Final, Literal
+from typing import Annotated, Final, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-PROTOCOL_VERSION: Final = 7
-"""The protocol version this build speaks; a message with another one is refused. 2 added
-held replies (``Task.hold_reply``, ``Task.upload``, ``Reply.status="held"``,
-``Reply.held_bytes``); 3 added same-host lanes (``Hello.lane``, ``Hello.lane_token``,
-``Welcome.lane``; :mod:`kcfed.protocol.lane`); 4 added client instances (``Hello.instance``,
-``Welcome.instance``, ``ErrorMsg.instance``, the ``duplicate_id`` refusal); 5 added data
-layouts (``Hello.layout``, the ``layout`` refusal); 6 added update compression
-(``Task.compress``, ``ModelResult.compression``, ``ModelResult.scales``,
-``ModelResult.indices``; :mod:`kcfed.protocol.compress`)."""
-
-ALLOWED_DTYPES = frozenset(
-    {"<f2", "<f4", "<f8", "<i1", "<i2", "<i4", "<i8", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"}
+from kcfed.protocol.fields import (
+    ALLOWED_DTYPES,
+    MAX_DIMS,
+    MAX_NAME_LEN,
+    PROTOCOL_VERSION,
+    ArrayDict,
+    Id,
+    OpName,
+    Scalar,
+    ScalarDict,
+    _check_names,
+    _Msg,
+    check_id,
 )
-"""Array dtypes accepted on the wire (little-endian numeric and bool; never object/structured)."""
-
-MAX_NAME_LEN = 256
-MAX_DIMS = 8
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
-
-Scalar = bool | int | float | str
-OpName = Literal["fit", "evaluate", "get_parameters"]
-
-
-def check_id(value: str) -> str:
-    """A client id or federation name: 1–64 of ``[A-Za-z0-9_.-]``, starting alphanumeric.
-
-    Ids become key-expression chunks, so ``/``, ``*``, ``$``, ``?`` and ``#`` are never allowed.
-    """
-    if not isinstance(value, str) or not _ID_RE.match(value):
-        raise ValueError(
-            f"invalid id {value!r}: use 1-64 characters of A-Z a-z 0-9 _ . - starting with a"
-            " letter or digit"
-        )
-    return value
-
-
-def _check_array(value: Any) -> np.ndarray:
-    if not isinstance(value, np.ndarray):
-        raise ValueError(f"expected a numpy array, got {type(value).__name__}")
-    if value.dtype.str not in ALLOWED_DTYPES:
-        raise ValueError(f"dtype {value.dtype.str} is not allowed on the wire")
-    if value.ndim > MAX_DIMS:
-        raise ValueError(f"array has {value.ndim} dimensions, at most {MAX_DIMS} allowed")
-    return value
-
-
-def _check_names(value: dict[str, Any]) -> dict[str, Any]:
-    for name in value:
-        if not name or len(name) > MAX_NAME_LEN:
-            raise ValueError(f"array or model name must be 1-{MAX_NAME_LEN} characters")
-    return value
-
-
-def _check_scalars(value: dict[str, Any]) -> dict[str, Any]:
-    for k, v in value.items():
-        if not k or len(k) > MAX_NAME_LEN:
-            raise ValueError(f"key {k!r}: keys must be 1-{MAX_NAME_LEN} characters")
-        if isinstance(v, float) and not math.isfinite(v):
-            raise ValueError(f"value of {k!r} is not finite")
-        if isinstance(v, str) and len(v) > 4096:
-            raise ValueError(f"value of {k!r} is longer than 4096 characters")
-    return value
-
-
-NDArray = Annotated[Any, BeforeValidator(_check_array)]
-ArrayDict = Annotated[dict[str, NDArray], AfterValidator(_check_names)]
-ScalarDict = Annotated[dict[str, Scalar], AfterValidator(_check_scalars)]
-Id = Annotated[str, AfterValidator(check_id)]
-
-
-class _Msg(BaseModel):
-    model_config = ConfigDict(
-        frozen=True, extra="forbid", arbitrary_types_allowed=True, strict=False
-    )
-    protocol: Literal[7] = PROTOCOL_VERSION
-
+from kcfed.protocol.secagg_messages import (
+    SecAggForward,
+    SecAggKeyRing,
+    SecAggKeys,
+    SecAggMasked,
+    SecAggReveal,
+    SecAggSettings,
+    SecAggShares,
+    SecAggUnmask,
+)
 
 _LANE_ID = r"^(kcfed-lane-\d{1,10}-[0-9a-f]{16})?$"
 _INSTANCE = r"^([0-9a-f]{8,32})?$"
@@ -255,6 +208,7 @@ class Task(_Msg):
     hold_reply: bool = False
     upload: bool = False
     compress: str = Field(default="", max_length=64)
+    secagg: SecAggSettings | None = None
 
 
 def _check_scales(value: dict[str, float]) -> dict[str, float]:
@@ -295,6 +249,7 @@ class Reply(_Msg):
     error: str = Field(default="", max_length=4096)
     duration_s: float = Field(default=0.0, ge=0)
     held_bytes: int = Field(default=0, ge=0)
+    secagg_keys: SecAggKeys | None = None
 
 
 class ErrorMsg(_Msg):
@@ -378,7 +333,9 @@ class InstanceClaims:
         return True
 
 
-Message = Annotated[Hello | Welcome | Task | Reply | ErrorMsg | Status, Field(discriminator="kind")]
+Message = Annotated[
+    Hello | Welcome | Task | Reply | ErrorMsg | Status | SecAggKeyRing | SecAggShares
+    | SecAggForward | SecAggMasked | SecAggUnmask | SecAggReveal, Field(discriminator="kind")]
 MESSAGE_TYPES: dict[str, type[_Msg]] = {
     "hello": Hello,
     "welcome": Welcome,
@@ -386,6 +343,12 @@ MESSAGE_TYPES: dict[str, type[_Msg]] = {
     "reply": Reply,
     "error": ErrorMsg,
     "status": Status,
+    "secagg_keyring": SecAggKeyRing,
+    "secagg_shares": SecAggShares,
+    "secagg_forward": SecAggForward,
+    "secagg_masked": SecAggMasked,
+    "secagg_unmask": SecAggUnmask,
+    "secagg_reveal": SecAggReveal,
 }
 
 __all__ = [
@@ -393,6 +356,8 @@ __all__ = [
     "DUPLICATE_ID",
     "KCFED_LAYOUT",
     "LAYOUT_MISMATCH",
+    "MAX_DIMS",
+    "MAX_NAME_LEN",
     "MESSAGE_TYPES",
     "PROTOCOL_VERSION",
     "DataLayout",
@@ -404,6 +369,14 @@ __all__ = [
     "OpName",
     "Reply",
     "Scalar",
+    "SecAggForward",
+    "SecAggKeyRing",
+    "SecAggKeys",
+    "SecAggMasked",
+    "SecAggReveal",
+    "SecAggSettings",
+    "SecAggShares",
+    "SecAggUnmask",
     "Status",
     "Task",
     "Welcome",

@@ -1,21 +1,20 @@
-"""The wire messages of secure aggregation (:mod:`kcfed.privacy.secagg`), as frozen pydantic
-models validated like the others of :mod:`kcfed.protocol.messages`.
+"""The wire messages of secure aggregation (:mod:`kcfed.privacy.secagg`), kinds of the main
+:data:`~kcfed.protocol.messages.Message` union since protocol 8, validated like the others.
 
-They are a union of their own (:data:`SecAggMessage`, :data:`SECAGG_MESSAGE_TYPES`), decoded
-with :func:`decode_secagg`; they are not kinds of the main :data:`~kcfed.protocol.messages.Message`
-union, and the server and client do not send them yet. Every message names its aggregation
-(``session``, the :class:`~kcfed.privacy.secagg.SecAggConfig`'s) and the client it is from or for.
-Field names are those of the state machines' message classes, so
-``AdvertiseKeys(**msg.model_dump(include={...}))`` converts one into the other.
+A fit task of a secure federation carries its aggregation's settings (:class:`SecAggSettings`,
+``Task.secagg``); the fit reply carries the client's stage-0 keys (:class:`SecAggKeys`,
+``Reply.secagg_keys``) and no arrays. The other stages are messages of their own, each naming
+its aggregation (``session``) and the client it is from or for; the server's go on the client's
+task key, the client's on its reply key (:mod:`kcfed.server.secure`, :mod:`kcfed.client.secure`).
+Field names are those of the state machines' message classes.
 
 ======================== ================ ===================================================
 kind                     direction        purpose
 ======================== ================ ===================================================
-secagg_setup             server → client  stage 0: the aggregation's parameters
-secagg_keys              client → server  stage 0: two X25519 public keys, commitment to ``b_u``
 secagg_keyring           server → client  stage 1: the members, the neighbours' public keys
 secagg_shares            client → server  stage 1: one sealed share pair per neighbour
-secagg_forward           server → client  stage 2: the sealed share pairs addressed to it
+secagg_forward           server → client  stage 2: the sealed share pairs addressed to it and
+                                          the weight scale ``s = 1 / sum n``
 secagg_masked            client → server  stage 2: the masked vector, the complaints
 secagg_unmask            server → client  stage 3: who is alive, who dropped
 secagg_reveal            client → server  stage 3: its shares of the alive's ``b``, the dropped's
@@ -28,13 +27,12 @@ sealed share pair 160 (``tests/test_secagg_messages.py`` checks they are the sta
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Final, Literal
+from typing import Annotated, Final, Literal
 
 import numpy as np
-from pydantic import AfterValidator, Field, Strict
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict
 
-from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES, decode
-from kcfed.protocol.messages import MAX_DIMS, MAX_NAME_LEN, Id, NDArray, _Msg
+from kcfed.protocol.fields import Id, NDArray, _Msg
 
 __all__ = [
     "KEY_BYTES",
@@ -46,12 +44,10 @@ __all__ = [
     "SecAggKeyRing",
     "SecAggKeys",
     "SecAggMasked",
-    "SecAggMessage",
     "SecAggReveal",
-    "SecAggSetup",
+    "SecAggSettings",
     "SecAggShares",
     "SecAggUnmask",
-    "decode_secagg",
 ]
 
 KEY_BYTES: Final = 32
@@ -75,36 +71,21 @@ Ids = Annotated[tuple[Id, ...], Field(max_length=MAX_MEMBERS), AfterValidator(_u
 Session = Annotated[str, Field(min_length=1, max_length=256)]
 
 
-def _check_shapes(value: tuple[tuple[str, tuple[int, ...]], ...]
-                  ) -> tuple[tuple[str, tuple[int, ...]], ...]:
-    names = [n for n, _ in value]
-    if not names or len(set(names)) != len(names):
-        raise ValueError("shapes must name at least one array, each once")
-    for name, shape in value:
-        if not 1 <= len(name) <= MAX_NAME_LEN or len(shape) > MAX_DIMS:
-            raise ValueError(f"array {name[:40]!r}: name of 1-{MAX_NAME_LEN} characters, at most"
-                             f" {MAX_DIMS} dimensions")
-        if any(d < 0 for d in shape):
-            raise ValueError(f"array {name[:40]!r}: negative dimension")
-    return value
-
-
 def _check_masked(value: np.ndarray) -> np.ndarray:
     if value.ndim != 1 or value.dtype.str not in ("<u4", "<u8"):
         raise ValueError("a masked vector is one-dimensional, of <u4 or <u8")
     return value
 
 
-class SecAggSetup(_Msg):
-    """Stage 0, to each candidate: the :class:`~kcfed.privacy.secagg.SecAggConfig`."""
+class SecAggSettings(BaseModel):
+    """The aggregation a fit task belongs to (``Task.secagg``): its name and the
+    :class:`~kcfed.privacy.secagg.SecAggConfig` fields but the shapes, which are the task's
+    arrays in name order. With ``contribute=False`` the client sends metrics and no delta (a
+    client outside every group, e.g. KCFed's Tag=0) and takes no part in the aggregation."""
 
-    kind: Literal["secagg_setup"] = "secagg_setup"
-    client_id: Id
-    server_round: int = Field(ge=0)
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=False)
     session: Session
-    shapes: Annotated[tuple[tuple[Annotated[str, Field(max_length=MAX_NAME_LEN)],
-                                  tuple[Annotated[int, Field(ge=0)], ...]], ...],
-                      Field(min_length=1, max_length=4096), AfterValidator(_check_shapes)]
+    contribute: bool = True
     threshold: int = Field(ge=2, le=MAX_MEMBERS)
     clip: float = Field(gt=0, allow_inf_nan=False)
     bits: int = Field(ge=1, le=48)
@@ -113,12 +94,10 @@ class SecAggSetup(_Msg):
     stochastic: bool = False
 
 
-class SecAggKeys(_Msg):
-    """Stage 0 answer (``AdvertiseKeys``)."""
+class SecAggKeys(BaseModel):
+    """Stage 0 answer (``AdvertiseKeys``), inside the fit reply (``Reply.secagg_keys``)."""
 
-    kind: Literal["secagg_keys"] = "secagg_keys"
-    client_id: Id
-    session: Session
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=False)
     enc_key: Key
     mask_key: Key
     self_mask_commit: Key
@@ -150,6 +129,8 @@ class SecAggForward(_Msg):
     client_id: Id
     session: Session
     shares: Annotated[dict[Id, Sealed], Field(max_length=MAX_MEMBERS)]
+    scale: float = Field(gt=0, le=1, allow_inf_nan=False)
+    """``1 / sum n`` over the clients still in at stage 2: each masks ``scale * n_i * delta_i``."""
 
 
 class SecAggMasked(_Msg):
@@ -182,12 +163,7 @@ class SecAggReveal(_Msg):
     mask_key_shares: Annotated[dict[Id, Share], Field(max_length=MAX_MEMBERS)]
 
 
-SecAggMessage = Annotated[
-    SecAggSetup | SecAggKeys | SecAggKeyRing | SecAggShares | SecAggForward | SecAggMasked
-    | SecAggUnmask | SecAggReveal, Field(discriminator="kind")]
 SECAGG_MESSAGE_TYPES: dict[str, type[_Msg]] = {
-    "secagg_setup": SecAggSetup,
-    "secagg_keys": SecAggKeys,
     "secagg_keyring": SecAggKeyRing,
     "secagg_shares": SecAggShares,
     "secagg_forward": SecAggForward,
@@ -195,10 +171,4 @@ SECAGG_MESSAGE_TYPES: dict[str, type[_Msg]] = {
     "secagg_unmask": SecAggUnmask,
     "secagg_reveal": SecAggReveal,
 }
-
-
-def decode_secagg(data: bytes | bytearray | memoryview, *,
-                  max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> Any:
-    """Decode and validate one secure-aggregation frame (:func:`~kcfed.protocol.codec.decode`'s
-    errors and reason codes; another kind is ``unknown_kind``)."""
-    return decode(data, max_bytes=max_bytes, types=SECAGG_MESSAGE_TYPES)
+"""The secure-aggregation kinds of the main union."""
