@@ -36,6 +36,7 @@ import numpy as np
 
 from kcfed import __version__
 from kcfed.client.api import check_evaluate_return, check_fit_return, check_parameters
+from kcfed.client.secure import SecureRefusedError, SecureRounds
 from kcfed.errors import KcfedError, TransportError
 from kcfed.protocol.codec import encode, encode_reserved
 from kcfed.protocol.compress import (
@@ -52,6 +53,9 @@ from kcfed.protocol.messages import (
     Hello,
     ModelResult,
     Reply,
+    SecAggForward,
+    SecAggKeyRing,
+    SecAggUnmask,
     Status,
     Task,
     Welcome,
@@ -362,6 +366,7 @@ class ClientLoop:
         self._server: str | None = None
         self._warn = RateLimitedWarnings(log)
         self.held = HeldReplies()
+        self.secure = SecureRounds(client_id)
 
     def _reject(self, reason: str, msg: str, *args: Any) -> None:
         self.rejections[reason] += 1
@@ -456,11 +461,27 @@ class ClientLoop:
                              msg.task_id)
                 return False
             log.info("round %d: %s%s", msg.server_round, msg.op,
-                     " (upload)" if msg.upload else " (hold)" if msg.hold_reply else "")
-            self.transport.send_reply(self.held.answer(self.client, msg, self.client_id,
-                                                       self.transport.reply_buffer))
+                     " (upload)" if msg.upload else " (secure)" if msg.secagg
+                     else " (hold)" if msg.hold_reply else "")
+            if msg.secagg is not None and msg.op == "fit" and not msg.upload:
+                # the delta stays here; the reply says metrics, num_examples and the keys
+                reply = handle_task(self.client, msg, self.client_id, self.held.feedback)
+                self.transport.send_reply(encode(self.secure.fit(msg, reply)))
+            else:
+                self.transport.send_reply(self.held.answer(self.client, msg, self.client_id,
+                                                           self.transport.reply_buffer))
             if not msg.upload:
                 self.tasks_done += 1
+        elif isinstance(msg, SecAggKeyRing | SecAggForward | SecAggUnmask):
+            if self._server is None:
+                self._reject("not_welcomed", "dropping %s: not welcomed yet", msg.kind)
+                return False
+            try:
+                answer = self.secure.handle(msg)
+            except SecureRefusedError as exc:
+                self._reject(exc.reason, "secure aggregation %s: %s", msg.session, exc)
+                return False
+            self.transport.send_reply(encode(answer))
         elif isinstance(msg, ErrorMsg) and msg.code in (DUPLICATE_ID, LAYOUT_MISMATCH):
             if msg.client_id == self.client_id and msg.instance == self.instance:
                 raise RefusedError(

@@ -3,7 +3,8 @@
 Every reply is checked against the instruction it answers (:func:`check_reply`: operation, model
 and array names, dtypes, shapes, finite values, ``num_examples > 0``); one that fails a check is
 a :class:`~kcfed.server.strategy.base.Failure` of that client for the round, with the check's
-reason. A message that cannot be tied to a pending task is *rejected* instead (counted by
+reason (a secure fit, :mod:`kcfed.server.secure`: metrics and the stage-0 keys, no arrays). A
+message that cannot be tied to a pending task is *rejected* instead (counted by
 reason and otherwise ignored): :meth:`Tasks.untied` says why (a second answer is a
 ``duplicate``; a reply to a task that already failed (its deadline passed, its client's
 liveliness token went away) or closed is ``stale``; any other ``unknown_task``). The first
@@ -18,7 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from kcfed.protocol.compress import NONE, Codec, check_result, split
-from kcfed.protocol.messages import Reply, all_finite
+from kcfed.protocol.messages import Reply, SecAggSettings, all_finite
 
 __all__ = ["KEEP_EXCHANGES", "MAX_CLOSED_TASKS", "Pending", "Tasks", "check_reply"]
 
@@ -41,6 +42,7 @@ class Pending:
     server_round: int
     sent: Sent
     codec: Codec = NONE  # a fit's deltas come compressed with it
+    secagg: SecAggSettings | None = None  # a secure fit: metrics, keys if a member, no arrays
 
 
 def check_reply(
@@ -58,6 +60,8 @@ def check_reply(
         return "wrong_op", f"reply is for {msg.op}, task was {p.op}"
     if p.op in ("fit", "evaluate") and set(msg.results) != set(p.sent):
         return "models", f"results for {sorted(msg.results)}, task sent {sorted(p.sent)}"
+    if p.op == "fit" and p.secagg is not None:
+        return _check_secure(msg, p.secagg)
     if p.op == "get_parameters" and not msg.results:
         return "models", "no parameters returned"
     for model, r in msg.results.items():
@@ -93,6 +97,20 @@ def check_reply(
                 return "nonfinite", f"{model}/{name} has NaN or Inf values"
     if checked and nonfinite is not None:
         return "nonfinite", f"{nonfinite} has NaN or Inf values"
+    return None
+
+
+def _check_secure(msg: Reply, secagg: SecAggSettings) -> tuple[str, str] | None:
+    """A secure fit's reply: ``num_examples`` and metrics, no arrays; the keys iff a member."""
+    for model, r in msg.results.items():
+        if r.arrays or r.indices or r.scales or r.arrays_kind != "none":
+            return "secagg_arrays", f"{model}: a secure fit's reply carries no arrays"
+        if r.num_examples <= 0:
+            return "num_examples", f"{model}: num_examples must be > 0, got {r.num_examples}"
+    if secagg.contribute and msg.secagg_keys is None:
+        return "secagg_keys", "a secure fit's reply carries no stage-0 keys"
+    if not secagg.contribute and msg.secagg_keys is not None:
+        return "secagg_keys", "keys from a client outside the aggregation"
     return None
 
 

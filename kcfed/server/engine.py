@@ -32,7 +32,7 @@ import dataclasses
 import logging
 import time
 import uuid
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -48,6 +48,10 @@ from kcfed.protocol.messages import (
     ErrorMsg,
     Hello,
     Reply,
+    SecAggMasked,
+    SecAggReveal,
+    SecAggSettings,
+    SecAggShares,
     Status,
     Task,
     Welcome,
@@ -66,6 +70,7 @@ from kcfed.server.records import (
     clean,
     per_client,
 )
+from kcfed.server.secure import SecureSettings, SecureStep, check_secure
 from kcfed.server.state import ServerState, normal_args
 from kcfed.server.strategy.base import Arrays, ClientRes, Failure, Strategy, TaskIns
 
@@ -98,7 +103,8 @@ class BaseModelStore(Protocol):
     def add(self, name: str, arrays: Arrays, meta: dict[str, Any]) -> str: ...
 
 
-_KEY_OF: dict[type, str] = {Hello: "hello", Reply: "reply", ErrorMsg: "reply"}
+_KEY_OF: dict[type, str] = {Hello: "hello", Reply: "reply", ErrorMsg: "reply",
+                            SecAggShares: "reply", SecAggMasked: "reply", SecAggReveal: "reply"}
 """The key kind (``kcfed/<fed>/<kind>/<id>``) each client message must arrive on."""
 
 
@@ -149,6 +155,10 @@ class RoundEngine:
             delta is checked and decompressed before the strategy sees it (float arrays of the
             shapes and dtypes sent). Each round record's ``compression`` has the fit replies'
             bytes on the wire against their float bytes.
+        secure: secure aggregation's settings (:mod:`kcfed.server.secure`; ``None``: off).
+            The server then sees each group's sum of deltas only; a strategy or codec that
+            needs single deltas is refused with ``ValueError`` (:func:`check_secure`). Each
+            round record's ``secagg`` lists the round's groups.
     """
 
     def __init__(
@@ -173,8 +183,14 @@ class RoundEngine:
         max_inflight_bytes: int | str | None = "auto",
         data_layout: DataLayout | None = None,
         compress: str | Codec = "none",
+        secure: SecureSettings | None = None,
     ) -> None:
         self.codec = compress if isinstance(compress, Codec) else parse_codec(compress)
+        if secure is not None:
+            check_secure(strategy, self.codec.spec)
+        self.secure = secure
+        self._secure: SecureStep | None = None  # this round's, while it runs
+        self._attempts = 0
         self._bytes: Counter[str] = Counter()  # this round's fit replies: count, wire, float
         self.flow = FlowControl(max_parallel, max_inflight_bytes)  # checks both
         self.data_layout = data_layout
@@ -289,7 +305,11 @@ class RoundEngine:
             assign_metrics = self.strategy.aggregate_assign(server_round, assign_res, assign_fail)
         clients = self.ready
         fit_tasks = self.strategy.configure_fit(server_round, clients)
-        fit_res, fit_fail = self.exchange(server_round, fit_tasks)
+        secagg: list[dict[str, Any]] = []
+        if self.secure is None:
+            fit_res, fit_fail = self.exchange(server_round, fit_tasks)
+        else:
+            fit_res, fit_fail, secagg = self._secure_fit(server_round, fit_tasks)
         self._count_fits(fit_res, fit_fail)
         fit_metrics = self.strategy.aggregate_fit(server_round, fit_res, fit_fail)
         eval_tasks = self.strategy.configure_evaluate(server_round, self.ready)
@@ -323,15 +343,19 @@ class RoundEngine:
             compression=self._compression_record(),
             rejections=dict(since),
             rejections_total=dict(self.rejections),
+            secagg=secagg,
         )
 
     def exchange(
-        self, server_round: int, tasks: Sequence[TaskIns]
+        self, server_round: int, tasks: Sequence[TaskIns],
+        secure: Sequence[SecAggSettings | None] | None = None,
     ) -> tuple[list[ClientRes], list[Failure]]:
-        """Send ``tasks``, wait for their replies until the deadline, return what came back."""
+        """Send ``tasks``, wait for their replies until the deadline, return what came back.
+        ``secure`` gives each task's secure aggregation (:meth:`_secure_fit`)."""
         results: list[ClientRes] = []
         failures: list[Failure] = []
-        groups = [self._group(server_round, t) for t in tasks]
+        groups = [self._group(server_round, t, None if secure is None else secure[i])
+                  for i, t in enumerate(tasks)]
         task_ids = [g.task_id for g in groups]
         self.flow.begin([(g.task_id, g.ins.client_ids, g.reply_bytes) for g in groups])
         deadline = time.monotonic() + self.round_timeout
@@ -364,6 +388,102 @@ class RoundEngine:
         self._phase = "aggregating"
         self._notify()
         return results, failures
+
+    # -- secure aggregation ------------------------------------------------------------------
+    def _secure_fit(
+        self, server_round: int, tasks: Sequence[TaskIns]
+    ) -> tuple[list[ClientRes], list[Failure], list[dict[str, Any]]]:
+        """The fit phase under secure aggregation (:mod:`kcfed.server.secure`): the fit
+        exchange (members answer with keys, no arrays), stages 1-3 for every group at once,
+        then one weighted result per group that succeeded for the strategy
+        (:meth:`~kcfed.server.strategy.base.Strategy.accumulate_group`). Members not summed
+        fail: ``secagg`` if their group failed, else ``secagg_dropout``."""
+        assert self.secure is not None
+        self._attempts += 1
+        step = SecureStep(self.secure, f"{self.run_id}-r{server_round}-a{self._attempts}",
+                          self.round_timeout)
+        try:
+            tasks, how = step.plan(tasks, self.strategy.contributes)
+        except ValueError as exc:
+            raise KcfedError(f"secure aggregation: {exc}") from None
+        self._secure = step
+        try:
+            results, failures = self.exchange(server_round, tasks, how)
+            self._secure_stage(step, step.key_rings(), "secagg1")
+            self._secure_stage(step, step.forwards(), "secagg2", budget=True)
+            self._secure_stage(step, step.unmasks(), "secagg3")
+            sums = step.finish()
+        finally:
+            self._secure = None
+        for r in sums:
+            self.strategy.accumulate_group(server_round, r)
+        groups = {g.model: g for g in step.groups.values()}
+        kept: list[ClientRes] = []
+        failures = list(failures)
+        for r in results:
+            g = groups.get(r.model)
+            if g is None or r.client_id not in g.members or r.client_id in g.summed:
+                kept.append(r)
+                continue
+            reason = "secagg" if g.failed else "secagg_dropout"
+            detail = g.failed or "not in the secure sum (dropped or refused in a later stage)"
+            self.failures[reason] += 1
+            failures.append(Failure(r.client_id, "fit", reason, detail[:300]))
+        return kept, failures, step.records()
+
+    def _secure_stage(self, step: SecureStep, out: Mapping[tuple[str, str], Any], phase: str,
+                      budget: bool = False) -> None:
+        """Send a stage's requests and handle events until every one is answered, its client
+        left, or the stage's deadline passed. With ``budget`` (stage 2: model-sized answers)
+        at most the byte budget's worth of requests are unanswered at once."""
+        queue = deque(sorted(out.items()))
+        slots = None
+        if budget and step.groups and self.flow.max_inflight_bytes is not None:
+            size = max(g.config.length * g.config.dtype.itemsize for g in step.groups.values())
+            limit = self.flow.max_inflight_bytes
+            limit = (max(INFLIGHT_MIN_BYTES, INFLIGHT_MODELS * size) if limit == "auto"
+                     else int(limit))
+            slots = max(1, limit // max(1, size))
+        deadline = time.monotonic() + step.timeout
+        self._phase, self._deadline = phase, time.time() + step.timeout
+        self._notify()
+        while True:
+            while queue and (slots is None or len(step.waiting) < slots):
+                (session, cid), msg = queue.popleft()
+                if cid in self.ready:  # one that left is a dropout of this stage
+                    step.waiting.add((session, cid))
+                    self.transport.send(cid, encode(msg))
+            left = deadline - time.monotonic()
+            if not (step.waiting or queue) or left <= 0:
+                break
+            ev = self._next_event(min(left, self.poll_interval))
+            if ev is not None:
+                self._handle(ev, [], [])
+        step.waiting.clear()
+        self._deadline = None
+
+    def _secure_reply(self, msg: Reply, secagg: SecAggSettings, cid: str,
+                      results: list[ClientRes]) -> None:
+        """A secure fit's (checked) reply: its metrics as the client's result, its keys into
+        its group's stage 0."""
+        for model, r in msg.results.items():
+            results.append(ClientRes(cid, "fit", model, r.num_examples, dict(r.metrics), r.loss))
+        if secagg.contribute and self._secure is not None and msg.secagg_keys is not None:
+            n = sum(r.num_examples for r in msg.results.values())
+            problem = self._secure.fit_reply(secagg.session, cid, msg.secagg_keys, n)
+            if problem is not None:
+                self._reject(*problem, cid)
+
+    def _secure_message(self, msg: SecAggShares | SecAggMasked | SecAggReveal, cid: str) -> None:
+        if msg.client_id != cid:
+            self._reject("client_mismatch", f"{msg.kind} on {cid}'s key claims"
+                         f" {msg.client_id!r}", cid)
+        elif self._secure is None:
+            self._reject("secagg_session", f"{msg.kind} while no secure aggregation runs", cid)
+        else:
+            problem = self._secure.receive(msg, cid)
+            if problem is not None:
+                self._reject(*problem, cid)
 
     def _final(self) -> None:
         """The strategy's tasks after the last round (e.g. KAM uploads), then mark it done."""
@@ -500,7 +620,8 @@ class RoundEngine:
                 return
 
     # -- sending -----------------------------------------------------------------------------
-    def _group(self, server_round: int, t: TaskIns) -> _Group:
+    def _group(self, server_round: int, t: TaskIns,
+               secagg: SecAggSettings | None = None) -> _Group:
         task_id = f"r{server_round}-{t.op}-{uuid.uuid4().hex[:12]}"
         msg = Task(
             task_id=task_id,
@@ -510,6 +631,7 @@ class RoundEngine:
             config=dict(t.config),
             timeout_s=self.round_timeout,
             compress=self.codec.spec if t.op == "fit" and self.codec.active else "",
+            secagg=secagg,
         )
         sent = {
             m: {n: (tuple(a.shape), a.dtype.str) for n, a in arrays.items()}
@@ -517,7 +639,8 @@ class RoundEngine:
         }
         size = sum(wire_nbytes(self.codec, a.shape, a.dtype.str)
                    for m in msg.models.values() for a in m.values())
-        return _Group(task_id, t, self._payload(msg), sent, msg, size if t.op == "fit" else 0)
+        big = t.op == "fit" and secagg is None  # a secure fit's reply carries no arrays
+        return _Group(task_id, t, self._payload(msg), sent, msg, size if big else 0)
 
     def _dispatch(self, groups: list[_Group], failures: list[Failure]) -> None:
         """Send the tasks whose turn has come (:meth:`FlowControl.turns`), a frame per batch."""
@@ -531,7 +654,7 @@ class RoundEngine:
                 continue
             self.tasks.pending[(group.task_id, turn.client_id)] = Pending(
                 group.task_id, turn.client_id, group.ins.op, group.msg.server_round, group.sent,
-                self.codec if group.msg.compress else NONE)
+                self.codec if group.msg.compress else NONE, group.msg.secagg)
             batches.setdefault((turn.group, turn.hold), []).append(turn.client_id)
         for (g, hold), targets in batches.items():
             group = groups[g]
@@ -570,6 +693,8 @@ class RoundEngine:
             for key, p in list(self.tasks.pending.items()):
                 if p.client_id == cid:
                     self._fail(key, "disconnected", "its liveliness token went away", failures)
+            if self._secure is not None:
+                self._secure.left(cid)
             log.info("client %s left (%d ready)", cid, len(self.ready))
             self._notify()
         elif ev.kind == "rejected":
@@ -615,6 +740,8 @@ class RoundEngine:
             if ev.nbytes >= SHM_MIN_BYTES:  # only frames this large may use shared memory
                 self.flow.set_local(cid, ev.shm)
             self._handle_reply(msg, cid, results, failures, ev)
+        elif isinstance(msg, SecAggShares | SecAggMasked | SecAggReveal):
+            self._secure_message(msg, cid)
         elif isinstance(msg, ErrorMsg):
             key = (msg.task_id or "", cid)
             if msg.client_id not in (None, cid):
@@ -657,6 +784,9 @@ class RoundEngine:
             return
         self.tasks.answered(key)
         self.flow.settled(key)
+        if p.secagg is not None:
+            self._secure_reply(msg, p.secagg, cid, results)
+            return
         if ev.lane:
             self.lane_replies += 1
         for model, r in msg.results.items():

@@ -1,7 +1,8 @@
 """An in-memory :class:`~kcfed.protocol.transport.ServerTransport` for tests and simulations.
 
 Clients are plain functions ``handler(task) -> Reply | bytes | None`` called synchronously when the
-engine sends them a task. Every message still goes through the real codec (encode, then decode),
+engine sends them a task (or a secure aggregation's ``secagg_*`` request, answered the same way).
+Every message still goes through the real codec (encode, then decode),
 so the engine's validation is exercised exactly as over zenoh; a handler that returns ``None``
 never answers (a timeout), one that returns ``bytes`` sends those raw bytes (a malformed message).
 It keeps the base class's defaults for the optional methods (encode a message once, send it to
@@ -13,14 +14,22 @@ from __future__ import annotations
 import collections
 import time
 from collections.abc import Callable
+from typing import Any
 
 from kcfed.errors import ProtocolError
 from kcfed.protocol.codec import decode, encode, peek_kind
 from kcfed.protocol.keys import Keys
-from kcfed.protocol.messages import Hello, Reply, Task
+from kcfed.protocol.messages import (
+    Hello,
+    SecAggForward,
+    SecAggKeyRing,
+    SecAggUnmask,
+    Task,
+)
 from kcfed.protocol.transport import Event, ServerTransport
 
-Handler = Callable[[Task], "Reply | bytes | bytearray | None"]
+Handler = Callable[[Any], Any]
+"""``handler(task) -> Reply | bytes | None`` (or a ``secagg_*`` request -> its answer)."""
 
 __all__ = ["MemoryTransport"]
 
@@ -66,7 +75,8 @@ class MemoryTransport(ServerTransport):
         msg = decode(bytes(frame))
         self.sent.append((client_id, msg.kind))
         handler = self.handlers.get(client_id)
-        if handler is None or not isinstance(msg, Task):
+        if handler is None or not isinstance(msg, Task | SecAggKeyRing | SecAggForward
+                                                  | SecAggUnmask):
             return
         out = handler(msg)
         if out is None:

@@ -97,7 +97,10 @@ class RoundRecord(Record):
     ``compression`` is the federation's codec and this round's fit replies: ``replies``, their
     deltas' ``bytes`` on the wire, ``dense_bytes`` (the same deltas as float arrays of the
     sent dtypes) and ``ratio`` (dense over wire; ``None`` without a reply); empty (and left
-    out of the JSON) in lines that do not have it.
+    out of the JSON) in lines that do not have it. ``secagg`` lists the round's secure
+    aggregations (:mod:`kcfed.server.secure`): per group its model, members, threshold, status
+    (``ok``, ``failed``, ``skipped``), the clients ``summed``, the ``error_bound`` of its mean
+    per coordinate, the clients ``refused`` and why; left out when there were none.
     """
 
     event: ClassVar[str] = "round"
@@ -117,11 +120,14 @@ class RoundRecord(Record):
     compression: dict[str, Any] = field(default_factory=dict)
     rejections: dict[str, int] = field(default_factory=dict)
     rejections_total: dict[str, int] = field(default_factory=dict)
+    secagg: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         out = super().to_json()
         if not self.compression:  # a line that did not have it is written back the same
             del out["compression"]
+        if not self.secagg:
+            del out["secagg"]
         return out
 
 

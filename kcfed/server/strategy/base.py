@@ -14,6 +14,7 @@ The engine calls, in order::
         aggregate_assign(server_round, results, failures) -> metrics
         configure_fit(server_round, clients)    -> [TaskIns]
         accumulate_fit(server_round, res)       # each reply as it arrives, if streaming = True
+        accumulate_group(server_round, res)     # secure aggregation: one weighted mean per group
         aggregate_fit(server_round, results, failures) -> metrics
         configure_evaluate(server_round, clients) -> [TaskIns]    # may be []
         aggregate_evaluate(server_round, results, failures) -> metrics
@@ -154,6 +155,20 @@ class Strategy:
 
     def accumulate_fit(self, server_round: int, res: ClientRes) -> None:
         """Consume one fit result as it arrives (only called when ``streaming`` is True)."""
+
+    def contributes(self, client_id: str) -> bool:
+        """Whether this client's delta moves its model this round (all, by default). Under
+        secure aggregation (:mod:`kcfed.server.secure`) the clients of a fit task that
+        contribute are one aggregation group; the others send metrics and no delta."""
+        return True
+
+    def accumulate_group(self, server_round: int, res: ClientRes) -> None:
+        """Consume a secure aggregation's result (only with ``streaming``): ``res.arrays`` is
+        the ``num_examples``-weighted mean of the group's surviving deltas for ``res.model``
+        and ``res.num_examples`` their examples' sum, so folding it in as one weighted result
+        gives the weighted mean the strategy computes from single deltas. By default it goes to
+        :meth:`accumulate_fit`."""
+        self.accumulate_fit(server_round, res)
 
     def aggregate_fit(
         self, server_round: int, results: Sequence[ClientRes], failures: Sequence[Failure]

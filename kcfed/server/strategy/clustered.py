@@ -272,6 +272,11 @@ class ClusteredFedAvg(SettingsAttributes, Strategy):
         if acc is not None and self.contributes(res.client_id):
             acc.add(res.arrays, res.num_examples)
 
+    def accumulate_group(self, server_round: int, res: ClientRes) -> None:
+        acc = self._acc.get(res.model)  # the group holds only clients that contribute
+        if acc is not None:
+            acc.add(res.arrays, res.num_examples)
+
     def aggregate_fit(
         self, server_round: int, results: Sequence[ClientRes], failures: Sequence[Failure]
     ) -> Metrics:

@@ -176,6 +176,12 @@ class DPStrategy(Strategy):
     def accumulate_fit(self, server_round: int, res: ClientRes) -> None:
         self._call("accumulate_fit", server_round, self._clip(res))
 
+    def contributes(self, client_id: str) -> bool:
+        return bool(self._call("contributes", client_id))
+
+    def accumulate_group(self, server_round: int, res: ClientRes) -> None:
+        self._call("accumulate_group", server_round, res)  # placement=client only
+
     def aggregate_fit(self, server_round: int, results: Sequence[ClientRes],
                       failures: Sequence[Failure]) -> Metrics:
         if self.dp.placement == "client":

@@ -1,0 +1,261 @@
+"""The round engine's secure step over the in-memory transport (no network): the group's
+weighted mean from masked sums, dropouts recovered through the shares, too few survivors, a
+malicious client refused and counted, the refused combinations, and the client's rules."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip("cryptography")
+
+from kcfed.client import NumPyClient, handle_task  # noqa: E402
+from kcfed.client.secure import SecureRefusedError, SecureRounds  # noqa: E402
+from kcfed.protocol import encode  # noqa: E402
+from kcfed.protocol.messages import (  # noqa: E402
+    SecAggForward,
+    SecAggMasked,
+    SecAggSettings,
+    SecAggShares,
+    Task,
+)
+from kcfed.server import FedAvg, MemoryTransport, RoundEngine  # noqa: E402
+from kcfed.server.secure import SecureSettings, check_secure, parse_secagg  # noqa: E402
+from kcfed.server.strategy import ClusteredFedAvg  # noqa: E402
+from kcfed.server.strategy.dp import DPStrategy  # noqa: E402
+
+SIZE = 50
+
+
+class Walker(NumPyClient):
+    """A fixed delta per client (seeded), ``n`` examples."""
+
+    def __init__(self, seed: int, n: int) -> None:
+        self.delta = np.random.default_rng(seed).uniform(-0.4, 0.4, SIZE).astype(np.float32)
+        self.n = n
+
+    def get_parameters(self, config):
+        return {"w": np.zeros(SIZE, np.float32), "b": np.zeros(3, np.float32)}
+
+    def fit(self, parameters, config):
+        return ({"w": parameters["w"] + self.delta, "b": parameters["b"] + 0.1}, self.n,
+                {"acc": 0.5})
+
+    def evaluate(self, parameters, config):
+        return 0.0, self.n, {}
+
+
+class Member:
+    """A client's side as the client loop runs it: plain tasks, secure fits, stage messages.
+    ``stop_after`` names the last stage it answers (0: only the fit; None: all)."""
+
+    def __init__(self, cid: str, seed: int, n: int, stop_after: int | None = None) -> None:
+        self.cid, self.app, self.secure = cid, Walker(seed, n), SecureRounds(cid)
+        self.stop_after = stop_after
+        self.sent: list[Any] = []
+
+    def __call__(self, msg: Any) -> Any:
+        stage = {"secagg_keyring": 1, "secagg_forward": 2, "secagg_unmask": 3}.get(msg.kind, 0)
+        if self.stop_after is not None and stage > self.stop_after:
+            return None
+        if isinstance(msg, Task):
+            reply = handle_task(self.app, msg, self.cid)
+            out = self.secure.fit(msg, reply) if msg.secagg is not None else reply
+        else:
+            out = self.mangle(self.secure.handle(msg))
+        self.sent.append(out)
+        return out
+
+    def mangle(self, out: Any) -> Any:
+        return out
+
+
+def _engine(t: MemoryTransport, strategy: Any = None, **kw: Any) -> RoundEngine:
+    kw.setdefault("num_rounds", 1)
+    kw.setdefault("round_timeout", 5.0)
+    kw.setdefault("join_timeout", 2.0)
+    return RoundEngine(strategy or FedAvg(evaluate_every=0), t,
+                       secure=kw.pop("secure", SecureSettings(clip=0.5, bits=20)), **kw)
+
+
+def _plain_mean(members: list[Member]) -> np.ndarray:
+    w = np.array([m.app.n for m in members], np.float64)
+    deltas = np.stack([m.app.delta.astype(np.float64) for m in members])
+    return (w[:, None] * deltas).sum(0) / w.sum()
+
+
+def _run(members: list[Member], **kw: Any) -> tuple[RoundEngine, dict, list[dict]]:
+    t = MemoryTransport()
+    for m in members:
+        t.add_client(m.cid, m)
+    records: list[dict] = []
+    eng = _engine(t, min_clients=len(members), on_record=records.append, **kw)
+    models = eng.run()
+    return eng, models, [r for r in records if r["event"] == "round"]
+
+
+def test_the_secure_mean_is_the_plain_weighted_mean_within_the_bound() -> None:
+    members = [Member(f"c{i}", i, 10 + 7 * i) for i in range(6)]
+    eng, models, rounds = _run(members)
+    (group,) = rounds[0]["secagg"]
+    assert group["status"] == "ok" and group["summed"] == 6 and group["threshold"] == 4
+    bound = group["error_bound"]
+    got = models["global"]["w"].astype(np.float64)
+    assert np.abs(got - _plain_mean(members)).max() <= bound + 1e-6  # + float32 rounding
+    assert 0 < bound < 1e-4
+    np.testing.assert_allclose(models["global"]["b"], 0.1, atol=1e-4)
+    # the fit replies carried no arrays, and every fit counts as a success
+    fits = [o for m in members for o in m.sent if getattr(o, "op", "") == "fit"]
+    assert len(fits) == 6 and all(o.secagg_keys is not None for o in fits)
+    assert all(not r.arrays for o in fits for r in o.results.values())
+    assert set(rounds[0]["fit_clients"]) == {m.cid for m in members}
+    assert rounds[0]["fit"]["num_results"] == 6 and not rounds[0]["failures"]
+
+
+@pytest.mark.parametrize("stage", [1, 2])
+def test_two_dropouts_are_recovered_through_the_shares(stage: int) -> None:
+    """Gone after stage 1 (shares sent, no masked input): out of the sum, their pairwise masks
+    rebuilt from the others' shares of their mask keys. Gone after stage 2 (masked input
+    sent, no unmask shares): in the sum, their self masks rebuilt from the others' shares."""
+    members = [Member(f"c{i}", i, 10 + i) for i in range(8)]
+    for m in members[-2:]:
+        m.stop_after = stage  # answers this stage, then is gone
+    eng, models, rounds = _run(members, secure=SecureSettings(clip=0.5, bits=20, timeout=0.5))
+    (group,) = rounds[0]["secagg"]
+    summed = members[:6] if stage == 1 else members
+    assert group["status"] == "ok" and group["summed"] == len(summed)
+    got = models["global"]["w"].astype(np.float64)
+    assert np.abs(got - _plain_mean(summed)).max() <= group["error_bound"] + 1e-6
+    assert rounds[0]["failures"] == ({"secagg_dropout": 2} if stage == 1 else {})
+    assert set(rounds[0]["fit_clients"]) == {m.cid for m in summed}
+
+
+def test_too_many_dropouts_fail_the_round_and_reveal_nothing() -> None:
+    members = [Member(f"c{i}", i, 10) for i in range(6)]
+    for m in members[2:]:
+        m.stop_after = 1  # 4 of 6 never send a masked input: 2 < threshold 4
+    eng, models, rounds = _run(members, num_rounds=2,
+                               secure=SecureSettings(clip=0.5, bits=20, timeout=0.3))
+    assert [r["round"] for r in rounds] == [1, 2]  # the server goes on
+    for r in rounds:
+        (group,) = r["secagg"]
+        assert group["status"] == "failed" and "no sum revealed" in group["reason"]
+        assert r["failures"] == {"secagg": 6}
+    np.testing.assert_array_equal(models["global"]["w"], 0.0)  # no partial sum applied
+    assert eng.fits_ok == 0 and "secagg x12" in eng.no_fit_reason()
+
+
+class Forger(Member):
+    """Sends malformed shares (right sizes, wrong recipients) or a masked vector that is too
+    short, or a masked vector naming another client."""
+
+    def __init__(self, *a: Any, how: str, **k: Any) -> None:
+        super().__init__(*a, **k)
+        self.how = how
+
+    def mangle(self, out: Any) -> Any:
+        if isinstance(out, SecAggShares) and self.how == "shares":
+            (first, *rest) = sorted(out.shares)
+            return out.model_copy(update={"shares": {f"x{first}": out.shares[first]}})
+        if isinstance(out, SecAggMasked) and self.how == "short":
+            return encode(out.model_copy(update={"masked": out.masked[:-1]}))
+        if isinstance(out, SecAggMasked) and self.how == "claim":
+            return out.model_copy(update={"client_id": "c0"})
+        return out
+
+
+@pytest.mark.parametrize(("how", "reason"), [("shares", "secagg_malformed"),
+                                             ("short", "secagg_size"),
+                                             ("claim", "client_mismatch")])
+def test_a_malicious_client_is_refused_counted_and_reveals_no_one(how: str, reason: str) -> None:
+    members: list[Member] = [Member(f"c{i}", i, 10) for i in range(5)]
+    members.append(Forger("c5", 5, 10, how=how))
+    eng, models, rounds = _run(members, secure=SecureSettings(clip=0.5, bits=20, timeout=0.5))
+    (group,) = rounds[0]["secagg"]
+    assert eng.rejections[reason] >= 1
+    assert group["status"] == "ok" and group["summed"] == 5
+    got = models["global"]["w"].astype(np.float64)
+    assert np.abs(got - _plain_mean(members[:5])).max() <= group["error_bound"] + 1e-6
+    # nobody's both secrets were rebuilt: the server saw sums, not a single delta
+    for m in members[:5]:
+        unmask = [o for o in m.sent if getattr(o, "kind", "") == "secagg_reveal"]
+        assert len(unmask) == 1
+    assert rounds[0]["failures"] == {"secagg_dropout": 1}
+
+
+def test_clusters_are_groups_and_a_small_one_is_not_aggregated() -> None:
+    assignment = {"a0": 0, "a1": 0, "a2": 0, "b0": 1}
+    members = [Member(cid, i, 10 + i) for i, cid in enumerate(assignment)]
+    init = {c: {"w": np.zeros(SIZE, np.float32), "b": np.zeros(3, np.float32)}
+            for c in ("c0", "c1")}
+    strategy = ClusteredFedAvg(initial_models=init, assignment=assignment, evaluate_every=0)
+    eng, models, rounds = _run(members, strategy=strategy,
+                               secure=SecureSettings(clip=0.5, bits=20, threshold=2))
+    by_model = {g["model"]: g for g in rounds[0]["secagg"]}
+    assert by_model["c0"]["status"] == "ok" and by_model["c0"]["summed"] == 3
+    assert by_model["c1"]["status"] == "skipped"
+    got = models["c0"]["w"].astype(np.float64)
+    assert np.abs(got - _plain_mean(members[:3])).max() <= by_model["c0"]["error_bound"] + 1e-6
+    np.testing.assert_array_equal(models["c1"]["w"], 0.0)  # a group of one is never summed
+    b0 = next(m for m in members if m.cid == "b0")
+    (fit,) = [o for o in b0.sent if getattr(o, "op", "") == "fit"]
+    assert fit.secagg_keys is None and not fit.results["c1"].arrays
+
+
+@pytest.mark.parametrize(("strategy", "compress", "what"), [
+    (FedAvg(aggregator="median"), "none", "aggregator=median"),
+    (FedAvg(aggregator="trimmed_mean"), "none", "aggregator=trimmed_mean"),
+    (FedAvg(max_norm_ratio=2.0), "none", "max_norm_ratio"),
+    (FedAvg(clip_norm=1.0), "none", "clip_norm"),
+    (FedAvg(), "int8", "--compress int8"),
+])
+def test_combinations_that_need_single_deltas_are_refused(strategy, compress, what) -> None:
+    with pytest.raises(ValueError, match=what):
+        check_secure(strategy, compress)
+
+
+def test_dp_server_placement_and_kam_are_refused() -> None:
+    from kcfed.privacy.mechanism import parse_dp
+    from kcfed.server.strategy import KCFed
+
+    with pytest.raises(ValueError, match="placement=server"):
+        check_secure(DPStrategy(FedAvg(), parse_dp("noise_multiplier=1,clip_norm=1,"
+                                                   "placement=server")), "none")
+    check_secure(DPStrategy(FedAvg(), parse_dp("noise_multiplier=1,clip_norm=1")), "none")
+    with pytest.raises(ValueError, match="kam"):
+        check_secure(KCFed(), "none")
+    check_secure(KCFed(kam=False), "none")
+
+
+def test_parse_secagg() -> None:
+    s = parse_secagg("threshold=3,clip=0.25,bits=16,neighbours=4,timeout=30")
+    assert s == SecureSettings(threshold=3, clip=0.25, bits=16, neighbours=4, timeout=30.0)
+    assert parse_secagg("") == SecureSettings()
+    for bad in ("threshold=1", "clip=0", "bits=40", "neighbours=3", "x=1", "clip", "bits=a",
+                "threshold=6,neighbours=4", "mod_bits=48"):
+        with pytest.raises(ValueError):
+            parse_secagg(bad)
+
+
+def test_a_client_answers_stage_two_once_per_name() -> None:
+    m = Member("c1", 1, 10)
+    settings = SecAggSettings(session="run-r1-a1-global", threshold=2, clip=0.5, bits=16,
+                              mod_bits=32)
+    task = Task(task_id="t1", server_round=1, op="fit", timeout_s=5,
+                models={"global": Walker(0, 1).get_parameters({})}, secagg=settings)
+    reply = m(task)
+    assert reply.secagg_keys is not None and not reply.results["global"].arrays
+    fw = SecAggForward(client_id="c1", session=settings.session, shares={}, scale=0.5)
+    with pytest.raises(SecureRefusedError) as e:
+        m.secure.handle(fw)  # out of order: no key ring yet
+    assert e.value.reason == "secagg_refused"
+    with pytest.raises(SecureRefusedError) as e:
+        m.secure.handle(fw)  # that aggregation is gone
+    assert e.value.reason == "secagg_session"
+    m(task.model_copy(update={"task_id": "t2"}))  # the same name again
+    m.secure._open[settings.session].machine._stage = 2  # as if stage 1 ran
+    with pytest.raises(SecureRefusedError) as e:
+        m.secure.handle(fw)
+    assert e.value.reason == "secagg_repeat"
