@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from kcfed import malloc
-from kcfed.errors import StateError
+from kcfed.errors import StateError, StrategyError
 from kcfed.protocol.codec import DEFAULT_MAX_MESSAGE_BYTES
 from kcfed.protocol.compress import parse_codec
 from kcfed.protocol.keys import DEFAULT_FEDERATION, Keys
@@ -18,6 +18,7 @@ from kcfed.protocol.messages import KCFED_LAYOUT, DataLayout
 from kcfed.protocol.zenoh_transport import ZenohServerTransport
 from kcfed.server.engine import NoFitError, RoundEngine
 from kcfed.server.registry import BaseModelRegistry
+from kcfed.server.secure import NEEDS_CRYPTOGRAPHY, SecureSettings, check_secure
 from kcfed.server.state import ServerState
 from kcfed.server.strategy import Strategy, load_strategy
 from kcfed.server.strategy.base import Arrays
@@ -59,6 +60,7 @@ def run_server(
     data_layout: DataLayout | None = KCFED_LAYOUT,
     dp: DPSettings | None = None,
     compress: str = "none",
+    secure: SecureSettings | None = None,
 ) -> dict[str, Arrays]:
     """Run a federation and return the final global model(s) by name.
 
@@ -86,7 +88,9 @@ def run_server(
     brought not one successful fit raises :class:`~kcfed.server.engine.NoFitError` at its end
     (the state folder keeps what it recorded). ``dp`` wraps the strategy in differential
     privacy (:class:`~kcfed.server.strategy.dp.DPStrategy`; recorded with the strategy's
-    arguments as ``dp``, so a resume must give the same).
+    arguments as ``dp``, so a resume must give the same). ``secure`` turns on secure aggregation
+    (:mod:`kcfed.server.secure`; recorded as ``secagg``): a strategy, codec or ``dp`` that needs
+    single deltas is refused (:class:`~kcfed.errors.StrategyError`) before anything is opened.
     """
     malloc.tune()
     codec = parse_codec(compress)  # a bad spec fails before anything is opened
@@ -95,10 +99,21 @@ def run_server(
         from kcfed.server.strategy.dp import DPStrategy
 
         strat = DPStrategy(strat, dp)
+    if secure is not None:
+        try:
+            import cryptography  # noqa: F401  (kcfed[privacy])
+        except ImportError:
+            raise StrategyError(NEEDS_CRYPTOGRAPHY) from None
+        try:
+            check_secure(strat, codec.spec)
+        except ValueError as exc:
+            raise StrategyError(str(exc)) from None
     spec = strategy if isinstance(strategy, str) else type(strategy).__name__
     args = dict(strategy_args or {}) if isinstance(strategy, str) else None
     if args is not None and dp is not None:
         args["dp"] = dataclasses.asdict(dp)
+    if args is not None and secure is not None:
+        args["secagg"] = dataclasses.asdict(secure)
     state = ServerState(state_dir, keep_checkpoints=keep_checkpoints) if state_dir else None
     if reset and state is None:
         raise StateError("reset needs a state folder (--state)")
@@ -146,6 +161,7 @@ def run_server(
                 max_inflight_bytes=max_inflight_bytes,
                 data_layout=data_layout,
                 compress=codec,
+                secure=secure,
             )
             models = engine.run()
             why = engine.no_fit_reason()

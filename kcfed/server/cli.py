@@ -141,6 +141,16 @@ def main_command(
         help="Differential privacy: noise_multiplier=1.0,clip_norm=0.5[,placement=client|server]"
         "[,delta=1e-5] (docs/privacy.md).",
     ),
+    secure_aggregation: bool = typer.Option(
+        False, "--secure-aggregation",
+        help="Secure aggregation (SecAgg/SecAgg+): the server learns each group's sum of"
+        " deltas, not one client's (docs/privacy.md; needs kcfed[privacy]).",
+    ),
+    secagg: str = typer.Option(
+        None, "--secagg",
+        help="Secure aggregation's settings: threshold=T,clip=1.0,bits=20,mod_bits=32,"
+        "neighbours=K,timeout=S (each optional; implies --secure-aggregation).",
+    ),
     share: str = typer.Option(
         None,
         "--share",
@@ -263,6 +273,14 @@ def main_command(
             dp_settings = parse_dp(dp)
         except ValueError as exc:
             fail(f"--dp: {exc}")
+    secure_settings = None
+    if secure_aggregation or secagg is not None:
+        from kcfed.server.secure import parse_secagg
+
+        try:
+            secure_settings = parse_secagg(secagg or "")
+        except ValueError as exc:
+            fail(f"--secagg: {exc}")
     run_strategy: Any = strategy
     run_args: dict[str, Any] | None = args
     if strategy.lower().startswith("flwr:"):
@@ -313,6 +331,7 @@ def main_command(
                     data_layout=layout,
                     dp=dp_settings,
                     compress=codec,
+                    secure=secure_settings,
                     **network,
                 )
             finally:
