@@ -11,20 +11,20 @@ import pytest
 
 pytest.importorskip("cryptography")
 
-from kcfed.client import NumPyClient, handle_task  # noqa: E402
-from kcfed.client.secure import SecureRefusedError, SecureRounds  # noqa: E402
-from kcfed.protocol import encode  # noqa: E402
-from kcfed.protocol.messages import (  # noqa: E402
+from kcfed.client import NumPyClient, handle_task
+from kcfed.client.secure import SecureRefusedError, SecureRounds
+from kcfed.protocol import encode
+from kcfed.protocol.messages import (
     SecAggForward,
     SecAggMasked,
     SecAggSettings,
     SecAggShares,
     Task,
 )
-from kcfed.server import FedAvg, MemoryTransport, RoundEngine  # noqa: E402
-from kcfed.server.secure import SecureSettings, check_secure, parse_secagg  # noqa: E402
-from kcfed.server.strategy import ClusteredFedAvg  # noqa: E402
-from kcfed.server.strategy.dp import DPStrategy  # noqa: E402
+from kcfed.server import FedAvg, MemoryTransport, RoundEngine
+from kcfed.server.secure import SecureSettings, check_secure, parse_secagg
+from kcfed.server.strategy import ClusteredFedAvg
+from kcfed.server.strategy.dp import DPStrategy
 
 SIZE = 50
 
@@ -98,7 +98,7 @@ def _run(members: list[Member], **kw: Any) -> tuple[RoundEngine, dict, list[dict
 
 def test_the_secure_mean_is_the_plain_weighted_mean_within_the_bound() -> None:
     members = [Member(f"c{i}", i, 10 + 7 * i) for i in range(6)]
-    eng, models, rounds = _run(members)
+    _eng, models, rounds = _run(members)
     (group,) = rounds[0]["secagg"]
     assert group["status"] == "ok" and group["summed"] == 6 and group["threshold"] == 4
     bound = group["error_bound"]
@@ -122,7 +122,7 @@ def test_two_dropouts_are_recovered_through_the_shares(stage: int) -> None:
     members = [Member(f"c{i}", i, 10 + i) for i in range(8)]
     for m in members[-2:]:
         m.stop_after = stage  # answers this stage, then is gone
-    eng, models, rounds = _run(members, secure=SecureSettings(clip=0.5, bits=20, timeout=0.5))
+    _eng, models, rounds = _run(members, secure=SecureSettings(clip=0.5, bits=20, timeout=0.5))
     (group,) = rounds[0]["secagg"]
     summed = members[:6] if stage == 1 else members
     assert group["status"] == "ok" and group["summed"] == len(summed)
@@ -157,7 +157,7 @@ class Forger(Member):
 
     def mangle(self, out: Any) -> Any:
         if isinstance(out, SecAggShares) and self.how == "shares":
-            (first, *rest) = sorted(out.shares)
+            (first, *_rest) = sorted(out.shares)
             return out.model_copy(update={"shares": {f"x{first}": out.shares[first]}})
         if isinstance(out, SecAggMasked) and self.how == "short":
             return encode(out.model_copy(update={"masked": out.masked[:-1]}))
@@ -191,7 +191,7 @@ def test_clusters_are_groups_and_a_small_one_is_not_aggregated() -> None:
     init = {c: {"w": np.zeros(SIZE, np.float32), "b": np.zeros(3, np.float32)}
             for c in ("c0", "c1")}
     strategy = ClusteredFedAvg(initial_models=init, assignment=assignment, evaluate_every=0)
-    eng, models, rounds = _run(members, strategy=strategy,
+    _eng, models, rounds = _run(members, strategy=strategy,
                                secure=SecureSettings(clip=0.5, bits=20, threshold=2))
     by_model = {g["model"]: g for g in rounds[0]["secagg"]}
     assert by_model["c0"]["status"] == "ok" and by_model["c0"]["summed"] == 3
