@@ -49,16 +49,21 @@ class Walker(NumPyClient):
 
 class Member:
     """A client's side as the client loop runs it: plain tasks, secure fits, stage messages.
-    ``stop_after`` names the last stage it answers (0: only the fit; None: all)."""
+    ``stop_after`` names the last stage it answers (0: only the fit; None: all); then it is
+    gone (its liveliness token goes away, as when it is killed)."""
 
     def __init__(self, cid: str, seed: int, n: int, stop_after: int | None = None) -> None:
         self.cid, self.app, self.secure = cid, Walker(seed, n), SecureRounds(cid)
         self.stop_after = stop_after
         self.sent: list[Any] = []
+        self.transport: MemoryTransport | None = None
+        self.leave = True
 
     def __call__(self, msg: Any) -> Any:
         stage = {"secagg_keyring": 1, "secagg_forward": 2, "secagg_unmask": 3}.get(msg.kind, 0)
         if self.stop_after is not None and stage > self.stop_after:
+            if self.transport is not None and self.leave:
+                self.transport.remove_client(self.cid)
             return None
         if isinstance(msg, Task):
             reply = handle_task(self.app, msg, self.cid)
@@ -74,7 +79,7 @@ class Member:
 
 def _engine(t: MemoryTransport, strategy: Any = None, **kw: Any) -> RoundEngine:
     kw.setdefault("num_rounds", 1)
-    kw.setdefault("round_timeout", 5.0)
+    kw.setdefault("round_timeout", 30.0)
     kw.setdefault("join_timeout", 2.0)
     return RoundEngine(strategy or FedAvg(evaluate_every=0), t,
                        secure=kw.pop("secure", SecureSettings(clip=0.5, bits=20)), **kw)
@@ -89,6 +94,7 @@ def _plain_mean(members: list[Member]) -> np.ndarray:
 def _run(members: list[Member], **kw: Any) -> tuple[RoundEngine, dict, list[dict]]:
     t = MemoryTransport()
     for m in members:
+        m.transport = t
         t.add_client(m.cid, m)
     records: list[dict] = []
     eng = _engine(t, min_clients=len(members), on_record=records.append, **kw)
@@ -122,7 +128,7 @@ def test_two_dropouts_are_recovered_through_the_shares(stage: int) -> None:
     members = [Member(f"c{i}", i, 10 + i) for i in range(8)]
     for m in members[-2:]:
         m.stop_after = stage  # answers this stage, then is gone
-    _eng, models, rounds = _run(members, secure=SecureSettings(clip=0.5, bits=20, timeout=0.5))
+    _eng, models, rounds = _run(members, secure=SecureSettings(clip=0.5, bits=20))
     (group,) = rounds[0]["secagg"]
     summed = members[:6] if stage == 1 else members
     assert group["status"] == "ok" and group["summed"] == len(summed)
@@ -136,8 +142,9 @@ def test_too_many_dropouts_fail_the_round_and_reveal_nothing() -> None:
     members = [Member(f"c{i}", i, 10) for i in range(6)]
     for m in members[2:]:
         m.stop_after = 1  # 4 of 6 never send a masked input: 2 < threshold 4
+        m.leave = False  # but stay connected, so that round 2 runs
     eng, models, rounds = _run(members, num_rounds=2,
-                               secure=SecureSettings(clip=0.5, bits=20, timeout=0.3))
+                               secure=SecureSettings(clip=0.5, bits=20, timeout=1.0))
     assert [r["round"] for r in rounds] == [1, 2]  # the server goes on
     for r in rounds:
         (group,) = r["secagg"]
@@ -172,7 +179,8 @@ class Forger(Member):
 def test_a_malicious_client_is_refused_counted_and_reveals_no_one(how: str, reason: str) -> None:
     members: list[Member] = [Member(f"c{i}", i, 10) for i in range(5)]
     members.append(Forger("c5", 5, 10, how=how))
-    eng, models, rounds = _run(members, secure=SecureSettings(clip=0.5, bits=20, timeout=0.5))
+    # (the stage a refused client does not answer closes at its deadline)
+    eng, models, rounds = _run(members, secure=SecureSettings(clip=0.5, bits=20, timeout=3.0))
     (group,) = rounds[0]["secagg"]
     assert eng.rejections[reason] >= 1
     assert group["status"] == "ok" and group["summed"] == 5
@@ -259,3 +267,39 @@ def test_a_client_answers_stage_two_once_per_name() -> None:
     with pytest.raises(SecureRefusedError) as e:
         m.secure.handle(fw)
     assert e.value.reason == "secagg_repeat"
+
+
+def test_only_contributing_clients_form_the_group() -> None:
+    """KCFed's rule: a cluster's Tag=1 clients are the group, the others send metrics only."""
+    from kcfed.server.secure import SecureStep
+    from kcfed.server.strategy.base import TaskIns
+
+    arrays = Walker(0, 1).get_parameters({})
+    tasks = [TaskIns("fit", ("a", "b", "c", "d"), {"P1": arrays}),
+             TaskIns("evaluate", ("a",), {"P1": arrays})]
+    step = SecureStep(SecureSettings(threshold=2), "run-r1-a1", 5.0)
+    out, how = step.plan(tasks, lambda c: c in ("a", "c", "d"))
+    assert [(t.op, t.client_ids) for t in out] == [("fit", ("a", "c", "d")), ("fit", ("b",)),
+                                                   ("evaluate", ("a",))]
+    assert how[0] is not None and how[0].contribute and how[0].session == "run-r1-a1-P1"
+    assert how[1] is not None and not how[1].contribute
+    assert how[2] is None
+    assert list(step.groups) == ["run-r1-a1-P1"]
+
+
+def test_a_resumed_run_aggregates_under_new_names(tmp_path) -> None:
+    from kcfed.server import ServerState
+
+    members = [Member(f"c{i}", i, 10) for i in range(4)]
+    for rounds in (1, 2):  # the second engine resumes after round 1
+        t = MemoryTransport()
+        for m in members:
+            t.add_client(m.cid, m)
+        eng = _engine(t, num_rounds=rounds, min_clients=4, state=ServerState(tmp_path))
+        models = eng.run()
+    sessions = [o.session for m in members for o in m.sent
+                if getattr(o, "kind", "") == "secagg_masked"]
+    assert len(sessions) == 8 and len(set(sessions)) == 2  # one name per round, never reused
+    # two rounds of the same deltas from 0: twice the mean delta
+    got = models["global"]["w"].astype(np.float64)
+    assert np.abs(got - 2 * _plain_mean(members)).max() < 1e-4

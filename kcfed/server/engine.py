@@ -459,6 +459,14 @@ class RoundEngine:
             ev = self._next_event(min(left, self.poll_interval))
             if ev is not None:
                 self._handle(ev, [], [])
+        # answers already received when the deadline passed still count (a bounded drain)
+        for _ in range(4 * len(out) + 16):
+            if not step.waiting:
+                break
+            ev = self._next_event(0.0)
+            if ev is None:
+                break
+            self._handle(ev, [], [])
         step.waiting.clear()
         self._deadline = None
 
