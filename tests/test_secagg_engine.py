@@ -303,3 +303,49 @@ def test_a_resumed_run_aggregates_under_new_names(tmp_path) -> None:
     # two rounds of the same deltas from 0: twice the mean delta
     got = models["global"]["w"].astype(np.float64)
     assert np.abs(got - 2 * _plain_mean(members)).max() < 1e-4
+
+
+def test_kcfed_sums_each_clusters_tag1_clients_and_tag0_sends_no_delta(tmp_path) -> None:
+    from test_kcfed import _registry, fake_client
+
+    from kcfed.server.strategy import KCFed
+
+    t = MemoryTransport()
+    seen: dict = {}
+    sent: dict[str, list[Any]] = {}
+    clients = [f"p{i}" for i in range(3)] + [f"g{i}" for i in range(6)] + ["r1"]
+
+    def secure_client(cid: str, step: float) -> Any:
+        plain, secure = fake_client(cid, step, seen), SecureRounds(cid)
+
+        def handler(msg: Any) -> Any:
+            if isinstance(msg, Task):
+                out = plain(msg)
+                out = secure.fit(msg, out) if msg.secagg is not None else out
+            else:
+                out = secure.handle(msg)
+            sent.setdefault(cid, []).append(out)
+            return out
+        return handler
+
+    for cid in clients:
+        t.add_client(cid, secure_client(cid, 0.9 if cid != "r1" else 100.0))
+    records: list[dict] = []
+    strategy = KCFed(patience=10, kam=False)
+    eng = RoundEngine(strategy, t, num_rounds=2, min_clients=len(clients), round_timeout=30,
+                      join_timeout=2, registry=_registry(tmp_path), on_record=records.append,
+                      secure=SecureSettings(clip=1.0, bits=20))
+    models = eng.run()
+    assert strategy.tags["r1"] == 0
+    rounds = [r for r in records if r["event"] == "round"]
+    for r in rounds:
+        groups = {g["model"]: g for g in r["secagg"]}
+        assert groups["G2"]["status"] == "ok" and groups["G2"]["summed"] == 6
+        assert groups["P2"]["status"] == "ok" and groups["P2"]["summed"] == 3
+    # r1's +100 never reached the server: it sent metrics only, and G2 moved by 2 x 0.9
+    fits = [o for o in sent["r1"] if getattr(o, "op", "") == "fit"]
+    assert len(fits) == 2 and all(o.secagg_keys is None and not o.results["G2"].arrays
+                                  for o in fits)
+    bound = sum(g["error_bound"] for r in rounds for g in r["secagg"] if g["model"] == "G2")
+    assert np.abs(models["G2"]["w"].astype(np.float64) - 1.8).max() <= bound + 1e-6
+    np.testing.assert_allclose(models["P2"]["w"], 1.8, atol=1e-4)
