@@ -2,7 +2,8 @@
 weighted mean within the quantisation bound; a spy on every reply key sees no arrays in the fit
 replies and masked vectors uncorrelated with the true deltas; 2 clients SIGKILLed after stage 1
 are recovered through the shares; with too many gone the round fails with reason ``secagg``
-and the model stays as it was."""
+and the model stays as it was; a forged masked vector is refused, counted, and reveals no
+one."""
 
 from __future__ import annotations
 
@@ -174,3 +175,48 @@ def test_too_many_gone_fails_the_round_with_reason_secagg_and_reveals_nothing(
     assert rc == 1 and "secagg x8" in fed.server.output()
     np.testing.assert_array_equal(read_npz(state / "global_model.npz")["global/w"], 0.0)
     assert not spy.kinds("secagg_reveal")  # nobody was asked to unmask
+
+
+def test_a_forged_masked_vector_is_refused_counted_and_reveals_no_one(
+        fed: Federation, tmp_path: Path) -> None:
+    """A peer puts a malformed masked vector for c7 on c7's reply key (a malicious c7, as the
+    federation has no access control here) while stage 2 runs one client at a time in id
+    order: the server refuses it (``secagg_size``), leaves c7 out, rebuilds only c7's mask key
+    and sums the other seven."""
+    state = tmp_path / "state"
+    first = threading.Event()
+    session: list[str] = []
+
+    def on(cid: str, msg: Any) -> None:
+        if msg.kind == "secagg_masked" and not first.is_set():
+            session.append(msg.session)
+            first.set()
+
+    spy = _start(fed, state, rounds=1, extra=["--secagg", "timeout=20", "--max-inflight-mb",
+                                              "0.001"], on=on)
+    try:
+        assert first.wait(180), "no masked vector seen"
+        from kcfed.protocol.codec import encode
+        from kcfed.protocol.messages import SecAggMasked
+
+        forged = SecAggMasked(client_id="c7", session=session[0],
+                              masked=np.zeros(10, "<u4"))
+        spy.session.put(spy.keys.reply("c7"), bytes(encode(forged)),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+        fed.wait_server(timeout=240)
+    finally:
+        spy.close()
+    assert set(fed.wait_clients(timeout=30).values()) == {0}
+    (r,) = [r for r in read_metrics(state) if r["event"] == "round"]
+    (group,) = r["secagg"]
+    assert group["status"] == "ok" and group["summed"] == 7, group
+    assert group["refused"] == {"c7": "size"}
+    assert r["rejections_total"].get("secagg_size", 0) >= 1
+    assert r["failures"] == {"secagg_dropout": 1}
+    got = read_npz(state / "global_model.npz")["global/w"].astype(np.float64)
+    others = sorted(set(N) - {"c7"})
+    assert np.abs(got - _expected(others, 1)).max() <= group["error_bound"] + 1e-6
+    reveals = spy.kinds("secagg_reveal")
+    assert len(reveals) == 7
+    for _, m in reveals:  # c7's mask key only; never its self mask, nobody else's mask key
+        assert set(m.mask_key_shares) <= {"c7"} and "c7" not in m.self_mask_shares
