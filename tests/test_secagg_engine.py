@@ -349,3 +349,21 @@ def test_kcfed_sums_each_clusters_tag1_clients_and_tag0_sends_no_delta(tmp_path)
     bound = sum(g["error_bound"] for r in rounds for g in r["secagg"] if g["model"] == "G2")
     assert np.abs(models["G2"]["w"].astype(np.float64) - 1.8).max() <= bound + 1e-6
     np.testing.assert_allclose(models["P2"]["w"], 1.8, atol=1e-4)
+
+
+def test_a_client_without_cryptography_answers_with_an_error_saying_so(monkeypatch) -> None:
+    import sys
+
+    from kcfed.client.secure import NEEDS_CRYPTOGRAPHY
+
+    import kcfed.privacy
+
+    monkeypatch.setitem(sys.modules, "kcfed.privacy.secagg", None)  # the import fails
+    monkeypatch.delattr(kcfed.privacy, "secagg", raising=False)
+    m = Member("c1", 1, 10)
+    task = Task(task_id="t1", server_round=1, op="fit", timeout_s=5,
+                models={"global": Walker(0, 1).get_parameters({})},
+                secagg=SecAggSettings(session="s", threshold=2, clip=0.5, bits=16, mod_bits=32))
+    reply = m(task)
+    assert reply.status == "error" and reply.error == NEEDS_CRYPTOGRAPHY
+    assert not reply.results and reply.secagg_keys is None
