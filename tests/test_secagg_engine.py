@@ -354,9 +354,8 @@ def test_kcfed_sums_each_clusters_tag1_clients_and_tag0_sends_no_delta(tmp_path)
 def test_a_client_without_cryptography_answers_with_an_error_saying_so(monkeypatch) -> None:
     import sys
 
-    from kcfed.client.secure import NEEDS_CRYPTOGRAPHY
-
     import kcfed.privacy
+    from kcfed.client.secure import NEEDS_CRYPTOGRAPHY
 
     monkeypatch.setitem(sys.modules, "kcfed.privacy.secagg", None)  # the import fails
     monkeypatch.delattr(kcfed.privacy, "secagg", raising=False)
