@@ -366,3 +366,13 @@ def test_a_client_without_cryptography_answers_with_an_error_saying_so(monkeypat
     reply = m(task)
     assert reply.status == "error" and reply.error == NEEDS_CRYPTOGRAPHY
     assert not reply.results and reply.secagg_keys is None
+
+
+def test_the_server_refuses_a_combination_before_opening_anything(tmp_path) -> None:
+    from kcfed.errors import StrategyError
+    from kcfed.server.app import run_server
+
+    with pytest.raises(StrategyError, match="aggregator=median needs every client's delta"):
+        run_server("fedavg", strategy_args={"aggregator": "median"}, num_rounds=1,
+                   state_dir=tmp_path / "st", secure=SecureSettings())
+    assert not (tmp_path / "st").exists()

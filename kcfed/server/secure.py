@@ -311,7 +311,7 @@ class SecureStep:
             for u, ring in self._close(g, g.server.key_rings).items():
                 out[(g.session, u)] = SecAggKeyRing(client_id=u, session=g.session,
                                                     members=ring.members, keys=dict(ring.keys))
-        self._expect("secagg_shares")
+        self.stage_kind, self.waiting = "secagg_shares", set()
         return out
 
     def forwards(self) -> dict[tuple[str, str], Any]:
@@ -326,7 +326,7 @@ class SecureStep:
                 out[(g.session, u)] = SecAggForward(client_id=u, session=g.session,
                                                     shares=dict(f.shares),
                                                     scale=1.0 / g.u2_weight)
-        self._expect("secagg_masked")
+        self.stage_kind, self.waiting = "secagg_masked", set()
         return out
 
     def unmasks(self) -> dict[tuple[str, str], Any]:
@@ -338,12 +338,8 @@ class SecureStep:
             for u, req in self._close(g, g.server.unmask_requests).items():
                 out[(g.session, u)] = SecAggUnmask(client_id=u, session=g.session,
                                                    alive=req.alive, dropped=req.dropped)
-        self._expect("secagg_reveal")
+        self.stage_kind, self.waiting = "secagg_reveal", set()
         return out
-
-    def _expect(self, kind: str) -> None:
-        self.stage_kind = kind
-        self.waiting = set()
 
     def finish(self) -> list[ClientRes]:
         """Close stage 3: per group that succeeded, the weighted mean of its survivors'
