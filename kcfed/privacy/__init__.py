@@ -1,5 +1,7 @@
 """Differential privacy for kcfed: DP-FedAvg's clipping and Gaussian noise, the accountant, and a
-client's privacy budget (``docs/privacy.md``).
+client's privacy budget (``docs/privacy.md``); and secure aggregation's state machines
+(:mod:`kcfed.privacy.secagg`, on ``cryptography``; the round engine runs them with
+``--secure-aggregation``).
 
 numpy only at import; ``dp-accounting`` (``pip install 'kcfed[privacy]'``) is imported when an
 epsilon is first computed.

@@ -4,7 +4,7 @@
 (:meth:`RoundEngine._round`): an exchange per phase (probes, fit, evaluate:
 :meth:`RoundEngine.exchange`), the strategy's aggregation of what came back, a checkpoint and a
 :class:`~kcfed.server.records.RoundRecord`. The strategy only decides what to send and how to
-aggregate (:mod:`kcfed.server.strategy.base`); the engine runs over four named parts:
+aggregate (:mod:`kcfed.server.strategy.base`); the engine runs over five named parts:
 
 - :mod:`kcfed.server.membership`: who is ready (liveliness token plus a ``hello``), one process
   per client id;
@@ -14,6 +14,8 @@ aggregate (:mod:`kcfed.server.strategy.base`); the engine runs over four named p
   tied to no pending task is rejected;
 - :mod:`kcfed.server.records`: the records of ``metrics.jsonl`` (and ``on_record``), each with
   the ``run_id`` of this run.
+- :mod:`kcfed.server.secure`: with ``secure``, the fit phase's secure aggregation (groups,
+  stages 1-3, one weighted result per group; :meth:`RoundEngine._secure_fit`).
 
 It owns the bounded waits (``min_clients`` with a join timeout, a deadline per exchange), the
 counting of failures and of rejected messages by reason (logged: the first few of each reason,
