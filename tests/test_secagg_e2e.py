@@ -144,11 +144,12 @@ def test_two_clients_sigkilled_after_stage_one_are_recovered_through_the_shares(
     finally:
         spy.close()
     codes = fed.wait_clients(timeout=30)
-    assert {c: codes[c] for c in victims} == {"c6": -signal.SIGKILL, "c7": -signal.SIGKILL}
+    log = fed.server.output()[-4000:] if fed.server is not None else ""
+    assert {c: codes[c] for c in victims} == {"c6": -signal.SIGKILL, "c7": -signal.SIGKILL}, codes
     (r,) = [r for r in read_metrics(state) if r["event"] == "round"]
     (group,) = r["secagg"]
-    assert group["status"] == "ok" and group["summed"] == 6, group
-    assert r["failures"] == {"secagg_dropout": 2}
+    assert group["status"] == "ok" and group["summed"] == 6, (group, r["failures"], log)
+    assert r["failures"] == {"secagg_dropout": 2}, (r["failures"], log)
     survivors = sorted(set(N) - set(victims))
     got = read_npz(state / "global_model.npz")["global/w"].astype(np.float64)
     assert np.abs(got - _expected(survivors, 1)).max() <= group["error_bound"] + 1e-6
