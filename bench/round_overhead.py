@@ -65,7 +65,7 @@ from bench.common import (
 
 SYSTEMS = ("kcfed", "tcp", "flwr-grpc", "flwr-deploy")
 
-__all__ = ["echo_client_argv", "main", "run_kcfed", "run_tcp"]
+__all__ = ["echo_client_argv", "main", "run_kcfed", "run_tcp", "start_flwr_deployment"]
 
 
 def _free_port() -> int:
@@ -403,6 +403,34 @@ def train(msg: Message, context: Context) -> Message:
 """
 
 
+def start_flwr_deployment(procs: _Procs, bindir: Path, n: int, home: Path,
+                          node_configs: list[str] | None = None) -> dict[str, str]:
+    """Start a SuperLink and ``n`` SuperNodes (``node_configs[i]``: SuperNode ``i``'s
+    ``--node-config``) on 127.0.0.1; returns the environment for ``flwr run <app> bench``."""
+    link = _free_port()
+    home.mkdir(parents=True, exist_ok=True)
+    (home / "config.toml").write_text(
+        f'[superlink]\ndefault = "bench"\n\n[superlink.bench]\naddress = "127.0.0.1:{link}"\n'
+        "insecure = true\n"
+    )
+    env = child_env(FLWR_HOME=str(home), PATH=f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}")
+    # Flower 1.42: the SuperLink serves the Fleet, ServerAppIo and Control APIs on one port
+    procs.start("flwr-superlink", [
+        str(bindir / "flower-superlink"), "--insecure", "--host", "127.0.0.1",
+        "--port", str(link), "--disable-runtime-dependency-installation",
+    ], env=env)  # fmt: skip
+    _wait_port(link, 120, procs.procs[-1])
+    time.sleep(1.0)  # the port opens before the SuperLink's start-up has finished
+    for i in range(n):
+        extra = ["--node-config", node_configs[i]] if node_configs else []
+        procs.start(f"flwr-supernode-{i}", [
+            str(bindir / "flower-supernode"), "--insecure",
+            "--superlink", f"127.0.0.1:{link}", "--host", "127.0.0.1",
+            "--port", str(_free_port()), *extra,
+        ], env=env)  # fmt: skip
+    return env
+
+
 def run_flwr_deploy(py: str, n: int, hidden: int, rounds: int, workdir: Path) -> list[float]:
     """Round periods of a Flower deployment: SuperLink, ``n`` SuperNodes, ``flwr run``."""
     bindir = Path(py).parent
@@ -412,31 +440,11 @@ def run_flwr_deploy(py: str, n: int, hidden: int, rounds: int, workdir: Path) ->
     (app / "echoapp" / "__init__.py").write_text("")
     (app / "echoapp" / "server_app.py").write_text(_APP_SERVER.format(shapes=cnn_shapes(256)))
     (app / "echoapp" / "client_app.py").write_text(_APP_CLIENT)
-    home = workdir / f"flwr-home-{n}-{hidden}"
-    home.mkdir(exist_ok=True)
-    link = _free_port()
-    (home / "config.toml").write_text(
-        f'[superlink]\ndefault = "bench"\n\n[superlink.bench]\naddress = "127.0.0.1:{link}"\n'
-        "insecure = true\n"
-    )
-    env = child_env(FLWR_HOME=str(home), PATH=f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}")
     out = workdir / f"flwr-deploy-{n}-{hidden}.txt"
     out.unlink(missing_ok=True)
     procs = _Procs(workdir)
     try:
-        # Flower 1.42: the SuperLink serves the Fleet, ServerAppIo and Control APIs on one port
-        procs.start("flwr-superlink", [
-            str(bindir / "flower-superlink"), "--insecure", "--host", "127.0.0.1",
-            "--port", str(link), "--disable-runtime-dependency-installation",
-        ], env=env)  # fmt: skip
-        _wait_port(link, 120, procs.procs[-1])
-        time.sleep(1.0)  # the port opens before the SuperLink's start-up has finished
-        for i in range(n):
-            procs.start(f"flwr-supernode-{i}", [
-                str(bindir / "flower-supernode"), "--insecure",
-                "--superlink", f"127.0.0.1:{link}", "--host", "127.0.0.1",
-                "--port", str(_free_port()),
-            ], env=env)  # fmt: skip
+        env = start_flwr_deployment(procs, bindir, n, workdir / f"flwr-home-{n}-{hidden}")
         cfg = f'clients={n} hidden={hidden} rounds={rounds + 2} out="{out}"'
         run = procs.start("flwr-run", [str(bindir / "flwr"), "run", str(app), "bench",
                                        "--run-config", cfg, "--stream"], env=env, cwd=app)

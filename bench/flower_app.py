@@ -1,0 +1,490 @@
+"""One Flower app's round time under Flower's deployment, Flower's gRPC path and kcfed, in one run.
+
+    python bench/flower_app.py                                   # N = 2, 8; the 2.5 MB CNN
+    python bench/flower_app.py --clients 2,8 --sizes cnn,big --rounds 10 --json out.json
+    python bench/flower_app.py --clients 2 --sizes tiny --rounds 2   # smoke
+
+The app, in this module and unmodified in every arm: ``client_fn`` returns a Flower
+``NumPyClient`` (``client_app`` is ``ClientApp(client_fn=client_fn)``) whose model is the paper's
+CNN (``cnn``, 2.5 MB), the same with a 2560-wide hidden layer (``big``, 22 MB) or a 16-wide one
+(``tiny``, 0.4 MB), chosen by its node config ``hidden``. Its ``fit`` returns the parameters it
+receives plus a constant per array drawn from a generator seeded by ``partition-id`` (one pass
+over the model, no training: the bench measures the framework), with ``10 + partition-id``
+examples. The server side is Flower's ``FedAvg`` (``fraction_evaluate=0``) with a time stamp
+after each ``aggregate_fit`` (``TimedFedAvg``, built by ``timed_fedavg``; ``server_app`` is
+``ServerApp(server_fn=server_fn)`` around it). Arms, per model size and N, one after the other
+in an order that rotates from one (size, N) to the next:
+
+- ``flwr-deploy``: Flower's deployment: ``flower-superlink --insecure``, N
+  ``flower-supernode --insecure --node-config "hidden=H partition-id=i"``, and the app run by
+  ``flwr run`` as a Flower App Bundle whose components are ``server_app`` and ``client_app``;
+- ``flwr-grpc``: Flower's legacy gRPC path: ``flwr.server.start_server`` with ``TimedFedAvg`` and
+  N ``flwr.client.start_client`` processes, each with ``client_fn``'s client;
+- ``kcfed-flwr``: ``kcfed-server --strategy flwr:bench.flower_app:timed_fedavg`` (Flower's
+  ``FedAvg`` run by kcfed's engine) and N ``kcfed-client --app bench.flower_app:client_fn``;
+- ``kcfed-native``: the same clients with kcfed's own streaming FedAvg
+  (``--strategy bench.flower_app:TimedNativeFedAvg``, ``evaluate_every=0``).
+
+Every server starts from the same seeded parameters, so every arm ends with the same global
+model (``final_sum``, the sum of its parameters, is in each row). Per arm: the median period
+between round completions after a warm-up round, as stamped inside the server, and its ratio to
+``kcfed-flwr`` of the same size and N, measured in the same run. Every process listens on
+127.0.0.1 on a free port, every wait is bounded and every process (with what it spawned) is
+stopped by its PID. The Flower arms use this interpreter's flwr and its ``flower-superlink``,
+``flower-supernode`` and ``flwr``; an arm that cannot run says why in its row (``failed``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np
+from flwr.client import Client, ClientApp, NumPyClient
+from flwr.common import (
+    Context,
+    FitRes,
+    Parameters,
+    RecordDict,
+    Scalar,
+    ndarrays_to_parameters,
+    parameters_to_ndarrays,
+)
+from flwr.server import ServerApp, ServerAppComponents, ServerConfig
+from flwr.server.client_proxy import ClientProxy
+from flwr.server.strategy import FedAvg as FlwrFedAvg
+
+from bench.common import (
+    ArmFailedError,
+    cnn_arrays,
+    exit_on_sigterm,
+    failed_rows,
+    fit_round,
+    machine,
+    mark_failed,
+    median,
+    periods,
+    require_rounds,
+    save_json,
+)
+from bench.round_overhead import (
+    _APP_PYPROJECT,
+    _free_port,
+    _Procs,
+    _wait_port,
+    start_flwr_deployment,
+)
+from kcfed.server.strategy import FedAvg as KcfedFedAvg
+from kcfed.server.strategy.base import ClientRes, Failure, Metrics
+
+SIZES = {"tiny": 16, "cnn": 256, "big": 2560}
+"""Model sizes by name: the fc1 width of the CNN (``cnn``: the paper's, 2.5 MB; ``big``: 22 MB;
+``tiny``: 0.4 MB, for smoke runs)."""
+
+SYSTEMS = ("flwr-deploy", "flwr-grpc", "kcfed-flwr", "kcfed-native")
+BASELINE = "kcfed-flwr"
+BIN = Path(sys.executable).parent
+
+__all__ = [
+    "SIZES",
+    "SYSTEMS",
+    "BenchClient",
+    "TimedFedAvg",
+    "TimedNativeFedAvg",
+    "client_app",
+    "client_fn",
+    "main",
+    "server_app",
+    "server_fn",
+    "timed_fedavg",
+]
+
+
+# -- the Flower app ----------------------------------------------------------------------------
+class BenchClient(NumPyClient):
+    """A model of the CNN's shapes; ``fit`` adds a seeded constant to each array."""
+
+    def __init__(self, hidden: int, partition_id: int) -> None:
+        self.hidden, self.partition_id = hidden, partition_id
+
+    def get_parameters(self, config: dict[str, Scalar]) -> list[np.ndarray]:
+        return list(cnn_arrays(self.hidden).values())
+
+    def fit(self, parameters: list[np.ndarray], config: dict[str, Scalar]
+            ) -> tuple[list[np.ndarray], int, dict[str, Scalar]]:
+        rng = np.random.default_rng(1000 + self.partition_id)
+        shift = rng.normal(0.0, 1e-3, len(parameters)).astype(np.float32)
+        return [p + s for p, s in zip(parameters, shift, strict=True)], 10 + self.partition_id, {}
+
+    def evaluate(self, parameters: list[np.ndarray], config: dict[str, Scalar]
+                 ) -> tuple[float, int, dict[str, Scalar]]:
+        return 0.0, 10 + self.partition_id, {}
+
+
+def client_fn(context: Context) -> Client:
+    """The app's ``client_fn``: node config ``hidden`` (default 256) and ``partition-id``."""
+    cfg = context.node_config
+    return BenchClient(int(cfg.get("hidden", 256)), int(cfg.get("partition-id", 0))).to_client()
+
+
+client_app = ClientApp(client_fn=client_fn)
+
+
+def _param_sum(arrays: Sequence[np.ndarray]) -> float:
+    return float(sum(np.sum(a, dtype=np.float64) for a in arrays))
+
+
+def _stamp(out: str, server_round: int, rounds: int, rec: dict[str, Any],
+           final: Sequence[np.ndarray] | None) -> None:
+    line = {"round": server_round, "time": time.time(), **rec}
+    if server_round >= rounds and final is not None:  # after the stamp: outside every period
+        line["final_sum"] = _param_sum(final)
+    with open(out, "a") as f:
+        f.write(json.dumps(line) + "\n")
+
+
+class TimedFedAvg(FlwrFedAvg):
+    """Flower's ``FedAvg``, appending one JSON line per round to ``out`` after aggregating."""
+
+    def __init__(self, out: str, rounds: int, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.out, self.rounds = out, rounds
+
+    def aggregate_fit(
+        self, server_round: int, results: list[tuple[ClientProxy, FitRes]],
+        failures: list[tuple[ClientProxy, FitRes] | BaseException],
+    ) -> tuple[Parameters | None, dict[str, Scalar]]:
+        agg = super().aggregate_fit(server_round, results, failures)
+        reasons: dict[str, int] = {}
+        for f in failures:
+            why = type(f).__name__ if isinstance(f, BaseException) else "failed reply"
+            reasons[why] = reasons.get(why, 0) + 1
+        rec = fit_round(len(results), reasons, [r.num_examples for _, r in results])
+        final = parameters_to_ndarrays(agg[0]) if agg[0] is not None else None
+        _stamp(self.out, server_round, self.rounds, rec, final)
+        return agg
+
+
+def timed_fedavg(out: str, clients: int = 2, hidden: int = 256, rounds: int = 1) -> TimedFedAvg:
+    """The app's strategy: ``TimedFedAvg`` over ``clients`` clients, no federated evaluation,
+    starting from the seeded CNN of width ``hidden``."""
+    init = ndarrays_to_parameters(list(cnn_arrays(int(hidden)).values()))
+    return TimedFedAvg(str(out), int(rounds), fraction_fit=1.0, fraction_evaluate=0.0,
+                       min_fit_clients=int(clients), min_available_clients=int(clients),
+                       initial_parameters=init)
+
+
+def server_fn(context: Context) -> ServerAppComponents:
+    """The app's ``server_fn``: run config ``out``, ``clients``, ``hidden``, ``rounds``."""
+    cfg = context.run_config
+    rounds = int(cfg["rounds"])
+    strategy = timed_fedavg(str(cfg["out"]), int(cfg["clients"]), int(cfg["hidden"]), rounds)
+    return ServerAppComponents(strategy=strategy,
+                               config=ServerConfig(num_rounds=rounds, round_timeout=600))
+
+
+server_app = ServerApp(server_fn=server_fn)
+
+
+class TimedNativeFedAvg(KcfedFedAvg):
+    """kcfed's own FedAvg from the same seeded parameters, stamping each round as
+    :class:`TimedFedAvg` does."""
+
+    def __init__(self, out: str, clients: int = 2, hidden: int = 256, rounds: int = 1,
+                 **kwargs: Any) -> None:
+        init = {f"{i:04d}": a for i, a in enumerate(cnn_arrays(int(hidden)).values())}
+        kwargs.setdefault("evaluate_every", 0)
+        super().__init__(initial_parameters=init, min_fit_clients=int(clients), **kwargs)
+        self.out, self.rounds = str(out), int(rounds)
+
+    def aggregate_fit(self, server_round: int, results: Sequence[ClientRes],
+                      failures: Sequence[Failure]) -> Metrics:
+        metrics = super().aggregate_fit(server_round, results, failures)
+        reasons: dict[str, int] = {}
+        for f in failures:
+            reasons[f.reason or "failed"] = reasons.get(f.reason or "failed", 0) + 1
+        rec = fit_round(len(results), reasons, [r.num_examples for r in results])
+        params = self.parameters
+        final = [params[k] for k in sorted(params)] if params is not None else None
+        _stamp(self.out, server_round, self.rounds, rec, final)
+        return metrics
+
+
+# -- the arms ----------------------------------------------------------------------------------
+def _read(out: Path) -> list[dict[str, Any]]:
+    if not out.exists():
+        return []
+    return [json.loads(x) for x in out.read_text().splitlines() if x.strip()]
+
+
+def _watch(out: Path, total: int, procs: _Procs, key: Any, key_name: str,
+           stall: float) -> list[dict[str, Any]]:
+    """Wait until ``out`` holds ``total`` rounds; fail if ``key`` exits first or no round
+    completes for ``stall`` seconds."""
+    last, seen = time.monotonic(), 0
+    while True:
+        recs = _read(out)
+        if len(recs) >= total:
+            return recs
+        if len(recs) > seen:
+            last, seen = time.monotonic(), len(recs)
+        if key.poll() is not None:
+            raise ArmFailedError(f"{key_name} exited with {key.returncode} after {seen} rounds:"
+                                 f" {procs.log(key_name)[-1500:]}")
+        if time.monotonic() - last > stall:
+            raise ArmFailedError(f"no round completed for {stall:g} s after {seen} rounds:"
+                                 f" {procs.log(key_name)[-1500:]}")
+        time.sleep(0.1)
+
+
+def _stall(n: int, hidden: int) -> float:
+    return 120 + 10 * n * (1 + hidden // 256)
+
+
+def run_kcfed(n: int, hidden: int, total: int, work: Path, native: bool) -> list[dict[str, Any]]:
+    """kcfed: ``kcfed-server`` with Flower's FedAvg (or kcfed's, ``native``), ``n`` clients."""
+    port, out = _free_port(), work / "rounds.jsonl"
+    spec = "bench.flower_app:TimedNativeFedAvg" if native else "flwr:bench.flower_app:timed_fedavg"
+    args = [f"out={out}", f"clients={n}", f"hidden={hidden}", f"rounds={total}"]
+    procs = _Procs(work)
+    try:
+        server = procs.start("kcfed-server", [
+            sys.executable, "-m", "kcfed.server.cli", "--strategy", spec,
+            *(x for a in args for x in ("--strategy-arg", a)),
+            "--rounds", str(total), "--min-clients", str(n), "--listen", f"tcp/127.0.0.1:{port}",
+            "--round-timeout", "600", "--join-timeout", "300", "--no-progress",
+            "--log-level", "WARNING",
+        ])  # fmt: skip
+        for i in range(n):
+            procs.start(f"kcfed-client-{i}", [
+                sys.executable, "-m", "kcfed.client.cli", "--app", "bench.flower_app:client_fn",
+                "--app-arg", f"hidden={hidden}", "--app-arg", f"partition-id={i}",
+                "--id", f"fl{i}", "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING",
+            ])  # fmt: skip
+        return _watch(out, total, procs, server, "kcfed-server", _stall(n, hidden))
+    finally:
+        procs.stop()
+
+
+def run_flwr_grpc(n: int, hidden: int, total: int, work: Path) -> list[dict[str, Any]]:
+    """Flower's legacy gRPC path: ``start_server`` and ``n`` ``start_client`` processes."""
+    port, out = _free_port(), work / "rounds.jsonl"
+    me = str(Path(__file__).resolve())
+    procs = _Procs(work)
+    try:
+        server = procs.start("flwr-grpc-server", [
+            sys.executable, me, "--role", "grpc-server", "--port", str(port), "--n", str(n),
+            "--hidden", str(hidden), "--total", str(total), "--out", str(out),
+        ])  # fmt: skip
+        _wait_port(port, 120, server)  # start_client gives up if nothing listens yet
+        for i in range(n):
+            procs.start(f"flwr-grpc-client-{i}", [
+                sys.executable, me, "--role", "grpc-client", "--port", str(port),
+                "--hidden", str(hidden), "--n", str(i),
+            ])  # fmt: skip
+        return _watch(out, total, procs, server, "flwr-grpc-server", _stall(n, hidden))
+    finally:
+        procs.stop()
+
+
+def _grpc_server(args: argparse.Namespace) -> None:
+    from flwr.server import start_server
+
+    strategy = timed_fedavg(args.out, args.n, args.hidden, args.total)
+    start_server(server_address=f"127.0.0.1:{args.port}", strategy=strategy,
+                 config=ServerConfig(num_rounds=args.total, round_timeout=600),
+                 grpc_max_message_length=1 << 30)
+
+
+def _grpc_client(args: argparse.Namespace) -> None:
+    from flwr.client import start_client
+
+    ctx = Context(run_id=0, node_id=args.n + 1, state=RecordDict(), run_config={},
+                  node_config={"hidden": args.hidden, "partition-id": args.n})
+    start_client(server_address=f"127.0.0.1:{args.port}", client=client_fn(ctx), insecure=True,
+                 grpc_max_message_length=1 << 30)
+
+
+_FAB_PYPROJECT = _APP_PYPROJECT.replace("echoapp", "fbapp")
+"""The echo app's bundle layout (the same run config keys), with this app's package."""
+
+_FAB_MODULE = """\
+from bench.flower_app import {0}
+
+app = {0}  # flwr checks the bundle's source for an assignment to the component's name
+"""
+
+
+def flwr_deploy_problem() -> str | None:
+    """Why Flower's deployment cannot run from this interpreter (``None`` when it can)."""
+    missing = [b for b in ("flower-superlink", "flower-supernode", "flwr")
+               if not (BIN / b).exists()]
+    return f"{', '.join(missing)} not in {BIN}" if missing else None
+
+
+def run_flwr_deploy(n: int, hidden: int, total: int, work: Path) -> list[dict[str, Any]]:
+    """Flower's deployment: a SuperLink, ``n`` SuperNodes and ``flwr run`` of this app."""
+    why = flwr_deploy_problem()
+    if why is not None:
+        raise ArmFailedError(why)
+    app, out = work / "app", work / "rounds.jsonl"
+    (app / "fbapp").mkdir(parents=True)
+    (app / "pyproject.toml").write_text(_FAB_PYPROJECT)
+    (app / "fbapp" / "__init__.py").write_text("")
+    (app / "fbapp" / "server_app.py").write_text(_FAB_MODULE.format("server_app"))
+    (app / "fbapp" / "client_app.py").write_text(_FAB_MODULE.format("client_app"))
+    procs = _Procs(work)
+    try:
+        env = start_flwr_deployment(procs, BIN, n, work / "flwr-home",
+                                    [f"hidden={hidden} partition-id={i}" for i in range(n)])
+        cfg = f'clients={n} hidden={hidden} rounds={total} out="{out}"'
+        run = procs.start("flwr-run", [str(BIN / "flwr"), "run", str(app), "bench",
+                                       "--run-config", cfg, "--stream"], env=env, cwd=app)
+        try:
+            return _watch(out, total, procs, run, "flwr-run", 3 * _stall(n, hidden))
+        except ArmFailedError as exc:
+            raise ArmFailedError(f"{exc} | superlink: {procs.log('flwr-superlink')[-800:]}"
+                                 ) from exc
+    finally:
+        procs.stop()
+
+
+# -- the driver --------------------------------------------------------------------------------
+def _run(system: str, n: int, hidden: int, total: int, work: Path) -> list[dict[str, Any]]:
+    if system == "flwr-deploy":
+        return run_flwr_deploy(n, hidden, total, work)
+    if system == "flwr-grpc":
+        return run_flwr_grpc(n, hidden, total, work)
+    return run_kcfed(n, hidden, total, work, native=system == "kcfed-native")
+
+
+def _model_mb(hidden: int) -> float:
+    return round(sum(a.nbytes for a in cnn_arrays(hidden).values()) / 1e6, 2)
+
+
+def _agreement(rows: list[dict[str, Any]]) -> float | None:
+    """The largest relative difference between the arms' final parameter sums."""
+    sums = [r["final_sum"] for r in rows if "final_sum" in r and "failed" not in r]
+    if len(sums) < 2:
+        return None
+    ref = max(abs(s) for s in sums) or 1.0
+    return (max(sums) - min(sums)) / ref
+
+
+def _ratios(rows: list[dict[str, Any]]) -> None:
+    base = next((r for r in rows if r["system"] == BASELINE and "median_s" in r), None)
+    for r in rows:
+        if base is not None and "median_s" in r:
+            r["x_kcfed"] = r["median_s"] / base["median_s"]
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark; returns ``{"machine", "loadavg_start", "rows": [...], ...}``."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--clients", default="2,8", help="comma-separated N")
+    ap.add_argument("--sizes", default="cnn", help=f"comma-separated, of {', '.join(SIZES)}")
+    ap.add_argument("--rounds", type=int, default=10, help="timed round periods (after warm-up)")
+    ap.add_argument("--deploy-rounds", type=int, help="timed periods of flwr-deploy (--rounds)")
+    ap.add_argument("--systems", default=",".join(SYSTEMS))
+    ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--keep", help="keep every arm's logs in this folder")
+    ap.add_argument("--role", help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--hidden", type=int, default=256, help=argparse.SUPPRESS)
+    ap.add_argument("--total", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.role:
+        {"grpc-server": _grpc_server, "grpc-client": _grpc_client}[args.role](args)
+        return {}
+    exit_on_sigterm()
+    systems = [s for s in args.systems.split(",") if s]
+    sizes = [s for s in args.sizes.split(",") if s]
+    bad = sorted(set(systems) - set(SYSTEMS)) + sorted(set(sizes) - set(SIZES))
+    if bad:
+        ap.error(f"unknown {', '.join(bad)}; systems: {', '.join(SYSTEMS)}; sizes:"
+                 f" {', '.join(SIZES)}")
+    result: dict[str, Any] = {
+        "machine": machine(), "loadavg_start": list(os.getloadavg()),
+        "command": " ".join(["python bench/flower_app.py", *(sys.argv[1:] if argv is None
+                                                             else argv)]),
+        "flwr": _flwr_version(), "rows": [], "final_sum_rel_spread": {}}
+    print(f"# {result['machine']}; flwr {result['flwr']}", flush=True)
+    print(f"{'size':<5}{'N':>4}  {'system':<13}{'rounds':>7}{'median s':>10}{'min s':>9}"
+          f"{'x kcfed':>9}", flush=True)
+    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="kcfed-flowerapp-"))
+    try:
+        turn = 0
+        for size in sizes:
+            hidden = SIZES[size]
+            for n in (int(x) for x in args.clients.split(",")):
+                order = systems[turn % len(systems):] + systems[:turn % len(systems)]
+                turn += 1
+                rows = [_arm(system, size, n, hidden, args, root) for system in order]
+                rows.sort(key=lambda r: systems.index(r["system"]))
+                _ratios(rows)
+                result["final_sum_rel_spread"][f"{size}-{n}"] = _agreement(rows)
+                for r in rows:
+                    print(_line(r), flush=True)
+                result["rows"] += rows
+                save_json(result, args.json)
+    finally:
+        if not args.keep:
+            shutil.rmtree(root, ignore_errors=True)
+    return save_json(result, args.json)
+
+
+def _arm(system: str, size: str, n: int, hidden: int, args: argparse.Namespace,
+         root: Path) -> dict[str, Any]:
+    timed = args.deploy_rounds if system == "flwr-deploy" and args.deploy_rounds else args.rounds
+    total = timed + 2  # a warm-up round, then `timed` periods between completions
+    work = root / f"{size}-{n}-{system}"
+    work.mkdir(parents=True)
+    t0 = time.monotonic()
+    row: dict[str, Any] = {"size": size, "mbytes": _model_mb(hidden), "clients": n,
+                           "system": system}
+    try:
+        recs = _run(system, n, hidden, total, work)
+        require_rounds(recs, n, trains=False, expected=total)
+        ps = periods([r["time"] for r in recs])
+        row.update(periods=[round(p, 5) for p in ps], median_s=median(ps), min_s=min(ps),
+                   final_sum=recs[-1].get("final_sum"))
+        failed = None
+    except ArmFailedError as exc:
+        failed = str(exc)
+    except Exception as exc:  # one failing arm must not lose the others
+        failed = f"{type(exc).__name__}: {exc}"
+    row["wall_s"] = round(time.monotonic() - t0, 1)
+    return mark_failed(row, failed[:3000] if failed else None)
+
+
+def _flwr_version() -> str:
+    import flwr
+
+    return str(flwr.__version__)
+
+
+def _line(r: dict[str, Any]) -> str:
+    head = f"{r['size']:<5}{r['clients']:>4}  {r['system']:<13}"
+    if "failed" in r:
+        return f"{head}  FAILED: {r['failed'][:600]}"
+    x = r.get("x_kcfed", math.nan)
+    return (f"{head}{len(r['periods']):>7}{r['median_s']:>10.4f}{r['min_s']:>9.4f}"
+            f"{x:>9.2f}")
+
+
+if __name__ == "__main__":
+    sys.exit(1 if failed_rows(main()) else 0)
