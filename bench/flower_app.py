@@ -72,6 +72,7 @@ from bench.common import (
     exit_on_sigterm,
     failed_rows,
     fit_round,
+    flwr_fit_round,
     machine,
     mark_failed,
     median,
@@ -167,11 +168,7 @@ class TimedFedAvg(FlwrFedAvg):
         failures: list[tuple[ClientProxy, FitRes] | BaseException],
     ) -> tuple[Parameters | None, dict[str, Scalar]]:
         agg = super().aggregate_fit(server_round, results, failures)
-        reasons: dict[str, int] = {}
-        for f in failures:
-            why = type(f).__name__ if isinstance(f, BaseException) else "failed reply"
-            reasons[why] = reasons.get(why, 0) + 1
-        rec = fit_round(len(results), reasons, [r.num_examples for _, r in results])
+        rec = flwr_fit_round(results, failures)
         final = parameters_to_ndarrays(agg[0]) if agg[0] is not None else None
         _stamp(self.out, server_round, self.rounds, rec, final)
         return agg
