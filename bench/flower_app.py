@@ -16,8 +16,9 @@ after each ``aggregate_fit`` (``TimedFedAvg``, built by ``timed_fedavg``; ``serv
 in an order that rotates from one (size, N) to the next:
 
 - ``flwr-deploy``: Flower's deployment: ``flower-superlink --insecure``, N
-  ``flower-supernode --insecure --node-config "hidden=H partition-id=i"``, and the app run by
-  ``flwr run`` as a Flower App Bundle whose components are ``server_app`` and ``client_app``;
+  ``flower-supernode --insecure --node-config "hidden=H partition-id=i"``, and the app submitted
+  by ``flwr run`` as a Flower App Bundle whose components are ``server_app`` and ``client_app``
+  (the SuperLink runs the ServerApp, each SuperNode a ClientApp process per message);
 - ``flwr-grpc``: Flower's legacy gRPC path: ``flwr.server.start_server`` with ``TimedFedAvg`` and
   N ``flwr.client.start_client`` processes, each with ``client_fn``'s client;
 - ``kcfed-flwr``: ``kcfed-server --strategy flwr:bench.flower_app:timed_fedavg`` (Flower's
@@ -41,6 +42,7 @@ import json
 import math
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -169,7 +171,9 @@ class TimedFedAvg(FlwrFedAvg):
     ) -> tuple[Parameters | None, dict[str, Scalar]]:
         agg = super().aggregate_fit(server_round, results, failures)
         rec = flwr_fit_round(results, failures)
-        final = parameters_to_ndarrays(agg[0]) if agg[0] is not None else None
+        final = None
+        if server_round >= self.rounds and agg[0] is not None:  # decoded in the last round only
+            final = parameters_to_ndarrays(agg[0])
         _stamp(self.out, server_round, self.rounds, rec, final)
         return agg
 
@@ -346,16 +350,35 @@ def run_flwr_deploy(n: int, hidden: int, total: int, work: Path) -> list[dict[st
     try:
         env = start_flwr_deployment(procs, BIN, n, work / "flwr-home",
                                     [f"hidden={hidden} partition-id={i}" for i in range(n)])
+        link = procs.procs[0]  # the SuperLink, which runs the ServerApp
         cfg = f'clients={n} hidden={hidden} rounds={total} out="{out}"'
+        # without --stream, flwr run submits the run and exits (--stream's log stream can end,
+        # with 0, while the run goes on); the SuperLink then runs the ServerApp
         run = procs.start("flwr-run", [str(BIN / "flwr"), "run", str(app), "bench",
-                                       "--run-config", cfg, "--stream"], env=env, cwd=app)
+                                       "--run-config", cfg], env=env, cwd=app)
         try:
-            return _watch(out, total, procs, run, "flwr-run", 3 * _stall(n, hidden))
+            rc = run.wait(timeout=300)
+        except subprocess.TimeoutExpired as exc:
+            raise ArmFailedError(f"flwr run did not submit within 300 s: {procs.log('flwr-run')}"
+                                 ) from exc
+        if rc != 0:
+            raise ArmFailedError(f"flwr run exited with {rc}: {procs.log('flwr-run')[-1500:]}")
+        try:
+            recs = _watch(out, total, procs, link, "flwr-superlink", 3 * _stall(n, hidden))
+            recs[-1]["clientapps_stopped"] = _clientapps_stopped(work, n)
+            return recs
         except ArmFailedError as exc:
             raise ArmFailedError(f"{exc} | superlink: {procs.log('flwr-superlink')[-800:]}"
                                  ) from exc
     finally:
         procs.stop()
+
+
+def _clientapps_stopped(work: Path, n: int) -> int:
+    """How many ClientApp processes logged ``Task stopped.`` (signalled to stop; in this
+    bench's runs after ``Runtime task-token authentication failed``), from the SuperNodes' logs."""
+    logs = (work / f"flwr-supernode-{i}.log" for i in range(n))
+    return sum(p.read_text(errors="replace").count("Task stopped.") for p in logs if p.exists())
 
 
 # -- the driver --------------------------------------------------------------------------------
@@ -459,6 +482,8 @@ def _arm(system: str, size: str, n: int, hidden: int, args: argparse.Namespace,
         ps = periods([r["time"] for r in recs])
         row.update(periods=[round(p, 5) for p in ps], median_s=median(ps), min_s=min(ps),
                    final_sum=recs[-1].get("final_sum"))
+        if "clientapps_stopped" in recs[-1]:
+            row["clientapps_stopped"] = recs[-1]["clientapps_stopped"]
         failed = None
     except ArmFailedError as exc:
         failed = str(exc)
