@@ -26,13 +26,15 @@ in an order that rotates from one (size, N) to the next:
 - ``kcfed-native``: the same clients with kcfed's own streaming FedAvg
   (``--strategy bench.flower_app:TimedNativeFedAvg``, ``evaluate_every=0``).
 
-Every server starts from the same seeded parameters, so every arm ends with the same global
-model (``final_sum``, the sum of its parameters, is in each row). Per arm: the median period
-between round completions after a warm-up round, as stamped inside the server, and its ratio to
-``kcfed-flwr`` of the same size and N, measured in the same run. Every process listens on
-127.0.0.1 on a free port, every wait is bounded and every process (with what it spawned) is
-stopped by its PID. The Flower arms use this interpreter's flwr and its ``flower-superlink``,
-``flower-supernode`` and ``flwr``; an arm that cannot run says why in its row (``failed``).
+Every server starts from the same seeded parameters, so the global model after R rounds is
+known: each row holds ``final_sum``, the sum of its final parameters, and ``final_rel_err``, its
+distance from :func:`expected_final_sum` relative to the model's total change. Per arm: the
+median period between round completions after a warm-up round, as stamped inside the server, and
+its ratio to ``kcfed-flwr`` of the same size and N, measured in the same run. Every process
+listens on 127.0.0.1 on a free port, every wait is bounded and every process (with what it
+spawned) is stopped by its PID. The Flower arms use this interpreter's flwr and its
+``flower-superlink``, ``flower-supernode`` and ``flwr``; an arm that cannot run says why in its
+row (``failed``).
 """
 
 from __future__ import annotations
@@ -108,6 +110,8 @@ __all__ = [
     "TimedNativeFedAvg",
     "client_app",
     "client_fn",
+    "expected_final_sum",
+    "final_rel_err",
     "main",
     "server_app",
     "server_fn",
@@ -394,13 +398,27 @@ def _model_mb(hidden: int) -> float:
     return round(sum(a.nbytes for a in cnn_arrays(hidden).values()) / 1e6, 2)
 
 
-def _agreement(rows: list[dict[str, Any]]) -> float | None:
-    """The largest relative difference between the arms' final parameter sums."""
-    sums = [r["final_sum"] for r in rows if "final_sum" in r and "failed" not in r]
-    if len(sums) < 2:
+def expected_final_sum(hidden: int, n: int, total: int) -> float:
+    """The sum of the global parameters after ``total`` FedAvg rounds of ``n`` clients of this
+    app: each array moves by the examples-weighted mean of the clients' constants each round."""
+    arrays = list(cnn_arrays(hidden).values())
+    weights = np.array([10 + i for i in range(n)], dtype=np.float64)
+    shifts = np.array([np.random.default_rng(1000 + i).normal(0.0, 1e-3, len(arrays))
+                       .astype(np.float32) for i in range(n)], dtype=np.float64)
+    mean = weights @ shifts / weights.sum()
+    return _param_sum(arrays) + float(total * sum(m * a.size for m, a in zip(mean, arrays,
+                                                                             strict=True)))
+
+
+def final_rel_err(row: dict[str, Any], hidden: int) -> float | None:
+    """How far a row's final model is from :func:`expected_final_sum` (relative to its total
+    change), or ``None`` for a row without one."""
+    if row.get("final_sum") is None or "periods" not in row:
         return None
-    ref = max(abs(s) for s in sums) or 1.0
-    return (max(sums) - min(sums)) / ref
+    total = len(row["periods"]) + 2
+    start = _param_sum(list(cnn_arrays(hidden).values()))
+    want = expected_final_sum(hidden, int(row["clients"]), total)
+    return abs(row["final_sum"] - want) / (abs(want - start) or 1.0)
 
 
 def _ratios(rows: list[dict[str, Any]]) -> None:
@@ -441,7 +459,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "machine": machine(), "loadavg_start": list(os.getloadavg()),
         "command": " ".join(["python bench/flower_app.py", *(sys.argv[1:] if argv is None
                                                              else argv)]),
-        "flwr": _flwr_version(), "rows": [], "final_sum_rel_spread": {}}
+        "flwr": _flwr_version(), "rows": []}
     print(f"# {result['machine']}; flwr {result['flwr']}", flush=True)
     print(f"{'size':<5}{'N':>4}  {'system':<13}{'rounds':>7}{'median s':>10}{'min s':>9}"
           f"{'x kcfed':>9}", flush=True)
@@ -456,7 +474,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 rows = [_arm(system, size, n, hidden, args, root) for system in order]
                 rows.sort(key=lambda r: systems.index(r["system"]))
                 _ratios(rows)
-                result["final_sum_rel_spread"][f"{size}-{n}"] = _agreement(rows)
+                for r in rows:
+                    r["final_rel_err"] = final_rel_err(r, hidden)
                 for r in rows:
                     print(_line(r), flush=True)
                 result["rows"] += rows

@@ -2,8 +2,8 @@
 Flower's FedAvg and with its own) at the tiniest size, and each yields a time.
 
 No figure is checked: timings belong in ``bench/RESULTS.md``. What is checked is that every arm
-completed its rounds with every client's reply and that all of them ran the same app (their
-final global parameters agree).
+completed its rounds with every client's reply and ended with the global model that this many
+FedAvg rounds of the app give.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def test_every_arm_times_two_rounds(tmp_path: Path) -> None:
         for t in [*row["periods"], row["median_s"]]:
             assert math.isfinite(t) and t > 0, (system, t)
         assert math.isfinite(row["x_kcfed"]) and row["x_kcfed"] > 0, system
-    # every arm ran the same deterministic app from the same start: the same final model
-    spread = result["final_sum_rel_spread"]["tiny-2"]
-    assert spread is not None and spread < 1e-4, spread
+        # the same deterministic app from the same start: the model its rounds must give (one
+        # round more or less, or another weighting, is off by over 0.1)
+        assert row["final_rel_err"] is not None and row["final_rel_err"] < 1e-3, system
     assert len(result["loadavg_start"]) == 3
