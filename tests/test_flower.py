@@ -297,17 +297,6 @@ def test_a_flower_client_returning_wrong_types_gets_flowers_error_on_one_line(
         build_flower_client(lambda context: object(), "c0", None, {})
 
 
-def test_a_message_api_client_app_is_refused_at_start_up() -> None:
-    app = flwr.clientapp.ClientApp()
-
-    @app.train()
-    def train(msg, context):
-        return msg
-
-    with pytest.raises(FlowerError, match=r"@app\.train/@app\.evaluate"):
-        build_flower_client(app, "c0", None, {})
-
-
 def test_the_runtime_reports_a_flower_error_to_the_server_as_that_line(app_module) -> None:
     records: list[dict] = []
     strategy = load_flower_strategy("flwr:FedAvg", {"min_fit_clients": 1,

@@ -22,7 +22,10 @@ from flwr.app.message.message import make_message
 from flwr.client import Client, ClientApp, NumPyClient
 from flwr.common import (
     DEFAULT_TTL,
+    Array,
+    ArrayRecord,
     Code,
+    ConfigRecord,
     Context,
     EvaluateIns,
     EvaluateRes,
@@ -142,12 +145,8 @@ class FlowerClient:
     def __init__(self, target: Client | NumPyClient | ClientApp, context: Context) -> None:
         self.context = context
         self.app: ClientApp | None = target if isinstance(target, ClientApp) else None
-        if self.app is not None and getattr(self.app, "_call", None) is None:
-            raise FlowerError(
-                "this ClientApp uses @app.train/@app.evaluate (Flower's Message API), which"
-                " pairs with flwr.serverapp strategies; kcfed runs ClientApp(client_fn=...) and"
-                " client_fn apps with flwr.server.strategy strategies"
-            )
+        self.message_api = self.app is not None and getattr(self.app, "_call", None) is None
+        self._app_names: list[str] | None = None  # a Message-API app's own array names
         self.client: Client | None = None
         if isinstance(target, NumPyClient):
             self.client = target.to_client()
@@ -177,8 +176,79 @@ class FlowerClient:
             raise FlowerError(f"ClientApp ({message_type}) failed: {reply.error.reason}")
         return reply.content
 
+    # -- a Message-API ClientApp (@app.train/@app.evaluate/@app.query) -----------------------
+    def _query_model(self, config: Mapping[str, Any]) -> Arrays:
+        """The app's model by its own names, from its ``@app.query()`` (kcfed's server takes the
+        initial model from a client; in Flower the ``ServerApp`` gives it)."""
+        assert self.app is not None
+        if f"{MessageType.QUERY}.default" not in self.app._registered_funcs:
+            raise FlowerError(
+                "this ClientApp has no @app.query(): kcfed's server takes the initial model from"
+                ' a client, so add one returning the model as {"arrays": ArrayRecord(...)}'
+            )
+        content = self._message(MessageType.QUERY, RecordDict({"config": _config_record(config)}),
+                                config)
+        arrays = _numpy(_one_record(content, "arrays", content.array_records, "query",
+                                    "ArrayRecord"))
+        self._app_names = list(arrays)
+        return arrays
+
+    def _as_app_names(self, parameters: Arrays) -> tuple[Arrays, dict[str, str]]:
+        """The received arrays by the app's own names when they are Flower's positional ones
+        (``0000``, ``0001``, ...) and the app's ``@app.query()`` names as many; the renaming."""
+        names = list(parameters)
+        if names != [f"{i:04d}" for i in range(len(names))]:
+            return parameters, {}
+        if self._app_names is None and self.app is not None and \
+                f"{MessageType.QUERY}.default" in self.app._registered_funcs:
+            self._query_model({})
+        if self._app_names is None or len(self._app_names) != len(names):
+            return parameters, {}
+        renamed = dict(zip(self._app_names, names, strict=True))
+        return {a: parameters[k] for a, k in renamed.items()}, renamed
+
+    def _content(self, parameters: Arrays, config: Mapping[str, Any]) -> RecordDict:
+        return RecordDict({
+            "arrays": ArrayRecord({k: Array(np.asarray(v)) for k, v in parameters.items()}),
+            "config": _config_record(config),
+        })
+
+    def _train(self, parameters: Arrays, config: Mapping[str, Any]) -> tuple[Arrays, int, Any]:
+        given, renamed = self._as_app_names(parameters)
+        content = self._message(MessageType.TRAIN, self._content(given, config), config)
+        got = _numpy(_one_record(content, "arrays", content.array_records, "train",
+                                 "ArrayRecord"))
+        if list(got) != list(given):
+            raise FlowerError(
+                f'ClientApp (train) replied with "arrays" named {_names(got)}, it was given'
+                f" {_names(given)}"
+            )
+        for k, v in got.items():
+            if v.shape != given[k].shape:
+                raise FlowerError(f"ClientApp (train) replied with array {k!r} of shape {v.shape},"
+                                  f" it was given {given[k].shape}")
+        n, metrics = _metrics(content, "train")
+        return ({renamed.get(k, k): v for k, v in got.items()}, n,
+                to_scalars(metrics, "train metric"))
+
+    def _evaluate(self, parameters: Arrays, config: Mapping[str, Any]
+                  ) -> tuple[float, int, Any]:
+        given, _ = self._as_app_names(parameters)
+        content = self._message(MessageType.EVALUATE, self._content(given, config), config)
+        n, metrics = _metrics(content, "evaluate")
+        key = next((k for k in LOSS_KEYS if k in metrics), None)
+        if key is None:
+            raise FlowerError(
+                f'ClientApp (evaluate) replied with "metrics" without a loss (one of'
+                f" {', '.join(LOSS_KEYS)}); it has {sorted(metrics)}"
+            )
+        loss = metrics.pop(key)
+        return float(loss), n, to_scalars(metrics, "evaluate metric")
+
     # -- the kcfed client API -----------------------------------------------------------------
     def get_parameters(self, config: Mapping[str, Any]) -> Arrays:
+        if self.message_api:
+            return to_named(list(self._query_model(config).values()))
         ins = GetParametersIns(config=from_scalars(config))
         res: GetParametersRes
         if self.client is not None:
@@ -192,6 +262,8 @@ class FlowerClient:
         return to_named(parameters_to_ndarrays(res.parameters))
 
     def fit(self, parameters: Arrays, config: Mapping[str, Any]) -> tuple[Arrays, int, Any]:
+        if self.message_api:
+            return self._train(parameters, config)
         sent = from_named(parameters)
         ins = FitIns(ndarrays_to_parameters(sent), from_scalars(config))
         res: FitRes
@@ -209,6 +281,8 @@ class FlowerClient:
         return to_named(new), res.num_examples, to_scalars(res.metrics, "fit metric")
 
     def evaluate(self, parameters: Arrays, config: Mapping[str, Any]) -> tuple[float, int, Any]:
+        if self.message_api:
+            return self._evaluate(parameters, config)
         ins = EvaluateIns(ndarrays_to_parameters(from_named(parameters)), from_scalars(config))
         res: EvaluateRes
         if self.client is not None:
@@ -220,6 +294,58 @@ class FlowerClient:
             res = recorddict_to_evaluateres(content)
         _check_status("evaluate", res)
         return res.loss, res.num_examples, to_scalars(res.metrics, "evaluate metric")
+
+
+LOSS_KEYS = ("eval_loss", "loss", "eval-loss", "val_loss", "test_loss")
+"""The metric of a Message-API app's evaluate reply that is kcfed's loss (the first present)."""
+
+NUM_EXAMPLES = "num-examples"
+"""The example count in a Message-API reply's metrics: the weighting key of Flower's strategies."""
+
+
+def _config_record(config: Mapping[str, Any]) -> ConfigRecord:
+    """A task's config as the ``ConfigRecord`` Flower's strategies send (with ``server-round``)."""
+    values = from_scalars(config)
+    if "server_round" in values:
+        values["server-round"] = values["server_round"]
+    return ConfigRecord(values)
+
+
+def _names(arrays: Mapping[str, Any]) -> str:
+    names = list(arrays)
+    return str(names[:5])[:-1] + (", ...]" if len(names) > 5 else "]")
+
+
+def _one_record(content: RecordDict, key: str, records: Mapping[str, Any], what: str,
+                kind: str) -> Any:
+    """The reply's record ``key``, or its only record of that kind (as Flower's strategies
+    take it); a one-line error naming what the reply holds otherwise."""
+    if key in records:
+        return records[key]
+    if len(records) == 1:
+        return next(iter(records.values()))
+    held = ", ".join(f"{k!r} ({type(v).__name__})" for k, v in content.items()) or "nothing"
+    raise FlowerError(f'ClientApp ({what}) replied without "{key}" (an {kind}); its content holds'
+                      f" {held}")
+
+
+def _numpy(record: ArrayRecord) -> Arrays:
+    return {k: a.numpy() for k, a in record.items()}
+
+
+def _metrics(content: RecordDict, what: str) -> tuple[int, dict[str, Any]]:
+    """A reply's example count (``num-examples``) and its other metrics."""
+    metrics = dict(_one_record(content, "metrics", content.metric_records, what, "MetricRecord"))
+    n = metrics.pop(NUM_EXAMPLES, None)
+    if n is None:
+        raise FlowerError(
+            f'ClientApp ({what}) replied with "metrics" without "{NUM_EXAMPLES}" (the example'
+            f" count Flower's strategies weight by); it has {sorted(metrics)}"
+        )
+    if isinstance(n, bool) or not isinstance(n, int | float) or n <= 0 or n != int(n):
+        raise FlowerError(f'ClientApp ({what}) replied with "{NUM_EXAMPLES}" {n!r}; it is a'
+                          " whole number > 0")
+    return int(n), metrics
 
 
 def build_flower_client(
