@@ -184,6 +184,18 @@ def test_an_evaluate_reply_with_the_wrong_content_is_one_line_naming_it(content,
     assert "\n" not in str(err.value)
 
 
+def test_reply_arrays_in_another_order_come_back_by_name() -> None:
+    def content(m: Message) -> dict[str, Any]:
+        return {"arrays": _arrays(**{"0001": np.full(1, 9.0), "0000": np.full(4, 8.0)}),
+                "metrics": GOOD_METRICS}
+
+    new, n, _ = build_flower_client(_bad_app(train_content=content), "c0", None, {}).fit(
+        PARAMS, {})
+    assert list(new) == ["0000", "0001"] and n == 5
+    np.testing.assert_array_equal(new["0000"], np.full(4, 8.0))
+    np.testing.assert_array_equal(new["0001"], np.full(1, 9.0))
+
+
 def test_without_a_query_the_initial_model_is_asked_for_in_one_line() -> None:
     client = build_flower_client(_bad_app(), "c0", None, {})
     with pytest.raises(FlowerError, match=r"no @app\.query\(\): kcfed's server takes the initial"):

@@ -3,7 +3,20 @@
 ``kcfed-client --app mod:client_fn`` and ``--app mod:app`` land here
 (:func:`build_flower_client`). The Flower code runs unmodified: a ``NumPyClient`` is called
 through Flower's own ``to_client()`` wrapper, so a wrong return value gets Flower's own error
-(on one line), and a ``ClientApp`` is called with the legacy messages a SuperNode would give it.
+(on one line), and a ``ClientApp(client_fn=...)`` is called with the legacy messages a SuperNode
+would give it.
+
+A ``ClientApp`` written with Flower's Message API (``@app.train``, ``@app.evaluate``,
+``@app.query``) gets the messages Flower's ``flwr.serverapp.strategy`` strategies send: a fit is
+a ``train`` message whose content is ``"arrays"`` (an ``ArrayRecord`` of the received arrays)
+and ``"config"`` (a ``ConfigRecord`` of the task's config with ``server-round``); its reply's
+``"arrays"`` are the new values and its ``"metrics"`` (a ``MetricRecord``) hold the example count
+under ``num-examples`` and the fit's metrics. An evaluate is an ``evaluate`` message; its reply's
+``"metrics"`` hold ``num-examples`` and the loss (:data:`LOSS_KEYS`). kcfed's server takes its
+initial model from a client: that is the ``"arrays"`` of the app's ``@app.query()`` reply, sent
+on the wire by position (``0000``, ``0001``, ...) as a legacy Flower app's, and each client gives
+its app the arrays under the app's own names again. The ``Context`` is the one a ``client_fn``
+gets, kept across rounds (its ``state`` as a SuperNode keeps it per node).
 """
 
 from __future__ import annotations
@@ -138,7 +151,8 @@ def _check_status(what: str, res: Any) -> None:
 
 class FlowerClient:
     """A kcfed client (``get_parameters``/``fit``/``evaluate`` on named arrays) around a Flower
-    ``Client`` (a ``NumPyClient`` is converted with Flower's ``to_client()``) or ``ClientApp``."""
+    ``Client`` (a ``NumPyClient`` is converted with Flower's ``to_client()``) or ``ClientApp``
+    (``ClientApp(client_fn=...)`` or one of Flower's Message API)."""
 
     copy_parameters = False  # the arrays are serialised into Flower's Parameters (a copy)
 
@@ -218,17 +232,17 @@ class FlowerClient:
         content = self._message(MessageType.TRAIN, self._content(given, config), config)
         got = _numpy(_one_record(content, "arrays", content.array_records, "train",
                                  "ArrayRecord"))
-        if list(got) != list(given):
+        if set(got) != set(given):
             raise FlowerError(
                 f'ClientApp (train) replied with "arrays" named {_names(got)}, it was given'
                 f" {_names(given)}"
             )
-        for k, v in got.items():
-            if v.shape != given[k].shape:
-                raise FlowerError(f"ClientApp (train) replied with array {k!r} of shape {v.shape},"
-                                  f" it was given {given[k].shape}")
+        for k, old in given.items():
+            if got[k].shape != old.shape:
+                raise FlowerError(f"ClientApp (train) replied with array {k!r} of shape"
+                                  f" {got[k].shape}, it was given {old.shape}")
         n, metrics = _metrics(content, "train")
-        return ({renamed.get(k, k): v for k, v in got.items()}, n,
+        return ({renamed.get(k, k): got[k] for k in given}, n,
                 to_scalars(metrics, "train metric"))
 
     def _evaluate(self, parameters: Arrays, config: Mapping[str, Any]
