@@ -3,7 +3,20 @@
 ``kcfed-client --app mod:client_fn`` and ``--app mod:app`` land here
 (:func:`build_flower_client`). The Flower code runs unmodified: a ``NumPyClient`` is called
 through Flower's own ``to_client()`` wrapper, so a wrong return value gets Flower's own error
-(on one line), and a ``ClientApp`` is called with the legacy messages a SuperNode would give it.
+(on one line), and a ``ClientApp(client_fn=...)`` is called with the legacy messages a SuperNode
+would give it.
+
+A ``ClientApp`` written with Flower's Message API (``@app.train``, ``@app.evaluate``,
+``@app.query``) gets the messages Flower's ``flwr.serverapp.strategy`` strategies send: a fit is
+a ``train`` message whose content is ``"arrays"`` (an ``ArrayRecord`` of the received arrays)
+and ``"config"`` (a ``ConfigRecord`` of the task's config with ``server-round``); its reply's
+``"arrays"`` are the new values and its ``"metrics"`` (a ``MetricRecord``) hold the example count
+under ``num-examples`` and the fit's metrics. An evaluate is an ``evaluate`` message; its reply's
+``"metrics"`` hold ``num-examples`` and the loss (:data:`LOSS_KEYS`). kcfed's server takes its
+initial model from a client: that is the ``"arrays"`` of the app's ``@app.query()`` reply, sent
+on the wire by position (``0000``, ``0001``, ...) as a legacy Flower app's, and each client gives
+its app the arrays under the app's own names again. The ``Context`` is the one a ``client_fn``
+gets, kept across rounds (its ``state`` as a SuperNode keeps it per node).
 """
 
 from __future__ import annotations
@@ -22,7 +35,10 @@ from flwr.app.message.message import make_message
 from flwr.client import Client, ClientApp, NumPyClient
 from flwr.common import (
     DEFAULT_TTL,
+    Array,
+    ArrayRecord,
     Code,
+    ConfigRecord,
     Context,
     EvaluateIns,
     EvaluateRes,
@@ -135,19 +151,16 @@ def _check_status(what: str, res: Any) -> None:
 
 class FlowerClient:
     """A kcfed client (``get_parameters``/``fit``/``evaluate`` on named arrays) around a Flower
-    ``Client`` (a ``NumPyClient`` is converted with Flower's ``to_client()``) or ``ClientApp``."""
+    ``Client`` (a ``NumPyClient`` is converted with Flower's ``to_client()``) or ``ClientApp``
+    (``ClientApp(client_fn=...)`` or one of Flower's Message API)."""
 
     copy_parameters = False  # the arrays are serialised into Flower's Parameters (a copy)
 
     def __init__(self, target: Client | NumPyClient | ClientApp, context: Context) -> None:
         self.context = context
         self.app: ClientApp | None = target if isinstance(target, ClientApp) else None
-        if self.app is not None and getattr(self.app, "_call", None) is None:
-            raise FlowerError(
-                "this ClientApp uses @app.train/@app.evaluate (Flower's Message API), which"
-                " pairs with flwr.serverapp strategies; kcfed runs ClientApp(client_fn=...) and"
-                " client_fn apps with flwr.server.strategy strategies"
-            )
+        self.message_api = self.app is not None and getattr(self.app, "_call", None) is None
+        self._app_names: list[str] | None = None  # a Message-API app's own array names
         self.client: Client | None = None
         if isinstance(target, NumPyClient):
             self.client = target.to_client()
@@ -177,8 +190,79 @@ class FlowerClient:
             raise FlowerError(f"ClientApp ({message_type}) failed: {reply.error.reason}")
         return reply.content
 
+    # -- a Message-API ClientApp (@app.train/@app.evaluate/@app.query) -----------------------
+    def _query_model(self, config: Mapping[str, Any]) -> Arrays:
+        """The app's model by its own names, from its ``@app.query()`` (kcfed's server takes the
+        initial model from a client; in Flower the ``ServerApp`` gives it)."""
+        assert self.app is not None
+        if f"{MessageType.QUERY}.default" not in self.app._registered_funcs:
+            raise FlowerError(
+                "this ClientApp has no @app.query(): kcfed's server takes the initial model from"
+                ' a client, so add one returning the model as {"arrays": ArrayRecord(...)}'
+            )
+        content = self._message(MessageType.QUERY, RecordDict({"config": _config_record(config)}),
+                                config)
+        arrays = _numpy(_one_record(content, "arrays", content.array_records, "query",
+                                    "ArrayRecord"))
+        self._app_names = list(arrays)
+        return arrays
+
+    def _as_app_names(self, parameters: Arrays) -> tuple[Arrays, dict[str, str]]:
+        """The received arrays by the app's own names when they are Flower's positional ones
+        (``0000``, ``0001``, ...) and the app's ``@app.query()`` names as many; the renaming."""
+        names = list(parameters)
+        if names != [f"{i:04d}" for i in range(len(names))]:
+            return parameters, {}
+        if self._app_names is None and self.app is not None and \
+                f"{MessageType.QUERY}.default" in self.app._registered_funcs:
+            self._query_model({})
+        if self._app_names is None or len(self._app_names) != len(names):
+            return parameters, {}
+        renamed = dict(zip(self._app_names, names, strict=True))
+        return {a: parameters[k] for a, k in renamed.items()}, renamed
+
+    def _content(self, parameters: Arrays, config: Mapping[str, Any]) -> RecordDict:
+        return RecordDict({
+            "arrays": ArrayRecord({k: Array(np.asarray(v)) for k, v in parameters.items()}),
+            "config": _config_record(config),
+        })
+
+    def _train(self, parameters: Arrays, config: Mapping[str, Any]) -> tuple[Arrays, int, Any]:
+        given, renamed = self._as_app_names(parameters)
+        content = self._message(MessageType.TRAIN, self._content(given, config), config)
+        got = _numpy(_one_record(content, "arrays", content.array_records, "train",
+                                 "ArrayRecord"))
+        if set(got) != set(given):
+            raise FlowerError(
+                f'ClientApp (train) replied with "arrays" named {_names(got)}, it was given'
+                f" {_names(given)}"
+            )
+        for k, old in given.items():
+            if got[k].shape != old.shape:
+                raise FlowerError(f"ClientApp (train) replied with array {k!r} of shape"
+                                  f" {got[k].shape}, it was given {old.shape}")
+        n, metrics = _metrics(content, "train")
+        return ({renamed.get(k, k): got[k] for k in given}, n,
+                to_scalars(metrics, "train metric"))
+
+    def _evaluate(self, parameters: Arrays, config: Mapping[str, Any]
+                  ) -> tuple[float, int, Any]:
+        given, _ = self._as_app_names(parameters)
+        content = self._message(MessageType.EVALUATE, self._content(given, config), config)
+        n, metrics = _metrics(content, "evaluate")
+        key = next((k for k in LOSS_KEYS if k in metrics), None)
+        if key is None:
+            raise FlowerError(
+                f'ClientApp (evaluate) replied with "metrics" without a loss (one of'
+                f" {', '.join(LOSS_KEYS)}); it has {sorted(metrics)}"
+            )
+        loss = metrics.pop(key)
+        return float(loss), n, to_scalars(metrics, "evaluate metric")
+
     # -- the kcfed client API -----------------------------------------------------------------
     def get_parameters(self, config: Mapping[str, Any]) -> Arrays:
+        if self.message_api:
+            return to_named(list(self._query_model(config).values()))
         ins = GetParametersIns(config=from_scalars(config))
         res: GetParametersRes
         if self.client is not None:
@@ -192,6 +276,8 @@ class FlowerClient:
         return to_named(parameters_to_ndarrays(res.parameters))
 
     def fit(self, parameters: Arrays, config: Mapping[str, Any]) -> tuple[Arrays, int, Any]:
+        if self.message_api:
+            return self._train(parameters, config)
         sent = from_named(parameters)
         ins = FitIns(ndarrays_to_parameters(sent), from_scalars(config))
         res: FitRes
@@ -209,6 +295,8 @@ class FlowerClient:
         return to_named(new), res.num_examples, to_scalars(res.metrics, "fit metric")
 
     def evaluate(self, parameters: Arrays, config: Mapping[str, Any]) -> tuple[float, int, Any]:
+        if self.message_api:
+            return self._evaluate(parameters, config)
         ins = EvaluateIns(ndarrays_to_parameters(from_named(parameters)), from_scalars(config))
         res: EvaluateRes
         if self.client is not None:
@@ -220,6 +308,58 @@ class FlowerClient:
             res = recorddict_to_evaluateres(content)
         _check_status("evaluate", res)
         return res.loss, res.num_examples, to_scalars(res.metrics, "evaluate metric")
+
+
+LOSS_KEYS = ("eval_loss", "loss", "eval-loss", "val_loss", "test_loss")
+"""The metric of a Message-API app's evaluate reply that is kcfed's loss (the first present)."""
+
+NUM_EXAMPLES = "num-examples"
+"""The example count in a Message-API reply's metrics: the weighting key of Flower's strategies."""
+
+
+def _config_record(config: Mapping[str, Any]) -> ConfigRecord:
+    """A task's config as the ``ConfigRecord`` Flower's strategies send (with ``server-round``)."""
+    values = from_scalars(config)
+    if "server_round" in values:
+        values["server-round"] = values["server_round"]
+    return ConfigRecord(values)
+
+
+def _names(arrays: Mapping[str, Any]) -> str:
+    names = list(arrays)
+    return str(names[:5])[:-1] + (", ...]" if len(names) > 5 else "]")
+
+
+def _one_record(content: RecordDict, key: str, records: Mapping[str, Any], what: str,
+                kind: str) -> Any:
+    """The reply's record ``key``, or its only record of that kind (as Flower's strategies
+    take it); a one-line error naming what the reply holds otherwise."""
+    if key in records:
+        return records[key]
+    if len(records) == 1:
+        return next(iter(records.values()))
+    held = ", ".join(f"{k!r} ({type(v).__name__})" for k, v in content.items()) or "nothing"
+    raise FlowerError(f'ClientApp ({what}) replied without "{key}" (an {kind}); its content holds'
+                      f" {held}")
+
+
+def _numpy(record: ArrayRecord) -> Arrays:
+    return {k: a.numpy() for k, a in record.items()}
+
+
+def _metrics(content: RecordDict, what: str) -> tuple[int, dict[str, Any]]:
+    """A reply's example count (``num-examples``) and its other metrics."""
+    metrics = dict(_one_record(content, "metrics", content.metric_records, what, "MetricRecord"))
+    n = metrics.pop(NUM_EXAMPLES, None)
+    if n is None:
+        raise FlowerError(
+            f'ClientApp ({what}) replied with "metrics" without "{NUM_EXAMPLES}" (the example'
+            f" count Flower's strategies weight by); it has {sorted(metrics)}"
+        )
+    if isinstance(n, bool) or not isinstance(n, int | float) or n <= 0 or n != int(n):
+        raise FlowerError(f'ClientApp ({what}) replied with "{NUM_EXAMPLES}" {n!r}; it is a'
+                          " whole number > 0")
+    return int(n), metrics
 
 
 def build_flower_client(
