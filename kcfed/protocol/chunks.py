@@ -120,7 +120,7 @@ class _Partial:
     total: int
     chunk_len: int
     next_index: int = 0
-    parts: list[bytes | memoryview] = field(default_factory=list)
+    parts: list[bytes] = field(default_factory=list)
 
 
 class Reassembler:
@@ -153,10 +153,7 @@ class Reassembler:
             raise ProtocolError(f"a chunk of {len(data)} bytes is shorter than its header",
                                 reason="chunk")
         magic, mid, index, count, total = _HEAD.unpack_from(data)
-        # immutable bytes are kept as a view (no copy until the frame is joined); anything
-        # a sender could still change is copied now
-        body = (memoryview(data)[CHUNK_HEADER_BYTES:] if isinstance(data, bytes)
-                else bytes(data[CHUNK_HEADER_BYTES:]))
+        body = bytes(data[CHUNK_HEADER_BYTES:])
         with self._lock:
             try:
                 return self._feed(sender, magic, mid, index, count, total, body)
@@ -166,7 +163,7 @@ class Reassembler:
                 raise
 
     def _feed(self, sender: Hashable, magic: bytes, mid: int, index: int, count: int,
-              total: int, body: bytes | memoryview) -> bytes | None:
+              total: int, body: bytes) -> bytes | None:
         if magic != CHUNK_MAGIC:
             raise ProtocolError("not a chunk", reason="chunk")
         if total > self.max_bytes:
@@ -204,4 +201,4 @@ class Reassembler:
         if not last:
             return None
         del self._partial[sender]
-        return bytes(p.parts[0]) if len(p.parts) == 1 else b"".join(p.parts)
+        return p.parts[0] if len(p.parts) == 1 else b"".join(p.parts)

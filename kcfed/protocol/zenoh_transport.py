@@ -279,7 +279,7 @@ class ZenohServerTransport(ServerTransport):
 
     def _put_chunks(self, client_ids: Sequence[str], parts: Sequence[Any]) -> None:
         """Chunked sends in :func:`chunk_order` (:mod:`kcfed.protocol.chunks`)."""
-        info = self._session.info  # clients connected straight here each have their own link
+        info = self._session.info  # a client connected to this session itself is on its own link
         own = {str(info.zid())} | {str(z) for z in info.routers_zid()}
         for cid, part in chunk_order(client_ids, parts, self.routes, own):
             self._put(cid, part)
