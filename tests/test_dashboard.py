@@ -285,3 +285,31 @@ def test_dashboard_in_chromium_follows_a_real_federation(fed: Federation, browse
     imgs = browser.find_elements(By.TAG_NAME, "img")
     assert len(imgs) == 3 and all(int(i.get_attribute("naturalWidth")) > 100 for i in imgs)
     _shot(browser, tmp_path, "report.png")
+
+
+@pytest.mark.slow
+def test_the_page_shows_the_epsilon_each_client_spent(browser) -> None:
+    from test_dp import DP, Mover, _run
+
+    from kcfed.privacy.accountant import epsilon
+    from kcfed.server.strategy.dp import DPStrategy
+
+    live = LiveStatus(federation="dp")
+    _run(DPStrategy(FedAvg(evaluate_every=0), DP), {"a": Mover(1.0), "b": Mover(2.0)},
+         rounds=2, on_record=live.on_record)
+    server = start_dashboard("127.0.0.1:0", live)
+    try:
+        browser.get(server.url)
+        want = [f"{epsilon([(1.0, 2)], 1e-5):.3f}"] * 2
+
+        def cells() -> list[str]:
+            return browser.execute_script(
+                "return [...document.querySelectorAll('#clients td.epsilon')]"
+                ".map(t => t.textContent)")
+
+        _wait(lambda: cells() == want, 30, f"the epsilon column to show {want}")
+        assert browser.execute_script("return document.getElementById('eps-head').hidden") \
+            is False
+        assert browser.execute_script("return document.getElementById('dp-epsilon').hidden")
+    finally:
+        server.close()

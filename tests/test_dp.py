@@ -343,8 +343,15 @@ def _run(strategy, clients: dict[str, NumPyClient], rounds: int = 2, **kw) -> tu
     for cid, c in clients.items():
         t.add_client(cid, _handler(c, cid))
     records: list[dict] = []
+    also = kw.pop("on_record", None)
+
+    def record(r: dict) -> None:
+        records.append(r)
+        if also is not None:
+            also(r)
+
     eng = RoundEngine(strategy, t, num_rounds=rounds, min_clients=len(clients),
-                      round_timeout=5, join_timeout=5, on_record=records.append, **kw)
+                      round_timeout=5, join_timeout=5, on_record=record, **kw)
     models = eng.run()
     return models, [r for r in records if r["event"] == "round"]
 
@@ -478,6 +485,30 @@ def test_the_report_shows_each_clients_spent_epsilon(tmp_path: Path) -> None:
     plain = tmp_path / "plain"
     _run(FedAvg(evaluate_every=0), {"a": Mover(1.0)}, rounds=1, state=ServerState(plain))
     assert "epsilon" not in build_report(plain, tmp_path / "plain.html").read_text()
+
+
+def test_the_dashboard_shows_each_clients_and_the_servers_epsilon() -> None:
+    from kcfed.server.dashboard import LiveStatus
+
+    live = LiveStatus()
+    _run(DPStrategy(FedAvg(evaluate_every=0), DP), {"a": Mover(1.0), "b": Mover(2.0)},
+         rounds=2, on_record=live.on_record)
+    status = live.to_json()
+    eps = {c["id"]: c["epsilon"] for c in status["clients"]}
+    assert eps == pytest.approx({"a": epsilon([(1.0, 2)], 1e-5), "b": epsilon([(1.0, 2)], 1e-5)})
+    assert status["dp_epsilon"] is None  # the client placement: only the clients' ledgers
+    central = LiveStatus()
+    _run(DPStrategy(FedAvg(evaluate_every=0), DPSettings(1.0, 0.5, "server")),
+         {"a": Mover(1.0), "b": Mover(2.0)}, rounds=3, on_record=central.on_record)
+    status = central.to_json()
+    assert status["dp_epsilon"] == pytest.approx(epsilon([(1.0, 3)], 1e-5))
+    assert [r["dp_epsilon"] for r in status["rounds"]] == pytest.approx(
+        [epsilon([(1.0, n)], 1e-5) for n in (1, 2, 3)])
+    assert all("epsilon" not in c for c in status["clients"])
+    plain = LiveStatus()
+    _run(FedAvg(evaluate_every=0), {"a": Mover(1.0)}, rounds=1, on_record=plain.on_record)
+    assert plain.to_json()["dp_epsilon"] is None
+    assert all("epsilon" not in c for c in plain.to_json()["clients"])
 
 
 # ----------------------------------------------------------------------------- command line

@@ -10,7 +10,9 @@ on the engine's thread, fill one :class:`LiveStatus`:
   reason;
 - the metrics records (``on_record``, the same ones ``metrics.jsonl`` gets; read as
   :mod:`kcfed.server.records`), digested by :func:`kcfed.server.report.round_summary`:
-  accuracy per cluster and per client, SCM clusters and Tags, new base models.
+  accuracy per cluster and per client, SCM clusters and Tags, new base models, and the
+  differential-privacy epsilon spent (each client's own ledger, ``dp_epsilon`` in its fit
+  metrics, and the server's ``dp/epsilon`` under ``--dp placement=server``).
 
 The page (``dashboard_static/``: HTML, CSS and vanilla JavaScript, no outside resources) polls
 ``GET /api/status`` every second. Nothing else is served: no recordings, no model arrays, only
@@ -94,6 +96,7 @@ class LiveStatus:
         self._finished = False
         self._start: StartRecord | None = None
         self._new_base: list[str] = []
+        self._dp_epsilon: float | None = None
         self._version = 0
 
     def _event(self, text: str, kind: str = "info") -> None:
@@ -141,6 +144,10 @@ class LiveStatus:
                     self._client(cid)["accuracy"] = acc
                 for cid, best in s["client_best"].items():
                     self._client(cid)["best"] = best
+                for cid, eps in s["client_epsilon"].items():
+                    self._client(cid)["epsilon"] = eps  # its ledger's total: it only grows
+                if s["dp_epsilon"] is not None:
+                    self._dp_epsilon = s["dp_epsilon"]
                 for cid, row in s["scm"].items():
                     c = self._client(cid)
                     c["cluster"], c["tag"] = row.get("cluster"), row.get("tag")
@@ -187,8 +194,10 @@ class LiveStatus:
                 "strategy": (self._start and self._start.strategy) or eng.get("strategy"),
                 "clients": clients,
                 "rounds": [{k: r[k] for k in ("round", "time", "duration_s", "num_clients",
-                                              "accuracy", "failures", "rejections")}
+                                              "accuracy", "failures", "rejections",
+                                              "dp_epsilon")}
                            for r in self._rounds],
+                "dp_epsilon": self._dp_epsilon,
                 "clusters": clusters,
                 "failures": eng.get("failures", {}),
                 "rejections": eng.get("rejections", {}),

@@ -26,6 +26,8 @@
     const body = $("clients").querySelector("tbody");
     body.replaceChildren();
     let online = 0;
+    const dp = s.clients.some((c) => typeof c.epsilon === "number");
+    $("eps-head").hidden = !dp;
     for (const c of s.clients) {
       if (c.online) online++;
       const tr = el("tr", { "data-client": c.id, "data-online": String(!!c.online),
@@ -37,6 +39,7 @@
                 el("td", c.tag === 0 ? { class: "tag0" } : {}, c.tag === 0 ? "0 (new)" : (c.tag ?? "")),
                 el("td", {}, fmt(c.accuracy)), el("td", {}, fmt(c.best)),
                 el("td", {}, c.last_round ?? ""));
+      if (dp) tr.append(el("td", { class: "epsilon" }, fmt(c.epsilon)));
       body.append(tr);
     }
     $("clients-count").textContent = online + " online of " + s.clients.length + " seen";
@@ -133,6 +136,9 @@
     $("strategy").textContent = s.strategy || "–";
     const pending = s.clients.filter((c) => c.pending).map((c) => c.id);
     $("pending").textContent = pending.length ? pending.join(", ") : "nobody";
+    const eps = $("dp-epsilon");
+    eps.hidden = typeof s.dp_epsilon !== "number";
+    eps.textContent = eps.hidden ? "" : "DP epsilon spent (server, all rounds composed) " + fmt(s.dp_epsilon);
     deadline = srv.deadline && !s.finished ? srv.deadline * 1000 : null;
     renderClients(s); renderChart(s); renderClusters(s); renderProblems(s); renderEvents(s);
     tick();
