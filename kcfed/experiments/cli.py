@@ -34,7 +34,8 @@ app = typer.Typer(add_completion=False, help=__doc__,
 
 @app.command()
 def main_command(
-    name: str = typer.Argument(..., help="table2, fig3, fig4, fig5, kam, baselines, all or list."),
+    name: str = typer.Argument(
+        ..., help="table2, fig3, fig4, fig5, kam, baselines, privacy, all or list."),
     quick: bool = typer.Option(False, "--quick", help="The tiny CI size (about a minute)."),
     out: Path = typer.Option(Path("experiments-out"), "--out", "-o", help="Output folder."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulation, splits and training."),

@@ -30,6 +30,8 @@ EXPERIMENTS: dict[str, tuple[str, str]] = {
     "kam": ("kcfed.experiments.kam", "knowledge accumulation on ring tasks (Tables 3-4, Fig. 6)"),
     "baselines": ("kcfed.experiments.baselines",
                   "local, FedAvg, FedAvg+FT, IFCA, oracle, KCFed over seeds"),
+    "privacy": ("kcfed.experiments.privacy",
+                "secure aggregation and DP on the Fig. 5 set-up: accuracy, epsilon, s/round"),
 }
 
 
