@@ -141,3 +141,32 @@ def test_baselines_quick(tmp_path: Path, cache: Path) -> None:
             assert unit(methods[name]["purity"])
         assert methods["Oracle clustering"]["purity"] == 1.0
         assert 0 <= methods["KCFed"]["tag0"] <= len(res["clients"])
+
+
+def test_privacy_quick(tmp_path: Path, cache: Path) -> None:
+    doc = run("privacy", tmp_path, cache)
+    res, size = doc["results"], doc["size"]
+    arms = res["arms"]
+    assert list(arms) == ["KCFed", "KCFed + secure aggregation", "FedAvg",
+                          "FedAvg + secure aggregation",
+                          *[f"KCFed + DP (noise multiplier {s:g})" for s in size["dp_noise"]]]
+    for name, arm in arms.items():
+        assert arm["rounds"] == size["rounds"], name
+        assert curve_ok(arm["mean_test_accuracy"], size["rounds"])
+        assert arm["median_round_s"] > 0 and arm["failures"] == 0, (name, arm)
+        if "secure" in name:  # every group went through the protocol (a KCFed cluster with
+            # one Tag=1 member is skipped: a sum of one reveals it); FedAvg's one group summed
+            assert set(arm["secagg_groups"]) <= {"ok", "skipped"}, arm["secagg_groups"]
+            if name.startswith("FedAvg"):
+                assert arm["secagg_groups"] == {"ok": size["rounds"]}
+        else:
+            assert "secagg_groups" not in arm, name
+        if "DP" in name:  # each client's ledger: one DP fit per round, composed
+            from kcfed.privacy.accountant import epsilon
+
+            s = float(name.rsplit(" ", 1)[1].rstrip(")"))
+            assert arm["epsilon_max"] == pytest.approx(epsilon([(s, size["rounds"])], 1e-5))
+        else:
+            assert "epsilon_max" not in arm
+    assert set(arms["KCFed"]["scm"]) == set(res["clients"])
+    assert unit(arms["KCFed + secure aggregation"]["purity"])
