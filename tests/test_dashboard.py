@@ -261,7 +261,8 @@ def test_dashboard_in_chromium_follows_a_real_federation(fed: Federation, browse
     assert points >= before + 2 * (now - done), (done, before, now, points,
                                                  _text(browser, "events"))
     assert _text(browser, "state") == "running"
-    assert "deadline in" in _text(browser, "deadline")
+    # between two rounds (aggregating, SCM) there is no deadline: wait for the next one's
+    _wait(lambda: "deadline in" in _text(browser, "deadline"), 30, "a round's deadline shown")
     # ...and when a client is killed (SIGKILL by PID): its liveliness token goes away
     fed.procs["g1-a"].signal(signal.SIGKILL)
     _wait(lambda: _rows(browser).get("g1-a") == "false", 30, "g1-a shown offline")

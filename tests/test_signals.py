@@ -48,7 +48,8 @@ def _stop(proc: Proc, sig: int, code: int, line: str) -> None:
     """Signal ``proc`` by its PID; it ends (bounded) with ``code`` and says ``line`` once."""
     before = len(proc.output())
     proc.signal(sig)
-    assert proc.wait(timeout=10) == code, proc.output()[-2000:]
+    # a bound, not a timing: a loaded machine can take seconds to unwind a zenoh session
+    assert proc.wait(timeout=60) == code, proc.output()[-2000:]
     said = [x for x in proc.output()[before:].splitlines() if x.strip() and not _LOG_LINE.match(x)]
     assert said == [line], proc.output()[-2000:]
 
@@ -74,7 +75,7 @@ def test_a_client_fleet_waiting_for_its_server(fed: Federation, tmp_path: Path, 
            and "forking 2 clients" in fleet.output())
     children = psutil.Process(fleet.pid).children()
     _stop(fleet, sig, code, line)
-    _, alive = psutil.wait_procs(children, timeout=10)
+    _, alive = psutil.wait_procs(children, timeout=60)
     assert not alive, [p.pid for p in alive]
 
 
