@@ -16,10 +16,12 @@ un-noised model, which both privacy modes refuse), so the plain arm is the one t
 Per arm: the mean fine-tuned test accuracy of all clients per round and over the last ``last``
 rounds, each KCFed cluster's curve, the mean kept (A_max) accuracy after the last round, the
 clustering's purity, the median seconds per round (the engine's ``duration_s``, measured in this
-one run, arms side by side), the bytes of each round's fit replies, and for DP the largest and
+one run, arms side by side), the bytes of each round's fit replies (under secure aggregation
+they carry metrics and keys only, so 0: the masked vectors travel in the protocol's later
+stages, which this does not count), and for DP the largest and
 smallest epsilon any client had spent after the last round. The secure arm's accuracy differs
 from the plain one only by the quantisation error (``error_bound`` in docs/privacy.md) and what
-that changes in training; ``max_gap`` is the largest per-round difference of the mean curves.
+that changes in training; ``secure_gap`` is the largest per-round difference of the mean curves.
 """
 
 from __future__ import annotations
