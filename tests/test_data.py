@@ -58,7 +58,7 @@ def test_public_api() -> None:
     assert kd.STATE_NAMES["tilt"] == "workpiece tilt"
     assert kd.CHANNELS[:2] == ("q1", "q2") and kd.CHANNELS[-1] == "tau6" and len(CHANNELS) == 12
     assert (kd.FORMAT_VERSION, kd.MIN_SAMPLES, kd.IMAGE_SIZE, kd.SEQ_LEN, kd.NUM_SEGMENTS) == (
-        1,
+        2,
         120,
         36,
         1296,
@@ -178,7 +178,7 @@ def test_unknown_label_folder_and_loose_file(tmp_path: Path) -> None:
         ("{not json", "cannot read manifest"),
         ("[1, 2]", "JSON object"),
         ('{"format": "other", "version": 1}', "'format' must be"),
-        ('{"format": "kcfed-factory", "version": 2}', "newer than this kcfed reads"),
+        ('{"format": "kcfed-factory", "version": 3}', "newer than this kcfed reads"),
         ('{"format": "kcfed-factory", "version": "1"}', "'version' must be"),
         ('{"format": "kcfed-factory", "version": 1, "sample_rate": 5}', "unknown key"),
         ('{"format": "kcfed-factory", "version": 1, "sample_rate_hz": -1}', "positive"),

@@ -1,9 +1,12 @@
-"""The factory data folder, format version 1 (``docs/DATA_FORMAT.md``): reading, checking, writing.
+"""The factory data folder, format version 2 (``docs/DATA_FORMAT.md``): reading, checking, writing.
 
 A folder holds one factory's labelled recordings (runs) of one robot doing one assembly task,
 either all in ``runs/<state>/`` (the client splits them by seed) or already split in
-``train/<state>/`` and ``test/<state>/``. A run is a ``(T, 12)`` array of joint positions and
-torques (the KCFed paper, section 4.1.2), stored as NPZ or CSV.
+``train/<state>/`` and ``test/<state>/``. A run is a ``(T, 12)`` array of one of the
+:data:`CHANNEL_SETS`, named by the manifest's ``channels``: ``joint``, the joint positions and
+torques (the KCFed paper, section 4.1.2; the only set of format version 1), or ``task``, the tool
+centre point's pose in the fixture frame and the estimated external wrench at it. Stored as NPZ
+or CSV.
 
 Everything is validated on load; every problem raises :class:`~kcfed.errors.DataError` with the
 file (or folder) and the problem in its message. Writers are atomic (:mod:`kcfed.atomic`:
@@ -33,13 +36,16 @@ from kcfed.errors import DataError
 
 __all__ = [
     "CHANNELS",
+    "CHANNEL_SETS",
     "CLIENT_DIR_NAME",
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "JOINT_CHANNELS",
     "MANIFEST_NAME",
     "MIN_SAMPLES",
     "STATES",
     "STATE_NAMES",
+    "TASK_CHANNELS",
     "FactoryData",
     "Manifest",
     "Run",
@@ -64,12 +70,23 @@ STATE_NAMES: dict[str, str] = {
     "missing": "workpiece missing",
 }
 """Human names of :data:`STATES`."""
-CHANNELS: tuple[str, ...] = tuple(f"q{i}" for i in range(1, 7)) + tuple(
+JOINT_CHANNELS: tuple[str, ...] = tuple(f"q{i}" for i in range(1, 7)) + tuple(
     f"tau{i}" for i in range(1, 7)
 )
-"""The 12 channels of a run, in column order: joint positions (rad), then joint torques (N·m)."""
+"""The joint set, in column order: joint positions (rad), then joint torques (N·m)."""
+CHANNELS = JOINT_CHANNELS
+"""The default channel set (the paper's): :data:`JOINT_CHANNELS`."""
+TASK_CHANNELS: tuple[str, ...] = ("x", "y", "z", "rx", "ry", "rz", "fx", "fy", "fz", "mx", "my",
+                                  "mz")
+"""The task set, in column order: the tool centre point's position (m) and rotation vector (rad)
+in the fixture frame, then the estimated external force (N) and moment (N·m) at it, in the tool
+frame."""
+CHANNEL_SETS: dict[str, tuple[str, ...]] = {"joint": JOINT_CHANNELS, "task": TASK_CHANNELS}
+"""The channel sets a factory folder may hold, by name."""
 FORMAT_NAME = "kcfed-factory"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""The newest version this module reads; it writes 1 for the joint set (so that a kcfed that
+reads only version 1 still reads those folders) and 2 for the task set."""
 MIN_SAMPLES = 120
 """A run needs at least this many samples (1 s at 120 Hz)."""
 MANIFEST_NAME = "kcfed-data.json"
@@ -92,7 +109,7 @@ class Manifest:
     version: int = FORMAT_VERSION
     task: str = ""
     sample_rate_hz: float = 120.0
-    channels: tuple[str, ...] = CHANNELS
+    channels: tuple[str, ...] = JOINT_CHANNELS
     states: tuple[str, ...] = STATES
     source: str = ""
     meta: dict[str, Any] = field(default_factory=dict)
@@ -113,7 +130,8 @@ class Manifest:
 
 @dataclass(frozen=True, eq=False)
 class Run:
-    """One recorded assembly: ``data`` is ``(T, 12)`` float32 (read-only), columns :data:`CHANNELS`.
+    """One recorded assembly: ``data`` is ``(T, 12)`` float32 (read-only), columns its folder
+    manifest's ``channels`` (:data:`CHANNELS` by default).
 
     ``label`` is the index of ``state`` in :data:`STATES`; ``split`` is ``"train"``/``"test"``
     when the folder has an explicit split, else ``None``.
@@ -157,18 +175,18 @@ class FactoryData:
 # ----------------------------------------------------------------------------------- checks
 
 
-def _check_array(data: Any, where: str) -> np.ndarray:
+def _check_array(data: Any, where: str, channels: Sequence[str] = CHANNELS) -> np.ndarray:
     """Check a run's ``(T, 12)`` array; return it as a read-only float32 array."""
     arr = np.asarray(data)
     if arr.dtype.kind not in "fiu":
         raise DataError(f"{where}: data must be a float array, got dtype {arr.dtype}")
     if arr.ndim != 2:
         raise DataError(
-            f"{where}: data must be 2-D (samples, {len(CHANNELS)} channels), got shape {arr.shape}"
+            f"{where}: data must be 2-D (samples, {len(channels)} channels), got shape {arr.shape}"
         )
-    if arr.shape[1] != len(CHANNELS):
+    if arr.shape[1] != len(channels):
         raise DataError(
-            f"{where}: data must have {len(CHANNELS)} channels ({', '.join(CHANNELS)}), "
+            f"{where}: data must have {len(channels)} channels ({', '.join(channels)}), "
             f"got {arr.shape[1]} columns"
         )
     if arr.shape[0] < MIN_SAMPLES:
@@ -182,7 +200,7 @@ def _check_array(data: Any, where: str) -> np.ndarray:
         row, col = (int(v) for v in np.argwhere(bad)[0])
         raise DataError(
             f"{where}: {int(bad.sum())} non-finite value(s) (NaN/Inf, or too large for float32);"
-            f" first at sample {row}, channel {CHANNELS[col]}"
+            f" first at sample {row}, channel {channels[col]}"
         )
     out.setflags(write=False)
     return out
@@ -204,7 +222,7 @@ def _check_time(t: Any, num_samples: int, where: str) -> np.ndarray:
 # ----------------------------------------------------------------------------------- reading
 
 
-def _read_npz(path: Path) -> np.ndarray:
+def _read_npz(path: Path, channels: Sequence[str]) -> np.ndarray:
     try:
         with np.load(path, allow_pickle=False) as npz:
             if "data" not in npz.files:
@@ -217,7 +235,7 @@ def _read_npz(path: Path) -> np.ndarray:
         raise
     except Exception as exc:  # zipfile/pickle/OS errors: an unreadable file
         raise DataError(f"{path}: cannot read NPZ file: {npz_problem(exc)}") from exc
-    out = _check_array(data, str(path))
+    out = _check_array(data, str(path), channels)
     if t is not None:
         _check_time(t, out.shape[0], str(path))
     return out
@@ -230,7 +248,7 @@ def _sniff_delimiter(header_line: str) -> str:
     return ","
 
 
-def _read_csv(path: Path) -> np.ndarray:
+def _read_csv(path: Path, channels: Sequence[str]) -> np.ndarray:
     try:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
@@ -245,20 +263,20 @@ def _read_csv(path: Path) -> np.ndarray:
     if all(_is_number(c) for c in header):
         raise DataError(
             f"{path}: no header row; the first line must name the channels "
-            f"({','.join(CHANNELS)}, optionally t)"
+            f"({','.join(channels)}, optionally t)"
         )
     seen: set[str] = set()
     for name in header:
         if name in seen:
             raise DataError(f"{path}: duplicate column {name!r} in the header")
         seen.add(name)
-    unknown = [n for n in header if n not in CHANNELS and n != _TIME_COLUMN]
+    unknown = [n for n in header if n not in channels and n != _TIME_COLUMN]
     if unknown:
         raise DataError(
             f"{path}: unknown column(s) {unknown} in the header; "
-            f"expected {', '.join(CHANNELS)} (any order) and optionally t"
+            f"expected {', '.join(channels)} (any order) and optionally t"
         )
-    missing = [c for c in CHANNELS if c not in seen]
+    missing = [c for c in channels if c not in seen]
     if missing:
         raise DataError(f"{path}: missing channel column(s) {missing} in the header")
     body = rows[1:]
@@ -278,8 +296,8 @@ def _read_csv(path: Path) -> np.ndarray:
                         " (use '.' as the decimal point)"
                     ) from None
         raise  # pragma: no cover - numpy refused something float() accepts
-    cols = [header.index(c) for c in CHANNELS]
-    out = _check_array(values[:, cols], str(path))
+    cols = [header.index(c) for c in channels]
+    out = _check_array(values[:, cols], str(path), channels)
     if _TIME_COLUMN in seen:
         _check_time(values[:, header.index(_TIME_COLUMN)], out.shape[0], str(path))
     return out
@@ -293,24 +311,27 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def read_run(path: str | os.PathLike[str]) -> np.ndarray:
+def read_run(path: str | os.PathLike[str], channels: Sequence[str] = CHANNELS) -> np.ndarray:
     """Read and validate one run file (``.npz`` or ``.csv``); return ``(T, 12)`` float32.
 
-    The columns are reordered to :data:`CHANNELS`. Raises :class:`DataError` naming the file.
+    A CSV's columns are reordered to ``channels`` (one of :data:`CHANNEL_SETS`, the folder
+    manifest's). Raises :class:`DataError` naming the file.
     """
     p = Path(path)
     if not p.is_file():
         raise DataError(f"{p}: run file does not exist or is not a file")
     suffix = p.suffix.lower()
     if suffix == ".npz":
-        return _read_npz(p)
+        return _read_npz(p, channels)
     if suffix == ".csv":
-        return _read_csv(p)
+        return _read_csv(p, channels)
     raise DataError(f"{p}: unknown run file type {suffix!r}; use .npz or .csv")
 
 
-def load_run(path: str | os.PathLike[str], label_state: str, *, split: str | None = None) -> Run:
-    """Read one run file and label it with ``label_state`` (one of :data:`STATES`)."""
+def load_run(path: str | os.PathLike[str], label_state: str, *, split: str | None = None,
+             channels: Sequence[str] = CHANNELS) -> Run:
+    """Read one run file of ``channels`` and label it with ``label_state`` (one of
+    :data:`STATES`)."""
     p = Path(path)
     if label_state not in STATES:
         raise DataError(
@@ -320,7 +341,8 @@ def load_run(path: str | os.PathLike[str], label_state: str, *, split: str | Non
     if split is not None and split not in _SPLITS:
         raise DataError(f"{p}: unknown split {split!r}; expected train or test")
     return Run(
-        data=read_run(p), label=STATES.index(label_state), state=label_state, path=p, split=split
+        data=read_run(p, channels), label=STATES.index(label_state), state=label_state, path=p,
+        split=split,
     )
 
 
@@ -368,9 +390,14 @@ def _parse_manifest(raw: Any, path: Path, root: Path) -> Manifest:
         or not (math.isfinite(rate) and rate > 0)
     ):
         raise bad(f"'sample_rate_hz' must be a positive number, got {rate!r}")
-    channels = raw.get("channels", list(CHANNELS))
-    if channels != list(CHANNELS):
-        raise bad(f"'channels' must be {list(CHANNELS)} in format version 1, got {channels!r}")
+    channels = raw.get("channels", list(JOINT_CHANNELS))
+    if version == 1 and channels != list(JOINT_CHANNELS):
+        raise bad(f"'channels' must be {list(JOINT_CHANNELS)} in format version 1, "
+                  f"got {channels!r}")
+    if channels not in [list(c) for c in CHANNEL_SETS.values()]:
+        raise bad("'channels' must be one of the channel sets ("
+                  + "; ".join(f"{k}: {','.join(v)}" for k, v in CHANNEL_SETS.items())
+                  + f"), got {channels!r}")
     states = raw.get("states", list(STATES))
     if (
         not isinstance(states, list)
@@ -423,7 +450,7 @@ def _load_split_dir(folder: Path, split: str | None, manifest: Manifest) -> list
             if f.is_dir() or f.suffix.lower() not in RUN_SUFFIXES:
                 logger.warning("%s: not a run file (.npz or .csv), skipped", f)
                 continue
-            runs.append(load_run(f, entry.name, split=split))
+            runs.append(load_run(f, entry.name, split=split, channels=manifest.channels))
     return runs
 
 
@@ -474,14 +501,15 @@ def load_factory(path: str | os.PathLike[str]) -> FactoryData:
 
 
 def write_run_npz(
-    path: str | os.PathLike[str], data: np.ndarray, t: np.ndarray | None = None
+    path: str | os.PathLike[str], data: np.ndarray, t: np.ndarray | None = None,
+    channels: Sequence[str] = CHANNELS,
 ) -> Path:
     """Write one run as NPZ (``data`` float32 ``(T, 12)``, optional ``t`` float64), atomically.
 
     ``data`` is checked like the loader does (shape, finite, at least :data:`MIN_SAMPLES`).
     """
     p = Path(path)
-    arr = _check_array(data, str(p))
+    arr = _check_array(data, str(p), channels)
     arrays = {"data": arr}
     if t is not None:
         arrays["t"] = _check_time(t, arr.shape[0], str(p))
@@ -491,12 +519,14 @@ def write_run_npz(
 
 
 def write_run_csv(
-    path: str | os.PathLike[str], data: np.ndarray, t: np.ndarray | None = None
+    path: str | os.PathLike[str], data: np.ndarray, t: np.ndarray | None = None,
+    channels: Sequence[str] = CHANNELS,
 ) -> Path:
-    """Write one run as CSV (header ``[t,]q1,…,tau6``, ``%.9g`` so float32 round-trips exactly)."""
+    """Write one run as CSV (header ``[t,]`` and ``channels``, ``q1,…,tau6`` by default;
+    ``%.9g`` so float32 round-trips exactly)."""
     p = Path(path)
-    arr = _check_array(data, str(p)).astype(np.float64)
-    header = list(CHANNELS)
+    arr = _check_array(data, str(p), channels).astype(np.float64)
+    header = list(channels)
     if t is not None:
         arr = np.column_stack([_check_time(t, arr.shape[0], str(p)), arr])
         header = [_TIME_COLUMN, *header]
@@ -515,10 +545,16 @@ def write_manifest(
     source: str = "",
     meta: Mapping[str, Any] | None = None,
     states: Sequence[str] = STATES,
+    channels: Sequence[str] = CHANNELS,
 ) -> Path:
-    """Write ``<folder>/kcfed-data.json`` atomically; return its path. ``meta`` must be JSON."""
+    """Write ``<folder>/kcfed-data.json`` atomically; return its path. ``meta`` must be JSON.
+
+    ``channels`` is one of :data:`CHANNEL_SETS`; the manifest says version 1 for the joint set,
+    2 for another."""
     root = Path(folder)
     raw = Manifest(
+        version=1 if tuple(channels) == JOINT_CHANNELS else FORMAT_VERSION,
+        channels=tuple(channels),
         task=task,
         sample_rate_hz=float(sample_rate_hz),
         states=tuple(states),

@@ -15,7 +15,8 @@ The KCFed paper, section 4.1.3 ("Data processing and augmentation"), and section
    ``1e-3 · max(1, |mean|)`` so near-constant channels stay finite and their noise is not blown up).
 4. The 1296 steps are averaged in blocks of 12 (108 points per channel) and channel ``c`` fills
    rows ``3c .. 3c+2`` of the 36 × 36 image, 36 points per row, time left to right
-   (:func:`to_image`): 12 horizontal bands, one per channel.
+   (:func:`to_image`): 12 horizontal bands, one per channel, of whichever channel set the
+   folder holds (``kcfed.data.format.CHANNEL_SETS``: the joint or the task set).
 
 All randomness is derived from ``(seed, stream, run key)`` (``stream`` is ``"train"`` or
 ``"test"``; the key is ``[split/]state/file name``), so a run's images do not depend on the
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kcfed.data.format import CHANNELS, STATES, Run
+from kcfed.data.format import CHANNEL_SETS, STATES, Run
 from kcfed.errors import DataError
 
 __all__ = [
@@ -59,7 +60,9 @@ IMAGE_SIZE = 36
 SEQ_LEN = IMAGE_SIZE * IMAGE_SIZE  # 1296
 NUM_SEGMENTS = 12
 POINTS_PER_SEGMENT = SEQ_LEN // NUM_SEGMENTS  # 108
-ROWS_PER_CHANNEL = IMAGE_SIZE // len(CHANNELS)  # 3 image rows per channel
+#: channels per sample: 12 in every channel set (joint or task)
+NUM_CHANNELS = len(CHANNEL_SETS["joint"])
+ROWS_PER_CHANNEL = IMAGE_SIZE // NUM_CHANNELS  # 3 image rows per channel
 POINTS_PER_CHANNEL = ROWS_PER_CHANNEL * IMAGE_SIZE  # 108 image pixels per channel
 BLOCK = SEQ_LEN // POINTS_PER_CHANNEL  # 12 time steps averaged into one pixel
 STD_FLOOR = 1e-3
@@ -161,8 +164,8 @@ def resample_indices(num_samples: int, rng: np.random.Generator) -> np.ndarray:
 def resample_run(data: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """One augmented copy of a run: ``(T, 12)`` → ``(1296, 12)`` (see :func:`resample_indices`)."""
     arr = np.asarray(data)
-    if arr.ndim != 2 or arr.shape[1] != len(CHANNELS):
-        raise ValueError(f"data must have shape (T, {len(CHANNELS)}), got {arr.shape}")
+    if arr.ndim != 2 or arr.shape[1] != NUM_CHANNELS:
+        raise ValueError(f"data must have shape (T, {NUM_CHANNELS}), got {arr.shape}")
     return arr[resample_indices(arr.shape[0], rng)]
 
 
@@ -179,7 +182,7 @@ class ChannelStats:
     def __post_init__(self) -> None:
         for name in ("mean", "std"):
             arr = np.array(getattr(self, name), dtype=np.float32)
-            if arr.shape != (len(CHANNELS),) or not np.isfinite(arr).all():
+            if arr.shape != (NUM_CHANNELS,) or not np.isfinite(arr).all():
                 raise ValueError(f"ChannelStats.{name} must be finite with shape (12,)")
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -221,10 +224,10 @@ def to_image(seq_norm: np.ndarray) -> np.ndarray:
     ``3c .. 3c+2``, 36 points per row, time running left to right then down.
     """
     arr = np.asarray(seq_norm, dtype=np.float32)
-    if arr.shape[-2:] != (SEQ_LEN, len(CHANNELS)):
-        raise ValueError(f"expected shape (..., {SEQ_LEN}, {len(CHANNELS)}), got {arr.shape}")
+    if arr.shape[-2:] != (SEQ_LEN, NUM_CHANNELS):
+        raise ValueError(f"expected shape (..., {SEQ_LEN}, {NUM_CHANNELS}), got {arr.shape}")
     lead = arr.shape[:-2]
-    points = arr.reshape(*lead, POINTS_PER_CHANNEL, BLOCK, len(CHANNELS)).mean(axis=-2)
+    points = arr.reshape(*lead, POINTS_PER_CHANNEL, BLOCK, NUM_CHANNELS).mean(axis=-2)
     bands = np.swapaxes(points, -1, -2)  # (..., 12 channels, 108 points)
     return np.ascontiguousarray(bands.reshape(*lead, IMAGE_SIZE, IMAGE_SIZE), dtype=np.float32)
 

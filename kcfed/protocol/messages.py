@@ -155,6 +155,13 @@ KCFED_LAYOUT: Final = DataLayout(
 )
 """The layout of kcfed's factory folders (``docs/DATA_FORMAT.md``): six joint positions, then
 six joint torques, at 120 Hz; the federation's layout unless the server is told otherwise."""
+KCFED_TASK_LAYOUT: Final = DataLayout(
+    channels=("x", "y", "z", "rx", "ry", "rz", "fx", "fy", "fz", "mx", "my", "mz"),
+    sample_rate_hz=120.0,
+)
+"""The layout of kcfed's factory folders of the task channel set (``docs/DATA_FORMAT.md``): the
+tool centre point's pose in the fixture frame, then the estimated external wrench at it, at
+120 Hz."""
 
 
 class Hello(_Msg):
@@ -359,6 +366,7 @@ __all__ = [
     "ALLOWED_DTYPES",
     "DUPLICATE_ID",
     "KCFED_LAYOUT",
+    "KCFED_TASK_LAYOUT",
     "LAYOUT_MISMATCH",
     "MAX_DIMS",
     "MAX_NAME_LEN",

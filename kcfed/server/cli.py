@@ -213,8 +213,9 @@ def main_command(
     ),
     data_layout: str = typer.Option(
         "kcfed", "--data-layout",
-        help="The clients' data: kcfed (q1..q6,tau1..tau6 at 120 Hz), CH,CH,...@HZ, or any (not"
-        " checked). A client whose data differs is refused at hello.",
+        help="The clients' data: kcfed (q1..q6,tau1..tau6 at 120 Hz), kcfed-task"
+        " (x,y,z,rx,ry,rz,fx,fy,fz,mx,my,mz at 120 Hz), CH,CH,...@HZ, or any (not checked). A"
+        " client whose data differs is refused at hello.",
     ),
     compress: str = typer.Option(
         "none", "--compress",
@@ -451,13 +452,16 @@ def base_remove(name: str = typer.Argument(..., help="The base model to remove."
 
 
 def parse_data_layout(text: str) -> DataLayout | None:
-    """A ``--data-layout`` value: ``kcfed``, ``any`` (``None``: not checked) or
-    ``CH,CH,...@HZ``. ``ValueError`` with a one-line reason otherwise."""
-    from kcfed.protocol.messages import KCFED_LAYOUT, DataLayout
+    """A ``--data-layout`` value: ``kcfed`` (the joint channel set), ``kcfed-task`` (the task
+    channel set), ``any`` (``None``: not checked) or ``CH,CH,...@HZ``. ``ValueError`` with a
+    one-line reason otherwise."""
+    from kcfed.protocol.messages import KCFED_LAYOUT, KCFED_TASK_LAYOUT, DataLayout
 
     word = text.strip()
     if word.lower() == "kcfed":
         return KCFED_LAYOUT
+    if word.lower() == "kcfed-task":
+        return KCFED_TASK_LAYOUT
     if word.lower() == "any":
         return None
     names, at, rate = word.rpartition("@")
@@ -466,7 +470,8 @@ def parse_data_layout(text: str) -> DataLayout | None:
     except ValueError:
         hz = -1.0
     if not at or not names or not 0 < hz < float("inf"):
-        raise ValueError(f"expected kcfed, any or CH,CH,...@HZ (e.g. q1,q2,tau1,tau2@250),"
+        raise ValueError(f"expected kcfed, kcfed-task, any or CH,CH,...@HZ (e.g."
+                         f" q1,q2,tau1,tau2@250),"
                          f" got {text!r}")
     try:
         return DataLayout(channels=tuple(n.strip() for n in names.split(",")), sample_rate_hz=hz)

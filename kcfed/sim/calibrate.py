@@ -20,6 +20,9 @@ Stations: with ``stations="distinct"`` every task is simulated at its own statio
 first factory folder gets (:func:`~kcfed.sim.params.station_for` of ``(seed, task, 0)``), so the
 cross-task matrix measures base models carried to another cell; ``"same"`` puts every task at
 the reference cell.
+
+Channels: ``channels="task"`` measures the same with the task channel set (the tool's pose in
+the fixture frame and the estimated wrench at it) instead of the joint set.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from kcfed.sim.generate import RunStore, cache_root, simulate_runs
-from kcfed.sim.params import STATION_MODES, SimParams, station_for
+from kcfed.sim.params import CHANNEL_SETS, STATION_MODES, SimParams, station_for
 from kcfed.sim.tasks import STATES, get_task
 
 __all__ = ["CalibrationConfig", "format_report", "run_calibration"]
@@ -65,8 +68,13 @@ class CalibrationConfig:
     seed: int = 0
     #: ``same`` or ``distinct`` (see the module docstring).
     stations: str = "same"
+    #: the channel set the runs record: ``joint`` or ``task`` (see the module docstring).
+    channels: str = "joint"
 
     def __post_init__(self) -> None:
+        if self.channels not in CHANNEL_SETS:
+            raise ValueError(f"channels must be one of {', '.join(CHANNEL_SETS)}, "
+                             f"got {self.channels!r}")
         if self.stations not in STATION_MODES:
             raise ValueError(f"stations must be one of {', '.join(STATION_MODES)}, "
                              f"got {self.stations!r}")
@@ -144,10 +152,11 @@ def run_calibration(
     tasks = list(dict.fromkeys([*config.tasks, *(config.cross_tasks if config.cross else ())]))
     for t in tasks:
         get_task(t)
-    root = cache_root(cache, params, config.seed) if cache is not None else None
+    root = (cache_root(cache, params, config.seed, config.channels) if cache is not None
+            else None)
     at = {t: station_for(config.stations, config.seed, t, 0) for t in tasks}
     store = simulate_runs(tasks, config.runs, params, config.seed, workers=workers, cache=root,
-                          stations=at)
+                          stations=at, channels=config.channels)
 
     total = len(config.tasks) * len(config.sizes) * config.splits + (
         len(config.cross_tasks) if config.cross else 0)

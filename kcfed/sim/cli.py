@@ -5,6 +5,7 @@
     kcfed-sim generate --tasks P1,P2,G1,G2 --runs 30 --out ./factories --workers 2
     kcfed-sim show --task P1 --out p1.png
     kcfed-sim calibrate --tasks P1,G1 --out calibration.json
+    kcfed-sim generate --tasks P1,G1 --channels task --out ./factories-task
 """
 
 from __future__ import annotations
@@ -34,6 +35,20 @@ StationsOpt = Annotated[str, typer.Option(
     help="distinct: every factory folder its own assembly cell (workpiece place, arm mounting,"
     " tool mass, torque measurement; docs/simulator.md#stations); same: every folder the"
     " reference cell.")]
+
+
+ChannelsOpt = Annotated[str, typer.Option(
+    help="joint: joint positions and torques q1..q6,tau1..tau6 (the paper's); task: the TCP's"
+    " pose in the fixture frame x,y,z,rx,ry,rz and the estimated external wrench at it in the"
+    " tool frame fx,fy,fz,mx,my,mz (docs/simulator.md#channels).")]
+
+
+def _channels(name: str) -> str:
+    from kcfed.sim.params import CHANNEL_SETS
+
+    if name not in CHANNEL_SETS:
+        raise typer.BadParameter(f"must be {' or '.join(CHANNEL_SETS)}", param_hint="--channels")
+    return name
 
 
 def _stations(mode: str) -> str:
@@ -104,6 +119,7 @@ def generate(
     workers: WorkersOpt = 1,
     param: ParamOpt = None,
     stations: StationsOpt = "distinct",
+    channels: ChannelsOpt = "joint",
     cache: Annotated[bool, typer.Option(
         "--cache/--no-cache", help="Read and write the simulated-run cache (<out>/.cache/).")]
     = True,
@@ -118,6 +134,7 @@ def generate(
     params = parse_params(param)
     names = _tasks(tasks)
     mode = _stations(stations)
+    chans = _channels(channels)
     if fmt not in ("npz", "csv", "rosbag"):
         raise typer.BadParameter("must be npz, csv or rosbag", param_hint="--format")
     if bag_storage not in ("mcap", "sqlite3"):
@@ -131,7 +148,7 @@ def generate(
                 fmt=fmt,  # type: ignore[arg-type]
                 workers=workers, use_cache=cache, bag_rate_hz=bag_rate,
                 bag_storage=bag_storage,  # type: ignore[arg-type]
-                stations=mode,
+                stations=mode, channels=chans,
                 progress=lambda done, total: bar.update(job, completed=done, total=total))
         except (ValueError, FileExistsError, KcfedError) as exc:
             typer.echo(f"error: {exc}", err=True)
@@ -142,12 +159,14 @@ def generate(
         from kcfed.sim.generate import cache_root, simulate_runs
         from kcfed.sim.params import station_for
 
-        run_cache = cache_root(out, params, seed) if cache else None
+        run_cache = cache_root(out, params, seed, chans) if cache else None
         for name in names:
             at = {name: station_for(mode, seed, name, 0)}
-            store = simulate_runs([name], 1, params, seed, cache=run_cache, stations=at)
+            store = simulate_runs([name], 1, params, seed, cache=run_cache, stations=at,
+                                  channels=chans)
             png = plot_states({s: v[0] for (_, s), v in store.items()}, Path(out) / f"{name}.png",
-                              title=f"{name}-a run 0 (seed {seed}, {at[name].mount} mount)")
+                              title=f"{name}-a run 0 (seed {seed}, {at[name].mount} mount)",
+                              channels=chans)
             typer.echo(str(png))
 
 
@@ -161,6 +180,7 @@ def show(
     stations: StationsOpt = "distinct",
     copy: Annotated[int, typer.Option(min=0, max=25, help="--stations distinct: whose station"
                                       " (factory copy 0 = <task>-a).")] = 0,
+    channels: ChannelsOpt = "joint",
 ) -> None:
     """Draw one run of each state of a task (12 channels and the 36×36 images) to a PNG."""
     from kcfed.sim.generate import factory_name
@@ -175,10 +195,13 @@ def show(
         raise typer.BadParameter("name one task", param_hint="--task")
     t = get_task(names[0])
     st = station_for(_stations(stations), seed, t.name, copy)
+    chans = _channels(channels)
     with Simulator() as sim:
-        runs = {s: sim.run(t, s, params, run_seed(seed, t.name, s, run), st) for s in STATES}
+        runs = {s: sim.run(t, s, params, run_seed(seed, t.name, s, run), st, chans)
+                for s in STATES}
     where = f"{factory_name(t.name, copy)}, {st.mount} mount" if stations == "distinct" else t.name
-    typer.echo(str(plot_states(runs, out, title=f"{where} run {run} (seed {seed})")))
+    typer.echo(str(plot_states(runs, out, title=f"{where} run {run} (seed {seed})",
+                               channels=chans)))
 
 
 @app.command()
@@ -199,6 +222,7 @@ def calibrate(
     workers: WorkersOpt = 1,
     param: ParamOpt = None,
     stations: StationsOpt = "distinct",
+    channels: ChannelsOpt = "joint",
 ) -> None:
     """Train the paper's CNN on 5 vs 15 vs 25 runs per state, and across tasks; print a table."""
     from kcfed.sim.calibrate import CalibrationConfig, format_report, run_calibration
@@ -213,7 +237,7 @@ def calibrate(
         sizes=(5, 15, 25) if full else tuple(size_list),
         splits=3 if full else splits, epochs=epochs, cross=cross,
         cross_tasks=tuple(_tasks("all")) if full else ("P1", "P2", "G1", "G2", "R1"),
-        seed=seed, stations=_stations(stations))
+        seed=seed, stations=_stations(stations), channels=_channels(channels))
     with _progress_bar() as bar:
         job = bar.add_task("calibrating", total=None)
         report = run_calibration(

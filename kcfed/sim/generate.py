@@ -12,6 +12,11 @@ Every factory folder is one assembly cell, a :class:`~kcfed.sim.params.Station`:
 reference cell and the copies of a task share one set of runs. A station other than the
 reference is part of a run's cache key (``<task>@<station digest>/`` in the cache folder).
 
+``channels`` is the channel set the runs record (:data:`~kcfed.sim.params.CHANNEL_SETS`):
+``joint`` (the paper's joint positions and torques) or ``task`` (the tool's pose in the fixture
+frame and the estimated wrench at it); a folder's manifest names it, and the task set's runs are
+cached in their own folder (``<digest>-task``).
+
 Factory folders (``docs/DATA_FORMAT.md``) use the explicit split. Per task, the runs of each state
 are split once, by seed, into a train pool and a test pool (paper section 6.3); factory copy ``k``
 of the task draws its ``train_runs`` runs per state from the train pool and its ``test_runs`` from
@@ -37,6 +42,7 @@ import numpy as np
 
 import kcfed
 from kcfed.sim.params import (
+    CHANNEL_SETS,
     SAMPLE_RATE_HZ,
     STATION_MODES,
     SimParams,
@@ -71,12 +77,21 @@ Progress = Callable[[int, int], None]
 RunStore = dict[tuple[str, str], list[np.ndarray]]
 
 
-def cache_root(out: str | os.PathLike[str], params: SimParams, seed: int) -> Path:
-    """The cache folder of one (knobs, seed) under ``out``."""
+def cache_root(out: str | os.PathLike[str], params: SimParams, seed: int,
+               channels: str = "joint") -> Path:
+    """The cache folder of one (knobs, seed, channel set) under ``out``."""
+    _check_channels(channels)
     digest = params_digest(params, seed)
     task_blob = json.dumps([dataclasses.asdict(t) for t in TASKS.values()], sort_keys=True)
     digest = f"{digest}-{zlib.crc32(task_blob.encode()):08x}"
+    if channels != "joint":
+        digest = f"{digest}-{channels}"
     return Path(out) / CACHE_DIR_NAME / digest
+
+
+def _check_channels(channels: str) -> None:
+    if channels not in CHANNEL_SETS:
+        raise ValueError(f"channels must be one of {', '.join(CHANNEL_SETS)}, got {channels!r}")
 
 
 def _cache_path(root: Path, task: str, state: str, run: int, station: Station) -> Path:
@@ -100,16 +115,16 @@ def _worker_init() -> None:
 RunKey = tuple[str, Station, str, int]
 
 
-def _simulate_job(job: tuple[RunKey, SimParams, int]) -> tuple[RunKey, np.ndarray]:
+def _simulate_job(job: tuple[RunKey, SimParams, int, str]) -> tuple[RunKey, np.ndarray]:
     from kcfed.sim.physics import Simulator, run_seed
 
-    key, params, seed = job
+    key, params, seed, channels = job
     task, station, state, run = key
     global _worker_sim
     if _worker_sim is None:
         _worker_sim = Simulator()
     data = _worker_sim.run(get_task(task), state, params, run_seed(seed, task, state, run),
-                           station)
+                           station, channels)
     return key, data
 
 
@@ -136,21 +151,24 @@ def simulate_keys(
     workers: int = 1,
     cache: str | os.PathLike[str] | None = None,
     progress: Progress | None = None,
+    channels: str = "joint",
 ) -> dict[RunKey, np.ndarray]:
-    """Simulate the runs ``keys`` (reading and filling ``cache``); see :func:`simulate_runs`."""
+    """Simulate the runs ``keys`` (reading and filling ``cache``, which must be the channel
+    set's, :func:`cache_root`); see :func:`simulate_runs`."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    _check_channels(channels)
     keys = list(dict.fromkeys(keys))
     for key in keys:
         get_task(key[0])
     root = Path(cache) if cache is not None else None
     out: dict[RunKey, np.ndarray] = {}
-    todo: list[tuple[RunKey, SimParams, int]] = []
+    todo: list[tuple[RunKey, SimParams, int, str]] = []
     for key in keys:
         t, st, s, r = key
         hit = _load(_cache_path(root, t, s, r, st)) if root is not None else None
         if hit is None:
-            todo.append((key, params, seed))
+            todo.append((key, params, seed, channels))
         else:
             out[key] = hit
     total = len(keys)
@@ -191,20 +209,22 @@ def simulate_runs(
     states: Sequence[str] = STATES,
     progress: Progress | None = None,
     stations: Mapping[str, Station] | None = None,
+    channels: str = "joint",
 ) -> RunStore:
     """Simulate runs ``0 .. runs-1`` of every task and state (reading and filling ``cache``).
 
     ``cache`` is a folder (see :func:`cache_root`) or ``None`` for no caching. ``workers`` > 1
     uses a spawn-context process pool; the results are the same for any number of workers.
     ``progress(done, total)`` is called after every run. ``stations`` gives a task's station
-    (default: the reference cell).
+    (default: the reference cell); ``channels`` the channel set the runs record.
     """
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
     ref = Station()
     at = {t: (stations or {}).get(t, ref) for t in tasks}
     keys = [(t, at[t], s, r) for t in tasks for s in states for r in range(runs)]
-    done = simulate_keys(keys, params, seed, workers=workers, cache=cache, progress=progress)
+    done = simulate_keys(keys, params, seed, workers=workers, cache=cache, progress=progress,
+                         channels=channels)
     return {(t, s): [done[(t, at[t], s, r)] for r in range(runs)] for t in tasks for s in states}
 
 
@@ -319,14 +339,19 @@ def write_factory(
     fmt: Literal["npz", "csv"] = "npz",
     station: Station | None = None,
     stations: str = "same",
+    channels: str = "joint",
 ) -> Path:
-    """Write one factory folder (manifest + ``train/<state>/`` + ``test/<state>/``); the
-    manifest's ``meta`` records the station (``station``) and how it was chosen (``stations``).
+    """Write one factory folder (manifest + ``train/<state>/`` + ``test/<state>/``) of runs of
+    the channel set ``channels``; the manifest's ``meta`` records the station (``station``), how
+    it was chosen (``stations``) and the channel set (``channels``).
 
     An existing folder is replaced only if kcfed-sim wrote it (its manifest says so).
     """
-    from kcfed.data import write_manifest, write_run_csv, write_run_npz
+    from kcfed.data.format import CHANNEL_SETS as NAMES
+    from kcfed.data.format import write_manifest, write_run_csv, write_run_npz
 
+    _check_channels(channels)
+    names = NAMES[channels]
     root = Path(folder)
     if root.exists() and any(root.iterdir()):
         manifest = root / "kcfed-data.json"
@@ -342,9 +367,9 @@ def write_factory(
     task = get_task(plan.task)
     # The manifest first: a folder left half-written is still recognisably ours.
     write_manifest(
-        root, task=plan.task, sample_rate_hz=SAMPLE_RATE_HZ, source=SOURCE,
+        root, task=plan.task, sample_rate_hz=SAMPLE_RATE_HZ, source=SOURCE, channels=names,
         meta={"family": task.family, "copy": plan.copy, "seed": seed,
-              "sim_params": params.to_dict(), "stations": stations,
+              "sim_params": params.to_dict(), "stations": stations, "channels": channels,
               "station": (station or Station()).to_dict(),
               "runs": {"train": {s: list(v) for s, v in plan.train.items()},
                        "test": {s: list(v) for s, v in plan.test.items()}}},
@@ -355,7 +380,7 @@ def write_factory(
             for r in chosen[s]:
                 data = store[(plan.task, s)][r]
                 t = np.arange(data.shape[0], dtype=np.float64) / SAMPLE_RATE_HZ
-                writer(root / split / s / f"run_{r:03d}.{fmt}", data, t)
+                writer(root / split / s / f"run_{r:03d}.{fmt}", data, t, names)
     return root
 
 
@@ -405,6 +430,7 @@ def generate(
     bag_rate_hz: float = 250.0,
     bag_storage: Literal["mcap", "sqlite3"] = "mcap",
     stations: str = "same",
+    channels: str = "joint",
 ) -> list[Path]:
     """Simulate (or read from the cache) and write ``copies`` factory folders per task.
 
@@ -414,21 +440,28 @@ def generate(
     holds a recording to import instead (:func:`write_factory_bag`). ``stations``: ``same``
     (every folder the reference cell, the default here so that callers keep their recordings)
     or ``distinct`` (every folder its own station; only the runs a folder uses are simulated).
+    ``channels``: ``joint`` or ``task`` (see the module docstring; a bag of ``/joint_states``
+    carries the joint set only).
     """
     params = params or SimParams()
     if fmt not in ("npz", "csv", "rosbag"):
         raise ValueError(f"fmt must be 'npz', 'csv' or 'rosbag', got {fmt!r}")
     if stations not in STATION_MODES:
         raise ValueError(f"stations must be one of {', '.join(STATION_MODES)}, got {stations!r}")
+    _check_channels(channels)
+    if fmt == "rosbag" and channels != "joint":
+        raise ValueError("a ROS 2 bag of /joint_states records the joint channels only; "
+                         "use --format npz or csv for the task channels")
     pool = runs // 3 if test_pool is None else test_pool
     plans = [p for t in tasks for p in plan_factories(
         t, runs=runs, copies=copies, train_runs=train_runs, test_runs=test_runs,
         test_pool=pool, seed=seed)]
     at = {(p.task, p.copy): station_for(stations, seed, p.task, p.copy) for p in plans}
-    cache = cache_root(out, params, seed) if use_cache else None
+    cache = cache_root(out, params, seed, channels) if use_cache else None
     keys = [(p.task, at[(p.task, p.copy)], s, r)
             for p in plans for split in (p.train, p.test) for s in STATES for r in split[s]]
-    done = simulate_keys(keys, params, seed, workers=workers, cache=cache, progress=progress)
+    done = simulate_keys(keys, params, seed, workers=workers, cache=cache, progress=progress,
+                         channels=channels)
     empty = np.empty((0, 12), np.float32)
     folders = []
     for p in plans:
@@ -441,5 +474,6 @@ def generate(
                                              station=st, stations=stations))
         else:
             folders.append(write_factory(Path(out) / p.name, p, store, params=params, seed=seed,
-                                         fmt=fmt, station=st, stations=stations))
+                                         fmt=fmt, station=st, stations=stations,
+                                         channels=channels))
     return folders

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "CHANNEL_SETS",
     "JOINT_EFFORT",
     "MOUNTS",
     "SAMPLE_RATE_HZ",
@@ -126,6 +127,11 @@ def params_digest(params: SimParams, seed: int) -> str:
 
 
 # --- stations ---------------------------------------------------------------------------------
+
+#: ``--channels``: what a run records (``kcfed.data.format.CHANNEL_SETS`` names the columns):
+#: ``joint``, the joint positions and torques (the paper's), or ``task``, the TCP pose in the
+#: fixture frame and the controller's estimate of the external wrench in the tool frame.
+CHANNEL_SETS: tuple[str, ...] = ("joint", "task")
 
 #: How the arm's base is fixed: on the floor (upright), on a wall (base axis horizontal), or
 #: hanging from the ceiling (upside down).

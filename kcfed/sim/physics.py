@@ -46,7 +46,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kcfed.sim.params import RECORD_EVERY, SAMPLE_RATE_HZ, SOLVER, SimParams, Station
+from kcfed.sim.params import (
+    CHANNEL_SETS,
+    RECORD_EVERY,
+    SAMPLE_RATE_HZ,
+    SOLVER,
+    SimParams,
+    Station,
+)
 from kcfed.sim.quiet import c_output_to_null
 
 with c_output_to_null():  # pybullet prints its build time on stderr at import
@@ -58,6 +65,7 @@ from kcfed.sim.tasks import GEAR_SHOULDER_HEIGHT, STATES, TaskSpec
 __all__ = ["Simulator", "base_pose", "run_seed", "simulate_run"]
 
 _DT = SOLVER["fixedTimeStep"]
+_G = 9.81
 _ROBOT_URDF = "xarm/xarm6_robot.urdf"
 _EE_LINK = 6
 _JOINTS = (1, 2, 3, 4, 5, 6)
@@ -231,6 +239,9 @@ class Simulator:
         #: diagnostics of the last run (not recorded): ``contact_height`` is the height (m) above
         #: the seat at which the guard saw contact (NaN: no contact).
         self.last_info: dict[str, float] = {}
+        # the last run's arm, fixture place and joint velocities (for the task channels)
+        self._robot, self._fixture_pos = -1, (0.0, 0.0, 0.0)
+        self._velocities = np.empty((0, 6))
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
 
     def close(self) -> None:
@@ -245,10 +256,16 @@ class Simulator:
         self.close()
 
     def run(self, task: TaskSpec, state: str, params: SimParams,
-            seed: np.random.SeedSequence, station: Station | None = None) -> np.ndarray:
-        """Simulate one run; returns a float32 array (T, 12): q1..q6 (rad), tau1..tau6 (N·m)."""
+            seed: np.random.SeedSequence, station: Station | None = None,
+            channels: str = "joint") -> np.ndarray:
+        """Simulate one run; returns a float32 array (T, 12) of the channel set ``channels``:
+        ``joint``: q1..q6 (rad), tau1..tau6 (N·m); ``task``: the TCP pose in the fixture frame
+        and the estimated external wrench in the tool frame (:meth:`_task_channels`)."""
         if state not in STATES:
             raise ValueError(f"unknown state {state!r}; known: {', '.join(STATES)}")
+        if channels not in CHANNEL_SETS:
+            raise ValueError(f"channels must be one of {', '.join(CHANNEL_SETS)}, "
+                             f"got {channels!r}")
         station = station or Station()
         rng = np.random.default_rng(seed)
         draw = _draw(rng, params)
@@ -260,14 +277,74 @@ class Simulator:
         if station.sensor == "current":
             out[:, 6:] = _current_torque(raw, station) + noise[:, 6:] + rng.normal(
                 0.0, station.current_noise, size=(raw.shape[0], 6))
+        if channels == "task":
+            out = self._task_channels(out, task)
         return out.astype(np.float32)
+
+    def _task_channels(self, measured: np.ndarray, task: TaskSpec) -> np.ndarray:
+        """The last run's task channels from its measured joint channels (T, 12): what the
+        controller computes from its encoders and its torque measurement.
+
+        Pose: forward kinematics of the measured joint positions, the TCP (``task.grasp`` along
+        the flange's axis) in the fixture frame (origin at the fixture's foot, z down the
+        insertion axis, x along the world's x; the tool's nominal orientation is the identity
+        there), orientation as a rotation vector. Wrench: the joint torques the controller's
+        model does not explain, ``J^{-T} (tau_measured - tau_model(q, qd, qdd))``, at the TCP,
+        minus the configured payload's weight, in the tool frame (:func:`_payload_wrench`).
+        ``tau_model`` is pybullet's inverse dynamics of the station's arm (its mounting, its tool
+        mass) at the measured positions and the simulated joint velocities (the controller's
+        filtered velocity estimate), the accelerations their differences.
+        """
+        c, robot = self._client, self._robot
+        q_meas, tau_meas = measured[:, :6], measured[:, 6:]
+        qd = self._velocities
+        qdd = np.gradient(qd, 1.0 / SAMPLE_RATE_HZ, axis=0)
+        fix_pos, fix_orn = p.invertTransform(self._fixture_pos, _DOWN)
+        # pybullet's inverse dynamics and Jacobian work in the base's frame: give them the
+        # world's gravity in that frame (the run is over, nothing is stepped any more) and turn
+        # the wrench they give out of it.
+        base_orn = p.getBasePositionAndOrientation(robot, physicsClientId=c)[1]
+        base_rot = np.asarray(p.getMatrixFromQuaternion(base_orn)).reshape(3, 3)
+        p.setGravity(*(base_rot.T @ np.array([0.0, 0.0, -_G])), physicsClientId=c)
+        n = measured.shape[0]
+        jac, model, rot = np.empty((n, 6, 6)), np.empty((n, 6)), np.empty((n, 3, 3))
+        out = np.empty_like(measured)
+        zero = [0.0] * 6
+        for k in range(n):
+            qk = [float(v) for v in q_meas[k]]
+            for j, v in zip(_JOINTS, qk, strict=True):
+                p.resetJointState(robot, j, v, physicsClientId=c)
+            ls = p.getLinkState(robot, _EE_LINK, computeForwardKinematics=True,
+                                physicsClientId=c)
+            tcp, orn = p.multiplyTransforms(ls[4], ls[5], (0.0, 0.0, task.grasp),
+                                            (0, 0, 0, 1))
+            # calculateJacobian takes the point in the link's centre-of-mass frame.
+            com_inv = p.invertTransform(ls[2], ls[3])
+            local, _ = p.multiplyTransforms(*com_inv, (0.0, 0.0, task.grasp), (0, 0, 0, 1))
+            lin, ang = p.calculateJacobian(robot, _EE_LINK, list(local), qk, zero, zero,
+                                           physicsClientId=c)
+            jac[k, :3], jac[k, 3:] = lin, ang
+            model[k] = p.calculateInverseDynamics(robot, qk, [float(v) for v in qd[k]],
+                                                  [float(v) for v in qdd[k]], physicsClientId=c)
+            rot[k] = np.reshape(p.getMatrixFromQuaternion(orn), (3, 3))
+            local_pos, local_orn = p.multiplyTransforms(fix_pos, fix_orn, tcp, orn)
+            out[k, :3] = local_pos
+            out[k, 3:6] = _rotation_vector(local_orn)
+        # the wrench in the base frame, then in the tool's: rot is the tool in the base frame
+        wrench = np.linalg.solve(np.transpose(jac, (0, 2, 1)), (tau_meas - model)[:, :, None])
+        rot = np.einsum("ij,njk->nik", base_rot.T, rot)
+        tool = np.transpose(rot, (0, 2, 1))
+        out[:, 6:9] = (tool @ wrench[:, :3])[:, :, 0]
+        out[:, 9:] = (tool @ wrench[:, 3:])[:, :, 0]
+        out[:, 6:] -= _payload_wrench(task, tool @ base_rot.T)
+        return out
 
     def _simulate(self, task: TaskSpec, state: str, params: SimParams,
                   draw: _Draw, station: Station) -> np.ndarray:
         c = self._client
         p.resetSimulation(physicsClientId=c)
         p.setPhysicsEngineParameter(**SOLVER, physicsClientId=c)
-        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setGravity(0, 0, -_G, physicsClientId=c)
         base_pos, base_orn = base_pose(station, task)
         robot = p.loadURDF(_ROBOT_URDF, basePosition=base_pos, baseOrientation=base_orn,
                            useFixedBase=True, physicsClientId=c)
@@ -329,6 +406,7 @@ class Simulator:
         phase, phase_t, z_cmd, z_press = "hold", 0.0, z_start, z_bottom
         y_off, yaw = task.traverse, 0.0
         rows: list[list[float]] = []
+        velocities: list[list[float]] = []
         info: dict[str, float] = {"contact_height": math.nan}
         self.last_info = info
         for step in range(_MAX_STEPS):
@@ -378,6 +456,9 @@ class Simulator:
             if step % RECORD_EVERY == 0:
                 js = p.getJointStates(robot, _JOINTS, physicsClientId=c)
                 rows.append([s[0] for s in js] + [s[3] for s in js])
+                velocities.append([s[1] for s in js])
+        self._robot, self._fixture_pos = robot, (sx, sy, wz)
+        self._velocities = np.asarray(velocities, dtype=np.float64)
         return np.asarray(rows, dtype=np.float64)
 
     def _grasp_part(self, robot: int, task: TaskSpec, state: str, draw: _Draw,
@@ -413,6 +494,27 @@ class Simulator:
             for cp in p.getContactPoints(bodyA=body, physicsClientId=self._client):
                 total += cp[9] * abs(cp[7][2])
         return total
+
+
+def _payload_wrench(task: TaskSpec, world_to_tool: np.ndarray) -> np.ndarray:
+    """The wrench (force, moment about the TCP; tool frame) the tool exerts to hold the
+    configured part payload still, per sample (``world_to_tool``: (T, 3, 3)): the part's nominal
+    mass at its nominal centre. A program sets the payload when the gripper closes, so it is
+    there in every state (an empty gripper reads as the missing part's weight)."""
+    force = world_to_tool @ np.array([0.0, 0.0, task.mass * _G])
+    centre = np.array([-task.tcp_radius, 0.0, task.height / 2.0])
+    return np.concatenate([force, np.cross(centre, force)], axis=1)
+
+
+def _rotation_vector(quat: tuple[float, ...]) -> np.ndarray:
+    """The rotation vector (axis × angle, angle in [0, π]) of an ``(x, y, z, w)`` quaternion."""
+    v, w = np.asarray(quat[:3], dtype=np.float64), float(quat[3])
+    if w < 0:
+        v, w = -v, -w
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        return 2.0 * v
+    return v * (2.0 * math.atan2(s, w) / s)
 
 
 def _current_torque(raw: np.ndarray, station: Station) -> np.ndarray:

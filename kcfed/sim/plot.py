@@ -12,7 +12,13 @@ from kcfed.sim.tasks import STATES
 
 __all__ = ["plot_states"]
 
-_CHANNELS = ("q1", "q2", "q3", "q4", "q5", "q6", "tau1", "tau2", "tau3", "tau4", "tau5", "tau6")
+#: per channel set: the channel names and the units of its two halves
+_CHANNELS: dict[str, tuple[tuple[str, ...], tuple[str, str]]] = {
+    "joint": (("q1", "q2", "q3", "q4", "q5", "q6", "tau1", "tau2", "tau3", "tau4", "tau5",
+               "tau6"), ("rad", "N·m")),
+    "task": (("x", "y", "z", "rx", "ry", "rz", "fx", "fy", "fz", "mx", "my", "mz"),
+             ("m, rad", "N, N·m")),
+}
 _COLOURS = {"normal": "tab:green", "tilt": "tab:orange", "repeated": "tab:red",
             "missing": "tab:blue"}
 
@@ -30,8 +36,9 @@ def _images(runs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def plot_states(runs: dict[str, np.ndarray], out: str | os.PathLike[str], *,
-                title: str = "") -> Path:
-    """Draw each state's run (``{state: (T, 12)}``): 12 channel plots and its 36 × 36 image.
+                title: str = "", channels: str = "joint") -> Path:
+    """Draw each state's run (``{state: (T, 12)}`` of the channel set ``channels``): 12 channel
+    plots and its 36 × 36 image.
 
     Writes a PNG to ``out`` and returns its path. matplotlib's Agg backend; no display needed.
     """
@@ -42,13 +49,14 @@ def plot_states(runs: dict[str, np.ndarray], out: str | os.PathLike[str], *,
     images = _images({s: runs[s] for s in states})
     fig = plt.figure(figsize=(16, 11), layout="constrained")
     grid = fig.add_gridspec(4, 5)
-    for c, name in enumerate(_CHANNELS):
+    names, units = _CHANNELS[channels]
+    for c, name in enumerate(names):
         ax = fig.add_subplot(grid[c % 4, c // 4])
         for s in states:
             d = runs[s]
             t = np.arange(d.shape[0]) / SAMPLE_RATE_HZ
             ax.plot(t, d[:, c], lw=0.8, color=_COLOURS[s], label=s)
-        ax.set_title(name + (" (rad)" if c < 6 else " (N·m)"), fontsize=9)
+        ax.set_title(f"{name} ({units[c // 6]})", fontsize=9)
         ax.tick_params(labelsize=7)
         if c == 0:
             ax.legend(fontsize=7)
@@ -58,7 +66,7 @@ def plot_states(runs: dict[str, np.ndarray], out: str | os.PathLike[str], *,
         ax.imshow(images[s], cmap="viridis", vmin=-3, vmax=3)
         ax.set_title(f"{s}: 36×36 image", fontsize=9)
         ax.set_xticks([])
-        ax.set_yticks(np.arange(1, 36, 3), labels=_CHANNELS, fontsize=6)
+        ax.set_yticks(np.arange(1, 36, 3), labels=names, fontsize=6)
     fig.suptitle(title)
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
