@@ -2,8 +2,10 @@
 
 Three task families × four variants (peg-in-hole P1–P4, gear G1–G4, ring R1–R4), four states
 each (normal, tilt, repeated, missing), recorded at ~120 Hz as six joint positions and six joint
-torques (KCFed paper, section 4.1.2). See :mod:`kcfed.sim.physics` for the controller and states,
-:class:`SimParams` for the difficulty knobs and :mod:`kcfed.sim.generate` for folders and cache.
+torques (KCFed paper, section 4.1.2) or, with ``channels="task"``, as the tool's pose in the
+fixture frame and the estimated wrench at it. See :mod:`kcfed.sim.physics` for the controller
+and states, :class:`SimParams` for the difficulty knobs and :mod:`kcfed.sim.generate` for folders
+and cache.
 
 pybullet is imported with :mod:`kcfed.sim.physics` only, when a run is simulated (or
 :class:`Simulator`, :func:`run_seed` or :func:`simulate_run` is first asked for): the task table,

@@ -2,7 +2,10 @@
 
 The arm is ``xarm/xarm6_robot.urdf`` from ``pybullet_data`` (a stand-in for the paper's UR5),
 simulated in DIRECT mode at 240 Hz and recorded every 2nd step (120 Hz): the six joint
-positions and the six applied joint torques, 12 channels.
+positions and the six applied joint torques, 12 channels (the ``joint`` set). The ``task`` set
+is computed from those as a cell's controller would (:meth:`Simulator._task_channels`): the tool
+centre point's pose in the fixture frame and the external wrench at it, estimated from the
+measured joint torques minus the controller's model of the arm and its payload.
 
 The controller (one per task, shared by its four states) is a guarded, position-controlled
 insertion, run at every step as damped-least-squares IK to a straight-down flange target followed
