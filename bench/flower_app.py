@@ -48,7 +48,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -258,8 +258,10 @@ def _stall(n: int, hidden: int) -> float:
     return 120 + 10 * n * (1 + hidden // 256)
 
 
-def run_kcfed(n: int, hidden: int, total: int, work: Path, native: bool) -> list[dict[str, Any]]:
-    """kcfed: ``kcfed-server`` with Flower's FedAvg (or kcfed's, ``native``), ``n`` clients."""
+def run_kcfed(n: int, hidden: int, total: int, work: Path, native: bool,
+              server_args: Sequence[str] = ()) -> list[dict[str, Any]]:
+    """kcfed: ``kcfed-server`` with Flower's FedAvg (or kcfed's, ``native``), ``n`` clients;
+    ``server_args`` are added to the server's command line."""
     port, out = _free_port(), work / "rounds.jsonl"
     spec = "bench.flower_app:TimedNativeFedAvg" if native else "flwr:bench.flower_app:timed_fedavg"
     args = [f"out={out}", f"clients={n}", f"hidden={hidden}", f"rounds={total}"]
@@ -270,7 +272,7 @@ def run_kcfed(n: int, hidden: int, total: int, work: Path, native: bool) -> list
             *(x for a in args for x in ("--strategy-arg", a)),
             "--rounds", str(total), "--min-clients", str(n), "--listen", f"tcp/127.0.0.1:{port}",
             "--round-timeout", "600", "--join-timeout", "300", "--no-progress",
-            "--log-level", "WARNING",
+            "--log-level", "WARNING", *server_args,
         ])  # fmt: skip
         for i in range(n):
             procs.start(f"kcfed-client-{i}", [
@@ -326,7 +328,7 @@ _FAB_PYPROJECT = _APP_PYPROJECT.replace("echoapp", "fbapp")
 """The echo app's bundle layout (the same run config keys), with this app's package."""
 
 _FAB_MODULE = """\
-from bench.flower_app import {0}
+from {1} import {0}
 
 app = {0}  # flwr checks the bundle's source for an assignment to the component's name
 """
@@ -339,23 +341,30 @@ def flwr_deploy_problem() -> str | None:
     return f"{', '.join(missing)} not in {BIN}" if missing else None
 
 
-def run_flwr_deploy(n: int, hidden: int, total: int, work: Path) -> list[dict[str, Any]]:
-    """Flower's deployment: a SuperLink, ``n`` SuperNodes and ``flwr run`` of this app."""
+def run_flwr_deploy(n: int, hidden: int, total: int, work: Path,
+                    module: str = "bench.flower_app", server: str = "server_app",
+                    client: str = "client_app", config: dict[str, int | float] | None = None,
+                    ) -> list[dict[str, Any]]:
+    """Flower's deployment: a SuperLink, ``n`` SuperNodes and ``flwr run`` of this app (or of
+    ``module``'s ``server`` and ``client`` apps, with the run config's ``config`` added)."""
     why = flwr_deploy_problem()
     if why is not None:
         raise ArmFailedError(why)
     app, out = work / "app", work / "rounds.jsonl"
+    extra = config or {}
     (app / "fbapp").mkdir(parents=True)
-    (app / "pyproject.toml").write_text(_FAB_PYPROJECT)
+    (app / "pyproject.toml").write_text(
+        _FAB_PYPROJECT + "".join(f"{k} = {v!r}\n" for k, v in extra.items()))
     (app / "fbapp" / "__init__.py").write_text("")
-    (app / "fbapp" / "server_app.py").write_text(_FAB_MODULE.format("server_app"))
-    (app / "fbapp" / "client_app.py").write_text(_FAB_MODULE.format("client_app"))
+    (app / "fbapp" / "server_app.py").write_text(_FAB_MODULE.format(server, module))
+    (app / "fbapp" / "client_app.py").write_text(_FAB_MODULE.format(client, module))
     procs = _Procs(work)
     try:
         env = start_flwr_deployment(procs, BIN, n, work / "flwr-home",
                                     [f"hidden={hidden} partition-id={i}" for i in range(n)])
         link = procs.procs[0]  # the SuperLink, which runs the ServerApp
-        cfg = f'clients={n} hidden={hidden} rounds={total} out="{out}"'
+        cfg = " ".join([f'clients={n} hidden={hidden} rounds={total} out="{out}"',
+                        *(f"{k}={v!r}" for k, v in extra.items())])
         # without --stream, flwr run submits the run and exits (--stream's log stream can end,
         # with 0, while the run goes on); the SuperLink then runs the ServerApp
         run = procs.start("flwr-run", [str(BIN / "flwr"), "run", str(app), "bench",
@@ -398,14 +407,16 @@ def _model_mb(hidden: int) -> float:
     return round(sum(a.nbytes for a in cnn_arrays(hidden).values()) / 1e6, 2)
 
 
-def expected_final_sum(hidden: int, n: int, total: int) -> float:
+def expected_final_sum(hidden: int, n: int, total: int,
+                       weights: Sequence[float] | None = None) -> float:
     """The sum of the global parameters after ``total`` FedAvg rounds of ``n`` clients of this
-    app: each array moves by the examples-weighted mean of the clients' constants each round."""
+    app: each array moves by the examples-weighted mean of the clients' constants each round
+    (or the ``weights``-weighted one)."""
     arrays = list(cnn_arrays(hidden).values())
-    weights = np.array([10 + i for i in range(n)], dtype=np.float64)
+    w = np.array([10 + i for i in range(n)] if weights is None else weights, dtype=np.float64)
     shifts = np.array([np.random.default_rng(1000 + i).normal(0.0, 1e-3, len(arrays))
                        .astype(np.float32) for i in range(n)], dtype=np.float64)
-    mean = weights @ shifts / weights.sum()
+    mean = w @ shifts / w.sum()
     return _param_sum(arrays) + float(total * sum(m * a.size for m, a in zip(mean, arrays,
                                                                              strict=True)))
 
@@ -486,8 +497,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     return save_json(result, args.json)
 
 
+Runner = Callable[[str, int, int, int, Path], list[dict[str, Any]]]
+"""An arm's runner: ``(system, n, hidden, total rounds, work folder)`` to its round records."""
+
+
 def _arm(system: str, size: str, n: int, hidden: int, args: argparse.Namespace,
-         root: Path) -> dict[str, Any]:
+         root: Path, run: Runner | None = None) -> dict[str, Any]:
+    """One arm's row (``run``: :func:`_run` by default); its failure is the row's ``failed``."""
     timed = args.deploy_rounds if system == "flwr-deploy" and args.deploy_rounds else args.rounds
     total = timed + 2  # a warm-up round, then `timed` periods between completions
     work = root / f"{size}-{n}-{system}"
@@ -496,7 +512,7 @@ def _arm(system: str, size: str, n: int, hidden: int, args: argparse.Namespace,
     row: dict[str, Any] = {"size": size, "mbytes": _model_mb(hidden), "clients": n,
                            "system": system}
     try:
-        recs = _run(system, n, hidden, total, work)
+        recs = (run or _run)(system, n, hidden, total, work)
         require_rounds(recs, n, trains=False, expected=total)
         ps = periods([r["time"] for r in recs])
         row.update(periods=[round(p, 5) for p in ps], median_s=median(ps), min_s=min(ps),
