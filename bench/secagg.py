@@ -2,6 +2,7 @@
 FedAvg of the same framework, in one run.
 
     python bench/secagg.py --clients 16 --rounds 6 --json bench/results/secagg.json
+    python bench/secagg.py --clients 16 --rounds 6 --deploy-rounds 3   # fewer deployment rounds
     python bench/secagg.py --clients 3 --sizes tiny --rounds 2 --systems kcfed-plain,kcfed-secagg
 
 Run it with kcfed's Python (the ``kcfed[flower]`` extra: flwr 1.42 and its
@@ -107,6 +108,7 @@ from kcfed.privacy.secagg_quant import error_bound
 SYSTEMS = ("kcfed-plain", "kcfed-secagg", "flwr-plain", "flwr-secaggplus", "flwr-sim-plain",
            "flwr-sim-secaggplus")
 BASELINE = "kcfed-plain"
+DEPLOYED = frozenset({"flwr-plain", "flwr-secaggplus"})
 MASKED = frozenset({"kcfed-secagg", "flwr-secaggplus", "flwr-sim-secaggplus"})
 FLOAT_TOL = 1e-3
 """The plain arms' tolerance, relative to the model's total change: float32 rounding (one
@@ -348,6 +350,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--clients", default="16", help="comma-separated N")
     ap.add_argument("--sizes", default="cnn", help=f"comma-separated, of {', '.join(SIZES)}")
     ap.add_argument("--rounds", type=int, default=6, help="timed round periods (after warm-up)")
+    ap.add_argument("--deploy-rounds", type=int,
+                    help="timed periods of the Flower deployment arms (default: --rounds)")
     ap.add_argument("--systems", default=",".join(SYSTEMS))
     ap.add_argument("--num-shares", type=int, default=SecAggParams.num_shares)
     ap.add_argument("--threshold", type=int, default=SecAggParams.threshold)
@@ -380,7 +384,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if bad:
         ap.error(f"unknown {', '.join(bad)}; systems: {', '.join(SYSTEMS)}; sizes:"
                  f" {', '.join(SIZES)}")
-    args.deploy_rounds = None  # bench.flower_app's _arm reads it
+    if args.deploy_rounds is None:
+        args.deploy_rounds = args.rounds
     result: dict[str, Any] = {
         "machine": machine(), "loadavg_start": list(os.getloadavg()),
         "command": " ".join(["python bench/secagg.py", *(sys.argv[1:] if argv is None
@@ -402,9 +407,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 turn += 1
                 rows = []
                 for system in order:
-                    row = _arm(system, size, n, hidden, args, root, run)
+                    timed = args.rounds if system not in DEPLOYED else args.deploy_rounds
+                    arm_args = argparse.Namespace(rounds=timed, deploy_rounds=None)
+                    row = _arm(system, size, n, hidden, arm_args, root, run)
                     row["loadavg_end"] = list(os.getloadavg())
-                    _check(row, hidden, args.rounds + 2, params)
+                    _check(row, hidden, timed + 2, params)
                     rows.append(row)
                     print(_line(row), file=sys.stderr, flush=True)
                     save_json({**result, "rows": result["rows"] + rows}, args.json)  # so far
