@@ -48,7 +48,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -439,62 +440,104 @@ def _ratios(rows: list[dict[str, Any]]) -> None:
             r["x_kcfed"] = r["median_s"] / base["median_s"]
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Run the benchmark; returns ``{"machine", "loadavg_start", "rows": [...], ...}``."""
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--clients", default="2,8", help="comma-separated N")
+def arm_parser(doc: str, clients: str, rounds: int, systems: Sequence[str],
+               deploy: str = "flwr-deploy") -> argparse.ArgumentParser:
+    """The options of a benchmark of ``systems`` over model sizes and N (``deploy``: the arms
+    that ``--deploy-rounds`` times), and its child processes' hidden ones."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument("--clients", default=clients, help="comma-separated N")
     ap.add_argument("--sizes", default="cnn", help=f"comma-separated, of {', '.join(SIZES)}")
-    ap.add_argument("--rounds", type=int, default=10, help="timed round periods (after warm-up)")
-    ap.add_argument("--deploy-rounds", type=int, help="timed periods of flwr-deploy (--rounds)")
-    ap.add_argument("--systems", default=",".join(SYSTEMS))
+    ap.add_argument("--rounds", type=int, default=rounds,
+                    help="timed round periods (after warm-up)")
+    ap.add_argument("--deploy-rounds", type=int, help=f"timed periods of {deploy} (--rounds)")
+    ap.add_argument("--systems", default=",".join(systems))
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--keep", help="keep every arm's logs in this folder")
     ap.add_argument("--role", help=argparse.SUPPRESS)
-    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--hidden", type=int, default=256, help=argparse.SUPPRESS)
     ap.add_argument("--total", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
+    return ap
+
+
+def chosen(ap: argparse.ArgumentParser, args: argparse.Namespace, known: Sequence[str]
+           ) -> tuple[list[str], list[str]]:
+    """``--systems`` and ``--sizes`` as lists; an unknown name is the parser's error."""
+    systems = [s for s in args.systems.split(",") if s]
+    sizes = [s for s in args.sizes.split(",") if s]
+    bad = sorted(set(systems) - set(known)) + sorted(set(sizes) - set(SIZES))
+    if bad:
+        ap.error(f"unknown {', '.join(bad)}; systems: {', '.join(known)}; sizes:"
+                 f" {', '.join(SIZES)}")
+    return systems, sizes
+
+
+def new_result(script: str, argv: list[str] | None) -> dict[str, Any]:
+    """A benchmark's result before its rows: the machine, the load, the command, flwr's
+    version."""
+    return {"machine": machine(), "loadavg_start": list(os.getloadavg()),
+            "command": " ".join([f"python {script}", *(sys.argv[1:] if argv is None else argv)]),
+            "flwr": _flwr_version(), "rows": []}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark; returns ``{"machine", "loadavg_start", "rows": [...], ...}``."""
+    ap = arm_parser(__doc__, "2,8", 10, SYSTEMS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.role:
         {"grpc-server": _grpc_server, "grpc-client": _grpc_client}[args.role](args)
         return {}
     exit_on_sigterm()
-    systems = [s for s in args.systems.split(",") if s]
-    sizes = [s for s in args.sizes.split(",") if s]
-    bad = sorted(set(systems) - set(SYSTEMS)) + sorted(set(sizes) - set(SIZES))
-    if bad:
-        ap.error(f"unknown {', '.join(bad)}; systems: {', '.join(SYSTEMS)}; sizes:"
-                 f" {', '.join(SIZES)}")
-    result: dict[str, Any] = {
-        "machine": machine(), "loadavg_start": list(os.getloadavg()),
-        "command": " ".join(["python bench/flower_app.py", *(sys.argv[1:] if argv is None
-                                                             else argv)]),
-        "flwr": _flwr_version(), "rows": []}
+    systems, sizes = chosen(ap, args, SYSTEMS)
+    result = new_result("bench/flower_app.py", argv)
     print(f"# {result['machine']}; flwr {result['flwr']}", flush=True)
     print(f"{'size':<5}{'N':>4}  {'system':<13}{'rounds':>7}{'median s':>10}{'min s':>9}"
           f"{'x kcfed':>9}", flush=True)
-    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="kcfed-flowerapp-"))
-    try:
-        turn = 0
-        for size in sizes:
-            hidden = SIZES[size]
-            for n in (int(x) for x in args.clients.split(",")):
-                order = systems[turn % len(systems):] + systems[:turn % len(systems)]
-                turn += 1
-                rows = [_arm(system, size, n, hidden, args, root) for system in order]
-                rows.sort(key=lambda r: systems.index(r["system"]))
-                _ratios(rows)
-                for r in rows:
-                    r["final_rel_err"] = final_rel_err(r, hidden)
-                for r in rows:
-                    print(_line(r), flush=True)
-                result["rows"] += rows
-                save_json(result, args.json)
-    finally:
-        if not args.keep:
-            shutil.rmtree(root, ignore_errors=True)
+    with work_root(args.keep, "kcfed-flowerapp-") as root:
+        for size, hidden, n, order in groups(sizes, args.clients, systems):
+            rows = [_arm(system, size, n, hidden, args, root) for system in order]
+            for r in rows:
+                r["final_rel_err"] = final_rel_err(r, hidden)
+            end_group(result, rows, systems, _ratios, _line, args.json)
     return save_json(result, args.json)
+
+
+def groups(sizes: Sequence[str], clients: str, systems: Sequence[str]
+           ) -> Iterator[tuple[str, int, int, list[str]]]:
+    """Each model size (its name and fc1 width) and N of a benchmark, with its arms in an
+    order that rotates from one to the next."""
+    turn = 0
+    for size in sizes:
+        for n in (int(x) for x in clients.split(",")):
+            k = turn % len(systems)
+            yield size, SIZES[size], n, [*systems[k:], *systems[:k]]
+            turn += 1
+
+
+@contextmanager
+def work_root(keep: str | None, prefix: str) -> Iterator[Path]:
+    """The arms' folder: ``keep``, or a temporary one removed afterwards."""
+    root = Path(keep) if keep else Path(tempfile.mkdtemp(prefix=prefix))
+    try:
+        yield root
+    finally:
+        if not keep:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+def end_group(result: dict[str, Any], rows: list[dict[str, Any]], systems: Sequence[str],
+              ratios: Callable[[list[dict[str, Any]]], None],
+              line: Callable[[dict[str, Any]], str], path: str | None) -> None:
+    """One group's rows in the order of ``systems``, with their ``ratios``, printed (``line``),
+    added to ``result`` and saved to ``path``."""
+    rows.sort(key=lambda r: list(systems).index(r["system"]))
+    ratios(rows)
+    for r in rows:
+        print(line(r), flush=True)
+    result["rows"] += rows
+    save_json(result, path)
 
 
 Runner = Callable[[str, int, int, int, Path], list[dict[str, Any]]]

@@ -60,14 +60,14 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -84,26 +84,29 @@ from bench.common import (
     cnn_arrays,
     exit_on_sigterm,
     failed_rows,
-    machine,
     save_json,
 )
 from bench.flower_app import (
-    SIZES,
     BenchClient,
     _arm,
-    _flwr_version,
     _param_sum,
     _stall,
     _watch,
+    arm_parser,
+    chosen,
     client_app,
     client_fn,
+    end_group,
     expected_final_sum,
+    groups,
+    new_result,
     run_flwr_deploy,
     run_kcfed,
     timed_fedavg,
+    work_root,
 )
 from bench.round_overhead import _Procs
-from kcfed.privacy.secagg_quant import error_bound
+from kcfed.privacy.secagg_quant import dequantise_sum, error_bound, quantise
 
 SYSTEMS = ("kcfed-plain", "kcfed-secagg", "flwr-plain", "flwr-secaggplus", "flwr-sim-plain",
            "flwr-sim-secaggplus")
@@ -286,23 +289,59 @@ def flower_weights(n: int, params: SecAggParams) -> list[float]:
     return [round((10 + i) / params.max_weight * q) / q for i in range(n)]
 
 
-def final_bound(system: str, hidden: int, n: int, total: int, params: SecAggParams) -> float:
-    """How far an arm's final parameter sum may be from the expected one after ``total``
-    rounds: ``FLOAT_TOL`` of the model's total change; for ``kcfed-secagg`` plus kcfed's
-    round-to-nearest bound per coordinate of the mean (``error_bound``), for every coordinate
-    and round; for Flower's SecAgg+, plus Hoeffding's bound, at ``CONFIDENCE``, on the sum of
-    its stochastic rounding errors (each client's, per coordinate, in an interval of width
-    ``2 * clip / 2**quant_bits``, divided by the sum of the weights)."""
-    start = _param_sum(list(cnn_arrays(hidden).values()))
-    coords = sum(a.size for a in cnn_arrays(hidden).values())
-    weights = flower_weights(n, params) if system.endswith("secaggplus") else None
-    bound = FLOAT_TOL * abs(expected_final_sum(hidden, n, total, weights) - start)
+def kcfed_secagg_sum(hidden: int, n: int, total: int, params: SecAggParams) -> float:
+    """The final parameter sum of ``kcfed-secagg``: each round, each array moves by the
+    dequantised sum of the clients' quantised ``num_examples / sum(num_examples)`` times their
+    constant (``BenchClient.fit``'s; a client's delta is that constant in every coordinate, up
+    to float32 rounding), as ``kcfed.privacy.secagg_quant`` quantises it."""
+    arrays = list(cnn_arrays(hidden).values())
+    scale = 1.0 / sum(10 + i for i in range(n))
+    consts = [np.random.default_rng(1000 + i).normal(0.0, 1e-3, len(arrays)).astype(np.float32)
+              for i in range(n)]
+    each = [quantise(np.asarray(c, dtype=np.float64) * (scale * (10 + i)), params.clip,
+                     params.quant_bits) for i, c in enumerate(consts)]
+    levels = np.asarray(np.sum(each, axis=0, dtype=np.uint64))
+    mean = dequantise_sum(levels, n, params.clip, params.quant_bits)
+    return _param_sum(arrays) + float(total * sum(m * a.size for m, a in zip(mean, arrays,
+                                                                             strict=True)))
+
+
+def expected_sum(system: str, hidden: int, n: int, total: int, params: SecAggParams) -> float:
+    """An arm's final parameter sum after ``total`` rounds: FedAvg's
+    (``bench.flower_app.expected_final_sum``), with Flower's quantised weights for its SecAgg+
+    (:func:`flower_weights`) and kcfed's quantised means for ``kcfed-secagg``
+    (:func:`kcfed_secagg_sum`)."""
     if system == "kcfed-secagg":
-        bound += total * coords * error_bound(n, params.clip, params.quant_bits)
-    elif system in MASKED:
+        return kcfed_secagg_sum(hidden, n, total, params)
+    weights = flower_weights(n, params) if system.endswith("secaggplus") else None
+    return expected_final_sum(hidden, n, total, weights)
+
+
+def quantisation_bound(system: str, hidden: int, n: int, total: int,
+                       params: SecAggParams) -> float:
+    """The largest distance quantisation may put between a masked arm's final parameter sum
+    and FedAvg's: kcfed's round-to-nearest bound per coordinate of the mean (``error_bound``)
+    for every coordinate and round; for Flower's SecAgg+, Hoeffding's bound, at
+    ``CONFIDENCE``, on the sum of its stochastic rounding errors (each client's, per
+    coordinate, in an interval of width ``2 * clip / 2**quant_bits``, divided by the sum of
+    the weights). 0 for a plain arm."""
+    coords = sum(a.size for a in cnn_arrays(hidden).values())
+    if system == "kcfed-secagg":
+        return total * coords * error_bound(n, params.clip, params.quant_bits)
+    if system in MASKED:
         width = 2 * params.clip / 2 ** params.quant_bits / sum(flower_weights(n, params))
-        terms = n * coords * total
-        bound += width * math.sqrt(terms * math.log(2 / CONFIDENCE) / 2)
+        return width * math.sqrt(n * coords * total * math.log(2 / CONFIDENCE) / 2)
+    return 0.0
+
+
+def final_bound(system: str, hidden: int, n: int, total: int, params: SecAggParams) -> float:
+    """How far an arm's final parameter sum may be from :func:`expected_sum`: ``FLOAT_TOL`` of
+    the model's total change, plus Flower's stochastic rounding (:func:`quantisation_bound`)
+    for its SecAgg+ (kcfed's rounding is deterministic: :func:`kcfed_secagg_sum` has it)."""
+    start = _param_sum(list(cnn_arrays(hidden).values()))
+    bound = FLOAT_TOL * abs(expected_final_sum(hidden, n, total) - start)
+    if system.endswith("secaggplus"):
+        bound += quantisation_bound(system, hidden, n, total, params)
     return bound
 
 
@@ -310,13 +349,15 @@ def _check(row: dict[str, Any], hidden: int, total: int, params: SecAggParams) -
     if row.get("final_sum") is None:
         return
     n, system = int(row["clients"]), row["system"]
-    weights = flower_weights(n, params) if system.endswith("secaggplus") else None
-    want = expected_final_sum(hidden, n, total, weights)
+    want = expected_sum(system, hidden, n, total, params)
+    fedavg = expected_final_sum(hidden, n, total)
     start = _param_sum(list(cnn_arrays(hidden).values()))
     err = abs(row["final_sum"] - want)
     bound = final_bound(system, hidden, n, total, params)
     row.update(expected_sum=want, final_abs_err=err, final_rel_err=err / abs(want - start),
-               final_bound=bound, final_ok=err <= bound)
+               final_bound=bound, final_ok=err <= bound,
+               fedavg_rel_err=abs(row["final_sum"] - fedavg) / abs(fedavg - start),
+               quantisation_bound=quantisation_bound(system, hidden, n, total, params))
 
 
 def plain_of(system: str) -> str:
@@ -346,13 +387,7 @@ def _line(r: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark; returns ``{"machine", "loadavg_start", "rows": [...], ...}``."""
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--clients", default="16", help="comma-separated N")
-    ap.add_argument("--sizes", default="cnn", help=f"comma-separated, of {', '.join(SIZES)}")
-    ap.add_argument("--rounds", type=int, default=6, help="timed round periods (after warm-up)")
-    ap.add_argument("--deploy-rounds", type=int,
-                    help="timed periods of the Flower deployment arms (default: --rounds)")
-    ap.add_argument("--systems", default=",".join(SYSTEMS))
+    ap = arm_parser(__doc__, "16", 6, SYSTEMS, deploy="flwr-plain and flwr-secaggplus")
     ap.add_argument("--num-shares", type=int, default=SecAggParams.num_shares)
     ap.add_argument("--threshold", type=int, default=SecAggParams.threshold)
     ap.add_argument("--clip", type=float, default=SecAggParams.clip)
@@ -360,13 +395,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--mod-bits", type=int, default=SecAggParams.mod_bits)
     ap.add_argument("--sim-python", help="the simulation arms' Python, with flwr and ray"
                     " (default: this one if it has ray, else bench/.venv-flwr's)")
-    ap.add_argument("--json", help="write the results here")
-    ap.add_argument("--keep", help="keep every arm's logs in this folder")
-    ap.add_argument("--role", help=argparse.SUPPRESS)
-    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--hidden", type=int, default=256, help=argparse.SUPPRESS)
-    ap.add_argument("--total", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--out", help=argparse.SUPPRESS)
     ap.add_argument("--secaggplus", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.role == "sim":
@@ -378,52 +406,29 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                               args.mod_bits)
     except ValueError as exc:
         ap.error(str(exc))
-    systems = [s for s in args.systems.split(",") if s]
-    sizes = [s for s in args.sizes.split(",") if s]
-    bad = sorted(set(systems) - set(SYSTEMS)) + sorted(set(sizes) - set(SIZES))
-    if bad:
-        ap.error(f"unknown {', '.join(bad)}; systems: {', '.join(SYSTEMS)}; sizes:"
-                 f" {', '.join(SIZES)}")
+    systems, sizes = chosen(ap, args, SYSTEMS)
     if args.deploy_rounds is None:
         args.deploy_rounds = args.rounds
-    result: dict[str, Any] = {
-        "machine": machine(), "loadavg_start": list(os.getloadavg()),
-        "command": " ".join(["python bench/secagg.py", *(sys.argv[1:] if argv is None
-                                                         else argv)]),
-        "flwr": _flwr_version(), "secagg": asdict(params), "kcfed_secagg": params.kcfed_spec(),
-        "flower_secaggplus": params.flower_kwargs(), "rows": []}
+    result = {**new_result("bench/secagg.py", argv), "secagg": asdict(params),
+              "kcfed_secagg": params.kcfed_spec(), "flower_secaggplus": params.flower_kwargs()}
     print(f"# {result['machine']}; flwr {result['flwr']}; --secagg {params.kcfed_spec()}",
           flush=True)
     print(f"{'size':<5}{'N':>4}  {'system':<21}{'rounds':>7}{'median s':>10}{'min s':>9}"
           f"{'x kcfed':>9}{'x plain':>9}  final model", flush=True)
-    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="kcfed-secagg-"))
     run = partial(run_arm, params, args.sim_python)
-    try:
-        turn = 0
-        for size in sizes:
-            hidden = SIZES[size]
-            for n in (int(x) for x in args.clients.split(",")):
-                order = systems[turn % len(systems):] + systems[:turn % len(systems)]
-                turn += 1
-                rows = []
-                for system in order:
-                    timed = args.rounds if system not in DEPLOYED else args.deploy_rounds
-                    arm_args = argparse.Namespace(rounds=timed, deploy_rounds=None)
-                    row = _arm(system, size, n, hidden, arm_args, root, run)
-                    row["loadavg_end"] = list(os.getloadavg())
-                    _check(row, hidden, timed + 2, params)
-                    rows.append(row)
-                    print(_line(row), file=sys.stderr, flush=True)
-                    save_json({**result, "rows": result["rows"] + rows}, args.json)  # so far
-                rows.sort(key=lambda r: systems.index(r["system"]))
-                _ratios(rows)
-                for r in rows:
-                    print(_line(r), flush=True)
-                result["rows"] += rows
-                save_json(result, args.json)
-    finally:
-        if not args.keep:
-            shutil.rmtree(root, ignore_errors=True)
+    with work_root(args.keep, "kcfed-secagg-") as root:
+        for size, hidden, n, order in groups(sizes, args.clients, systems):
+            rows = []
+            for system in order:
+                timed = args.rounds if system not in DEPLOYED else args.deploy_rounds
+                arm_args = argparse.Namespace(rounds=timed, deploy_rounds=None)
+                row = _arm(system, size, n, hidden, arm_args, root, run)
+                row["loadavg_end"] = list(os.getloadavg())
+                _check(row, hidden, timed + 2, params)
+                rows.append(row)
+                print(_line(row), file=sys.stderr, flush=True)
+                save_json({**result, "rows": result["rows"] + rows}, args.json)  # so far
+            end_group(result, rows, systems, _ratios, _line, args.json)
     result["loadavg_end"] = list(os.getloadavg())
     return save_json(result, args.json)
 
