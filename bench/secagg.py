@@ -289,21 +289,35 @@ def flower_weights(n: int, params: SecAggParams) -> list[float]:
     return [round((10 + i) / params.max_weight * q) / q for i in range(n)]
 
 
-def kcfed_secagg_sum(hidden: int, n: int, total: int, params: SecAggParams) -> float:
-    """The final parameter sum of ``kcfed-secagg``: each round, each array moves by the
-    dequantised sum of the clients' quantised ``num_examples / sum(num_examples)`` times their
-    constant (``BenchClient.fit``'s; a client's delta is that constant in every coordinate, up
-    to float32 rounding), as ``kcfed.privacy.secagg_quant`` quantises it."""
+def kcfed_secagg_sum(hidden: int, n: int, total: int, params: SecAggParams
+                     ) -> tuple[float, float]:
+    """The final parameter sum of ``kcfed-secagg`` and how far from it float32 rounding may
+    take it. Each round, each array moves by the dequantised sum of the clients' quantised
+    ``num_examples / sum(num_examples)`` times their constant (``BenchClient.fit``'s), as
+    ``kcfed.privacy.secagg_quant`` quantises it. A client's delta is that constant in every
+    coordinate up to float32 rounding (``(p + c) - p``, within ``2**-24 * |p + c|``), which
+    moves the coordinates of an array one level either way only where the weighted constant
+    lies that close to a rounding boundary: such an array's coordinates, one level each, every
+    round, are the second value (with ``FLOAT_TOL``, :func:`final_bound`)."""
     arrays = list(cnn_arrays(hidden).values())
     scale = 1.0 / sum(10 + i for i in range(n))
-    consts = [np.random.default_rng(1000 + i).normal(0.0, 1e-3, len(arrays)).astype(np.float32)
-              for i in range(n)]
-    each = [quantise(np.asarray(c, dtype=np.float64) * (scale * (10 + i)), params.clip,
-                     params.quant_bits) for i, c in enumerate(consts)]
-    levels = np.asarray(np.sum(each, axis=0, dtype=np.uint64))
-    mean = dequantise_sum(levels, n, params.clip, params.quant_bits)
-    return _param_sum(arrays) + float(total * sum(m * a.size for m, a in zip(mean, arrays,
-                                                                             strict=True)))
+    levels = (1 << params.quant_bits) - 1
+    lstep = 2 * params.clip / levels
+    slack, each = 0.0, []
+    for i in range(n):
+        const = np.random.default_rng(1000 + i).normal(0.0, 1e-3, len(arrays))
+        x = np.asarray(const.astype(np.float32), dtype=np.float64) * (scale * (10 + i))
+        each.append(quantise(x, params.clip, params.quant_bits))
+        v = (x + params.clip) / lstep
+        near = np.abs(v - np.floor(v) - 0.5) * lstep
+        for a, d, c in zip(arrays, near, const, strict=True):
+            noise = scale * (10 + i) * 2.0 ** -24 * (float(np.abs(a).max()) + 1e-2 + abs(c))
+            if d <= noise:
+                slack += a.size * lstep * total
+    mean = dequantise_sum(np.asarray(np.sum(each, axis=0, dtype=np.uint64)), n, params.clip,
+                          params.quant_bits)
+    moved = float(total * sum(m * a.size for m, a in zip(mean, arrays, strict=True)))
+    return _param_sum(arrays) + moved, slack
 
 
 def expected_sum(system: str, hidden: int, n: int, total: int, params: SecAggParams) -> float:
@@ -312,7 +326,7 @@ def expected_sum(system: str, hidden: int, n: int, total: int, params: SecAggPar
     (:func:`flower_weights`) and kcfed's quantised means for ``kcfed-secagg``
     (:func:`kcfed_secagg_sum`)."""
     if system == "kcfed-secagg":
-        return kcfed_secagg_sum(hidden, n, total, params)
+        return kcfed_secagg_sum(hidden, n, total, params)[0]
     weights = flower_weights(n, params) if system.endswith("secaggplus") else None
     return expected_final_sum(hidden, n, total, weights)
 
@@ -337,9 +351,12 @@ def quantisation_bound(system: str, hidden: int, n: int, total: int,
 def final_bound(system: str, hidden: int, n: int, total: int, params: SecAggParams) -> float:
     """How far an arm's final parameter sum may be from :func:`expected_sum`: ``FLOAT_TOL`` of
     the model's total change, plus Flower's stochastic rounding (:func:`quantisation_bound`)
-    for its SecAgg+ (kcfed's rounding is deterministic: :func:`kcfed_secagg_sum` has it)."""
+    for its SecAgg+, plus the levels float32 rounding may move for ``kcfed-secagg`` (kcfed's
+    rounding to nearest is deterministic: :func:`kcfed_secagg_sum` has it)."""
     start = _param_sum(list(cnn_arrays(hidden).values()))
     bound = FLOAT_TOL * abs(expected_final_sum(hidden, n, total) - start)
+    if system == "kcfed-secagg":
+        bound += kcfed_secagg_sum(hidden, n, total, params)[1]
     if system.endswith("secaggplus"):
         bound += quantisation_bound(system, hidden, n, total, params)
     return bound

@@ -31,9 +31,12 @@ from bench.secagg import (  # noqa: E402
     SecAggParams,
     _check,
     _ratios,
+    expected_sum,
     final_bound,
     flower_weights,
+    kcfed_secagg_sum,
     plain_of,
+    quantisation_bound,
     sim_python,
 )
 
@@ -81,14 +84,29 @@ def test_flower_weights_are_quantised_ratios() -> None:
     assert all(abs(w - (10 + i) / 1000) <= 2 ** -23 for i, w in enumerate(fine))
 
 
-def test_bounds_grow_with_quantisation_and_stay_below_a_round() -> None:
+def test_bounds_grow_with_quantisation() -> None:
     p = SecAggParams()
     plain = final_bound("kcfed-plain", 16, 8, 4, p)
-    kc = final_bound("kcfed-secagg", 16, 8, 4, p)
-    fl = final_bound("flwr-secaggplus", 16, 8, 4, p)
-    assert plain < kc and plain < fl
-    coarse = final_bound("kcfed-secagg", 16, 8, 4, SecAggParams(quant_bits=12))
-    assert coarse > kc
+    assert final_bound("flwr-secaggplus", 16, 8, 4, p) > plain
+    assert final_bound("kcfed-secagg", 16, 8, 4, p) >= plain
+    fine, coarse = (quantisation_bound(s, 16, 8, 4, SecAggParams(quant_bits=b))
+                    for s in ("kcfed-secagg",) for b in (22, 12))
+    assert 0 < fine < coarse
+    assert quantisation_bound("kcfed-plain", 16, 8, 4, p) == 0
+
+
+def test_kcfed_quantised_sum_is_fedavg_within_the_bound_and_not_at_coarse_levels() -> None:
+    from bench.flower_app import expected_final_sum
+
+    fedavg = expected_final_sum(16, 3, 4)
+    for bits in (22, 8):
+        p = SecAggParams(quant_bits=bits)
+        got, slack = kcfed_secagg_sum(16, 3, 4, p)
+        assert abs(got - fedavg) <= quantisation_bound("kcfed-secagg", 16, 3, 4, p) + slack
+    fine = kcfed_secagg_sum(16, 3, 4, SecAggParams(quant_bits=29))[0]
+    coarse = kcfed_secagg_sum(16, 3, 4, SecAggParams(quant_bits=8))[0]
+    assert abs(fine - fedavg) < 1e-3 * abs(fedavg)
+    assert abs(coarse - fedavg) > 10 * abs(fine - fedavg)
 
 
 def _row(system: str, final_sum: float) -> dict[str, object]:
@@ -100,11 +118,10 @@ def test_check_accepts_the_expected_model_and_refuses_one_round_more() -> None:
 
     p = SecAggParams()
     for system in SYSTEMS:
-        weights = flower_weights(4, p) if system.endswith("secaggplus") else None
-        right = _row(system, expected_final_sum(16, 4, 4, weights))
+        right = _row(system, expected_sum(system, 16, 4, 4, p))
         _check(right, 16, 4, p)
         assert right["final_ok"] is True, system
-        wrong = _row(system, expected_final_sum(16, 4, 5, weights))  # a round more
+        wrong = _row(system, expected_sum(system, 16, 4, 5, p))  # a round more
         _check(wrong, 16, 4, p)
         assert wrong["final_ok"] is False, (system, wrong)
     unweighted = _row("kcfed-plain", expected_final_sum(16, 4, 4, [1, 1, 1, 1]))
