@@ -48,7 +48,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -258,8 +259,10 @@ def _stall(n: int, hidden: int) -> float:
     return 120 + 10 * n * (1 + hidden // 256)
 
 
-def run_kcfed(n: int, hidden: int, total: int, work: Path, native: bool) -> list[dict[str, Any]]:
-    """kcfed: ``kcfed-server`` with Flower's FedAvg (or kcfed's, ``native``), ``n`` clients."""
+def run_kcfed(n: int, hidden: int, total: int, work: Path, native: bool,
+              server_args: Sequence[str] = ()) -> list[dict[str, Any]]:
+    """kcfed: ``kcfed-server`` with Flower's FedAvg (or kcfed's, ``native``), ``n`` clients;
+    ``server_args`` are added to the server's command line."""
     port, out = _free_port(), work / "rounds.jsonl"
     spec = "bench.flower_app:TimedNativeFedAvg" if native else "flwr:bench.flower_app:timed_fedavg"
     args = [f"out={out}", f"clients={n}", f"hidden={hidden}", f"rounds={total}"]
@@ -270,7 +273,7 @@ def run_kcfed(n: int, hidden: int, total: int, work: Path, native: bool) -> list
             *(x for a in args for x in ("--strategy-arg", a)),
             "--rounds", str(total), "--min-clients", str(n), "--listen", f"tcp/127.0.0.1:{port}",
             "--round-timeout", "600", "--join-timeout", "300", "--no-progress",
-            "--log-level", "WARNING",
+            "--log-level", "WARNING", *server_args,
         ])  # fmt: skip
         for i in range(n):
             procs.start(f"kcfed-client-{i}", [
@@ -326,7 +329,7 @@ _FAB_PYPROJECT = _APP_PYPROJECT.replace("echoapp", "fbapp")
 """The echo app's bundle layout (the same run config keys), with this app's package."""
 
 _FAB_MODULE = """\
-from bench.flower_app import {0}
+from {1} import {0}
 
 app = {0}  # flwr checks the bundle's source for an assignment to the component's name
 """
@@ -339,23 +342,30 @@ def flwr_deploy_problem() -> str | None:
     return f"{', '.join(missing)} not in {BIN}" if missing else None
 
 
-def run_flwr_deploy(n: int, hidden: int, total: int, work: Path) -> list[dict[str, Any]]:
-    """Flower's deployment: a SuperLink, ``n`` SuperNodes and ``flwr run`` of this app."""
+def run_flwr_deploy(n: int, hidden: int, total: int, work: Path,
+                    module: str = "bench.flower_app", server: str = "server_app",
+                    client: str = "client_app", config: dict[str, int | float] | None = None,
+                    ) -> list[dict[str, Any]]:
+    """Flower's deployment: a SuperLink, ``n`` SuperNodes and ``flwr run`` of this app (or of
+    ``module``'s ``server`` and ``client`` apps, with the run config's ``config`` added)."""
     why = flwr_deploy_problem()
     if why is not None:
         raise ArmFailedError(why)
     app, out = work / "app", work / "rounds.jsonl"
+    extra = config or {}
     (app / "fbapp").mkdir(parents=True)
-    (app / "pyproject.toml").write_text(_FAB_PYPROJECT)
+    (app / "pyproject.toml").write_text(
+        _FAB_PYPROJECT + "".join(f"{k} = {v!r}\n" for k, v in extra.items()))
     (app / "fbapp" / "__init__.py").write_text("")
-    (app / "fbapp" / "server_app.py").write_text(_FAB_MODULE.format("server_app"))
-    (app / "fbapp" / "client_app.py").write_text(_FAB_MODULE.format("client_app"))
+    (app / "fbapp" / "server_app.py").write_text(_FAB_MODULE.format(server, module))
+    (app / "fbapp" / "client_app.py").write_text(_FAB_MODULE.format(client, module))
     procs = _Procs(work)
     try:
         env = start_flwr_deployment(procs, BIN, n, work / "flwr-home",
                                     [f"hidden={hidden} partition-id={i}" for i in range(n)])
         link = procs.procs[0]  # the SuperLink, which runs the ServerApp
-        cfg = f'clients={n} hidden={hidden} rounds={total} out="{out}"'
+        cfg = " ".join([f'clients={n} hidden={hidden} rounds={total} out="{out}"',
+                        *(f"{k}={v!r}" for k, v in extra.items())])
         # without --stream, flwr run submits the run and exits (--stream's log stream can end,
         # with 0, while the run goes on); the SuperLink then runs the ServerApp
         run = procs.start("flwr-run", [str(BIN / "flwr"), "run", str(app), "bench",
@@ -398,14 +408,16 @@ def _model_mb(hidden: int) -> float:
     return round(sum(a.nbytes for a in cnn_arrays(hidden).values()) / 1e6, 2)
 
 
-def expected_final_sum(hidden: int, n: int, total: int) -> float:
+def expected_final_sum(hidden: int, n: int, total: int,
+                       weights: Sequence[float] | None = None) -> float:
     """The sum of the global parameters after ``total`` FedAvg rounds of ``n`` clients of this
-    app: each array moves by the examples-weighted mean of the clients' constants each round."""
+    app: each array moves by the examples-weighted mean of the clients' constants each round
+    (or the ``weights``-weighted one)."""
     arrays = list(cnn_arrays(hidden).values())
-    weights = np.array([10 + i for i in range(n)], dtype=np.float64)
+    w = np.array([10 + i for i in range(n)] if weights is None else weights, dtype=np.float64)
     shifts = np.array([np.random.default_rng(1000 + i).normal(0.0, 1e-3, len(arrays))
                        .astype(np.float32) for i in range(n)], dtype=np.float64)
-    mean = weights @ shifts / weights.sum()
+    mean = w @ shifts / w.sum()
     return _param_sum(arrays) + float(total * sum(m * a.size for m, a in zip(mean, arrays,
                                                                              strict=True)))
 
@@ -428,66 +440,113 @@ def _ratios(rows: list[dict[str, Any]]) -> None:
             r["x_kcfed"] = r["median_s"] / base["median_s"]
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Run the benchmark; returns ``{"machine", "loadavg_start", "rows": [...], ...}``."""
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--clients", default="2,8", help="comma-separated N")
+def arm_parser(doc: str, clients: str, rounds: int, systems: Sequence[str],
+               deploy: str = "flwr-deploy") -> argparse.ArgumentParser:
+    """The options of a benchmark of ``systems`` over model sizes and N (``deploy``: the arms
+    that ``--deploy-rounds`` times), and its child processes' hidden ones."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument("--clients", default=clients, help="comma-separated N")
     ap.add_argument("--sizes", default="cnn", help=f"comma-separated, of {', '.join(SIZES)}")
-    ap.add_argument("--rounds", type=int, default=10, help="timed round periods (after warm-up)")
-    ap.add_argument("--deploy-rounds", type=int, help="timed periods of flwr-deploy (--rounds)")
-    ap.add_argument("--systems", default=",".join(SYSTEMS))
+    ap.add_argument("--rounds", type=int, default=rounds,
+                    help="timed round periods (after warm-up)")
+    ap.add_argument("--deploy-rounds", type=int, help=f"timed periods of {deploy} (--rounds)")
+    ap.add_argument("--systems", default=",".join(systems))
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--keep", help="keep every arm's logs in this folder")
     ap.add_argument("--role", help=argparse.SUPPRESS)
-    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--hidden", type=int, default=256, help=argparse.SUPPRESS)
     ap.add_argument("--total", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
+    return ap
+
+
+def chosen(ap: argparse.ArgumentParser, args: argparse.Namespace, known: Sequence[str]
+           ) -> tuple[list[str], list[str]]:
+    """``--systems`` and ``--sizes`` as lists; an unknown name is the parser's error."""
+    systems = [s for s in args.systems.split(",") if s]
+    sizes = [s for s in args.sizes.split(",") if s]
+    bad = sorted(set(systems) - set(known)) + sorted(set(sizes) - set(SIZES))
+    if bad:
+        ap.error(f"unknown {', '.join(bad)}; systems: {', '.join(known)}; sizes:"
+                 f" {', '.join(SIZES)}")
+    return systems, sizes
+
+
+def new_result(script: str, argv: list[str] | None) -> dict[str, Any]:
+    """A benchmark's result before its rows: the machine, the load, the command, flwr's
+    version."""
+    return {"machine": machine(), "loadavg_start": list(os.getloadavg()),
+            "command": " ".join([f"python {script}", *(sys.argv[1:] if argv is None else argv)]),
+            "flwr": _flwr_version(), "rows": []}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark; returns ``{"machine", "loadavg_start", "rows": [...], ...}``."""
+    ap = arm_parser(__doc__, "2,8", 10, SYSTEMS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.role:
         {"grpc-server": _grpc_server, "grpc-client": _grpc_client}[args.role](args)
         return {}
     exit_on_sigterm()
-    systems = [s for s in args.systems.split(",") if s]
-    sizes = [s for s in args.sizes.split(",") if s]
-    bad = sorted(set(systems) - set(SYSTEMS)) + sorted(set(sizes) - set(SIZES))
-    if bad:
-        ap.error(f"unknown {', '.join(bad)}; systems: {', '.join(SYSTEMS)}; sizes:"
-                 f" {', '.join(SIZES)}")
-    result: dict[str, Any] = {
-        "machine": machine(), "loadavg_start": list(os.getloadavg()),
-        "command": " ".join(["python bench/flower_app.py", *(sys.argv[1:] if argv is None
-                                                             else argv)]),
-        "flwr": _flwr_version(), "rows": []}
+    systems, sizes = chosen(ap, args, SYSTEMS)
+    result = new_result("bench/flower_app.py", argv)
     print(f"# {result['machine']}; flwr {result['flwr']}", flush=True)
     print(f"{'size':<5}{'N':>4}  {'system':<13}{'rounds':>7}{'median s':>10}{'min s':>9}"
           f"{'x kcfed':>9}", flush=True)
-    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="kcfed-flowerapp-"))
-    try:
-        turn = 0
-        for size in sizes:
-            hidden = SIZES[size]
-            for n in (int(x) for x in args.clients.split(",")):
-                order = systems[turn % len(systems):] + systems[:turn % len(systems)]
-                turn += 1
-                rows = [_arm(system, size, n, hidden, args, root) for system in order]
-                rows.sort(key=lambda r: systems.index(r["system"]))
-                _ratios(rows)
-                for r in rows:
-                    r["final_rel_err"] = final_rel_err(r, hidden)
-                for r in rows:
-                    print(_line(r), flush=True)
-                result["rows"] += rows
-                save_json(result, args.json)
-    finally:
-        if not args.keep:
-            shutil.rmtree(root, ignore_errors=True)
+    with work_root(args.keep, "kcfed-flowerapp-") as root:
+        for size, hidden, n, order in groups(sizes, args.clients, systems):
+            rows = [_arm(system, size, n, hidden, args, root) for system in order]
+            for r in rows:
+                r["final_rel_err"] = final_rel_err(r, hidden)
+            end_group(result, rows, systems, _ratios, _line, args.json)
     return save_json(result, args.json)
 
 
+def groups(sizes: Sequence[str], clients: str, systems: Sequence[str]
+           ) -> Iterator[tuple[str, int, int, list[str]]]:
+    """Each model size (its name and fc1 width) and N of a benchmark, with its arms in an
+    order that rotates from one to the next."""
+    turn = 0
+    for size in sizes:
+        for n in (int(x) for x in clients.split(",")):
+            k = turn % len(systems)
+            yield size, SIZES[size], n, [*systems[k:], *systems[:k]]
+            turn += 1
+
+
+@contextmanager
+def work_root(keep: str | None, prefix: str) -> Iterator[Path]:
+    """The arms' folder: ``keep``, or a temporary one removed afterwards."""
+    root = Path(keep) if keep else Path(tempfile.mkdtemp(prefix=prefix))
+    try:
+        yield root
+    finally:
+        if not keep:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+def end_group(result: dict[str, Any], rows: list[dict[str, Any]], systems: Sequence[str],
+              ratios: Callable[[list[dict[str, Any]]], None],
+              line: Callable[[dict[str, Any]], str], path: str | None) -> None:
+    """One group's rows in the order of ``systems``, with their ``ratios``, printed (``line``),
+    added to ``result`` and saved to ``path``."""
+    rows.sort(key=lambda r: list(systems).index(r["system"]))
+    ratios(rows)
+    for r in rows:
+        print(line(r), flush=True)
+    result["rows"] += rows
+    save_json(result, path)
+
+
+Runner = Callable[[str, int, int, int, Path], list[dict[str, Any]]]
+"""An arm's runner: ``(system, n, hidden, total rounds, work folder)`` to its round records."""
+
+
 def _arm(system: str, size: str, n: int, hidden: int, args: argparse.Namespace,
-         root: Path) -> dict[str, Any]:
+         root: Path, run: Runner | None = None) -> dict[str, Any]:
+    """One arm's row (``run``: :func:`_run` by default); its failure is the row's ``failed``."""
     timed = args.deploy_rounds if system == "flwr-deploy" and args.deploy_rounds else args.rounds
     total = timed + 2  # a warm-up round, then `timed` periods between completions
     work = root / f"{size}-{n}-{system}"
@@ -496,7 +555,7 @@ def _arm(system: str, size: str, n: int, hidden: int, args: argparse.Namespace,
     row: dict[str, Any] = {"size": size, "mbytes": _model_mb(hidden), "clients": n,
                            "system": system}
     try:
-        recs = _run(system, n, hidden, total, work)
+        recs = (run or _run)(system, n, hidden, total, work)
         require_rounds(recs, n, trains=False, expected=total)
         ps = periods([r["time"] for r in recs])
         row.update(periods=[round(p, 5) for p in ps], median_s=median(ps), min_s=min(ps),
