@@ -18,6 +18,7 @@ from pathlib import Path
 import psutil
 import pytest
 
+from kcfed.cli.common import Interrupted
 from kcfed.launch import Federation, Proc
 
 pytestmark = pytest.mark.slow
@@ -52,6 +53,57 @@ def _stop(proc: Proc, sig: int, code: int, line: str) -> None:
     assert proc.wait(timeout=60) == code, proc.output()[-2000:]
     said = [x for x in proc.output()[before:].splitlines() if x.strip() and not _LOG_LINE.match(x)]
     assert said == [line], proc.output()[-2000:]
+
+
+class _StoppedHere:
+    """A descriptor whose ``__set_name__`` is where the signal lands: Python 3.11 wraps what it
+    raises in a ``RuntimeError`` (the exception seen when SIGTERM hit a lazy import)."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        raise Interrupted(signal.SIGTERM)
+
+
+@pytest.mark.parametrize("guarded", [False, True])
+def test_a_signal_inside_an_import_hook_is_still_a_stop(capsys: pytest.CaptureFixture[str],
+                                                        monkeypatch: pytest.MonkeyPatch,
+                                                        guarded: bool) -> None:
+    import contextlib
+
+    import typer
+
+    from kcfed.cli.common import run_app, user_errors
+
+    app = typer.Typer()
+
+    @app.command()
+    def main() -> None:
+        with user_errors() if guarded else contextlib.nullcontext():
+            type("Lazy", (), {"field": _StoppedHere()})  # a class body, as an import runs it
+
+    monkeypatch.setattr("sys.argv", ["kcfed-test"])
+    with pytest.raises(SystemExit) as stopped:
+        run_app(app, "kcfed-test")
+    assert stopped.value.code == 143
+    assert capsys.readouterr().err.strip() == "interrupted by SIGTERM"
+
+
+def test_an_error_without_a_signal_in_its_chain_is_not_taken_for_one() -> None:
+    from kcfed.cli.common import signal_in_chain
+
+    try:
+        try:
+            raise ValueError("inner")
+        except ValueError as e:
+            raise RuntimeError("outer") from e
+    except RuntimeError as exc:
+        assert signal_in_chain(exc) is None
+    try:
+        try:
+            raise Interrupted(signal.SIGINT)
+        except Interrupted:
+            raise RuntimeError("while stopping") from None  # suppressed context: still there
+    except RuntimeError as exc:
+        assert isinstance(signal_in_chain(exc), Interrupted)
 
 
 @pytest.mark.parametrize(("sig", "code", "line"), SIGNALS)

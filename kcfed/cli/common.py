@@ -31,6 +31,7 @@ __all__ = [
     "parse_value",
     "run_app",
     "setup_logging",
+    "signal_in_chain",
     "terminate_as_interrupt",
     "user_errors",
 ]
@@ -127,7 +128,26 @@ def run_app(app: typer.Typer, prog: str) -> None:
         message = " ".join(message.split())
         typer.echo(f"error: {message} (see '{prog} --help')", err=True)
         sys.exit(int(getattr(exc, "exit_code", 2)))
+    except Exception as exc:
+        stop = signal_in_chain(exc)
+        if stop is None:
+            raise
+        sys.exit(_interrupted(stop))
     sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def signal_in_chain(exc: BaseException) -> KeyboardInterrupt | None:
+    """The stop by signal that ``exc`` wraps, if any: a signal handler's :class:`Interrupted`
+    raised while Python runs a hook that wraps errors (a class's ``__set_name__`` during an
+    import turns it into a ``RuntimeError``) is that error's ``__cause__``, and still a stop."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
 
 
 class Interrupted(KeyboardInterrupt):
@@ -182,3 +202,8 @@ def user_errors() -> Iterator[None]:
         fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1)
     except KeyboardInterrupt as exc:
         raise typer.Exit(_interrupted(exc)) from None
+    except Exception as exc:
+        stop = signal_in_chain(exc)
+        if stop is None:
+            raise
+        raise typer.Exit(_interrupted(stop)) from None
