@@ -180,8 +180,9 @@ def test_kcfed_arms_time_two_rounds(tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.skipif(DEPLOY_PROBLEM is not None,
                     reason=f"Flower's CLI is missing: {DEPLOY_PROBLEM}")
-def test_flower_deployment_arms_time_two_rounds(tmp_path: Path) -> None:
-    _run(tmp_path, ["kcfed-plain", "flwr-plain", "flwr-secaggplus"])
+def test_flower_deployment_secaggplus_arm_times_two_rounds(tmp_path: Path) -> None:
+    # Flower's plain deployment arm is bench/flower_app.py's, tested in test_bench_flower.py
+    _run(tmp_path, ["kcfed-plain", "flwr-secaggplus"])
 
 
 @pytest.mark.slow
