@@ -82,7 +82,7 @@ def test_a_signal_inside_an_import_hook_is_still_a_stop(capsys: pytest.CaptureFi
 
     monkeypatch.setattr("sys.argv", ["kcfed-test"])
     with pytest.raises(SystemExit) as stopped:
-        run_app(app, "kcfed-test")
+        run_app(app, "kcfed-test", hard_stop=False)
     assert stopped.value.code == 143
     assert capsys.readouterr().err.strip() == "interrupted by SIGTERM"
 

@@ -4,15 +4,18 @@ Stopping: :func:`terminate_as_interrupt` makes SIGTERM and SIGINT raise :class:`
 ``KeyboardInterrupt`` that knows its signal) in the main thread, so ``finally`` blocks close the
 zenoh session; :func:`user_errors` and :func:`run_app` turn it into one line on stderr
 (``interrupted by SIGTERM``) and the shell's exit code for that signal: 128 + its number, 143
-for SIGTERM and 130 for SIGINT (Ctrl-C).
+for SIGTERM and 130 for SIGINT (Ctrl-C). A command stopped so ends with ``os._exit`` once its
+``finally`` blocks, atexit handlers and logs are done (:func:`_exit_stopped`).
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import importlib
 import json
 import logging
+import os
 import signal
 import sys
 from collections.abc import Iterator, Sequence
@@ -113,15 +116,41 @@ def plain_help() -> None:
         typer_core.HAS_RICH = False  # type: ignore[attr-defined]
 
 
-def run_app(app: typer.Typer, prog: str) -> None:
-    """Run a typer app; usage errors (bad flags, bad values) become one line on stderr."""
+class _Stopped(typer.Exit):
+    """The exit of a command stopped by a signal (:func:`user_errors` has said so)."""
+
+
+def _exit_stopped(code: int, hard: bool) -> NoReturn:
+    """End a process stopped by a signal. ``hard``: run the atexit handlers, flush the logs and
+    the standard streams, then ``os._exit(code)``. Interpreter finalization would kill the
+    threads zenoh's runtime may still call Python from, and on Python 3.11 a thread killed in
+    Rust code aborts the process ("FATAL: exception not rethrown", SIGABRT) instead of letting it
+    exit with 128 + the signal."""
+    if not hard:
+        sys.exit(code)
+    with contextlib.suppress(Exception):
+        atexit._run_exitfuncs()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
+
+
+def run_app(app: typer.Typer, prog: str, *, hard_stop: bool = True) -> None:
+    """Run a typer app; usage errors (bad flags, bad values) become one line on stderr.
+
+    ``hard_stop=False`` keeps a stop by signal a plain ``SystemExit`` (for calling this in a
+    process that goes on, as tests do)."""
     plain_help()
     try:
         rv = app(standalone_mode=False, prog_name=prog)
+    except _Stopped as exc:
+        _exit_stopped(int(exc.exit_code), hard_stop)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt) as exc:
-        sys.exit(_interrupted(exc))
+        _exit_stopped(_interrupted(exc), hard_stop)
     except _USAGE_ERRORS as exc:  # bad flags and values (typer's or click's own exceptions)
         fmt = getattr(exc, "format_message", None)
         message = fmt() if callable(fmt) else str(exc)
@@ -132,7 +161,7 @@ def run_app(app: typer.Typer, prog: str) -> None:
         stop = signal_in_chain(exc)
         if stop is None:
             raise
-        sys.exit(_interrupted(stop))
+        _exit_stopped(_interrupted(stop), hard_stop)
     sys.exit(rv if isinstance(rv, int) else 0)
 
 
@@ -201,9 +230,9 @@ def user_errors() -> Iterator[None]:
     except KcfedError as exc:
         fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__, 1)
     except KeyboardInterrupt as exc:
-        raise typer.Exit(_interrupted(exc)) from None
+        raise _Stopped(_interrupted(exc)) from None
     except Exception as exc:
         stop = signal_in_chain(exc)
         if stop is None:
             raise
-        raise typer.Exit(_interrupted(stop)) from None
+        raise _Stopped(_interrupted(stop)) from None
