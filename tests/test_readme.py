@@ -447,11 +447,21 @@ def _federation_blocks() -> list[Block]:
     return [b for b in shell_blocks(readme_blocks()) if "federation" in b.tags]
 
 
+#: ``python script.py args`` as run from the README, with kcfed's log lines (INFO) on stderr so a
+#: failure shows what each process was doing; the script runs as ``__main__`` with its argv.
+_RUN_SCRIPT_WITH_LOGS = (
+    "import logging, runpy, sys; logging.basicConfig(level=logging.INFO,"
+    " format='%(asctime)s %(name)s %(levelname)s %(message)s');"
+    " sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
+)
+
+
 def test_there_is_a_federation_block_to_run() -> None:
     assert _federation_blocks(), "README.md has no ```bash federation block"
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 @pytest.mark.parametrize("line", [b.line for b in _federation_blocks()])
 def test_federation_blocks_run_for_real(line: int, fed: Federation) -> None:
     blocks = readme_blocks()
@@ -481,14 +491,17 @@ def test_federation_blocks_run_for_real(line: int, fed: Federation) -> None:
                     *args]
         else:
             assert prog in PYTHON, f"{block.name}: cannot run {prog} in a federation block"
-            argv = args
+            argv = ["-c", _RUN_SCRIPT_WITH_LOGS, *args]
         procs.append((shlex.join(cmd.argv), fed.spawn(f"cmd{i}", argv)))
-    deadline = time.monotonic() + 600
+    deadline = time.monotonic() + 540  # inside the test's own timeout, so the logs are shown
     while any(p.alive() for _, p in procs):  # the first failure fails at once (fed stops the rest)
         for text, p in procs:
             rc = p.popen.poll()
             assert rc in (None, 0), f"{block.name}: {text} exited {rc}:\n{p.output()[-3000:]}"
-        assert time.monotonic() < deadline, f"{block.name}: still running after 600 s"
+        if time.monotonic() > deadline:
+            logs = "\n".join(f"--- {text} ({'running' if p.alive() else p.popen.returncode})\n"
+                             f"{p.output()[-4000:]}" for text, p in procs)
+            pytest.fail(f"{block.name}: still running after 540 s\n{logs}")
         time.sleep(0.2)
     for text, p in procs:
         assert p.popen.returncode == 0, f"{block.name}: {text} exited {p.popen.returncode}"
