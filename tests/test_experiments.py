@@ -104,6 +104,21 @@ def test_fig5_quick(tmp_path: Path, cache: Path) -> None:
         assert all(v is None or unit(v) for v in res["cluster_test_accuracy"][c])
 
 
+def test_fig5_quick_on_task_channels_from_wrist_sensors(tmp_path: Path, cache: Path) -> None:
+    """``channels=task`` and ``wrench=wrist`` reach the factory folders and the JSON, and the
+    federations train on the task layout (a joint-layout server would refuse these clients)."""
+    doc = run("fig5", tmp_path, cache, "--set", "channels=task", "--set", "wrench=wrist")
+    assert doc["size"]["channels"] == "task" and doc["size"]["wrench"] == "wrist"
+    manifests = list((tmp_path / "data").glob("*/*/kcfed-data.json"))
+    assert manifests
+    for m in manifests:
+        meta = json.loads(m.read_text())["meta"]
+        assert meta["channels"] == "task" and meta["station"]["wrench"] == "wrist"
+    res = doc["results"]
+    assert len(res["clients"]) == len(doc["size"]["tasks"]) * doc["size"]["copies"]
+    assert curve_ok(res["fedavg_mean_test_accuracy"], doc["size"]["rounds"])
+
+
 def test_kam_quick(tmp_path: Path, cache: Path) -> None:
     doc = run("kam", tmp_path, cache)
     res, size = doc["results"], doc["size"]

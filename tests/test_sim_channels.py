@@ -5,6 +5,7 @@ channel set."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from collections.abc import Iterator
@@ -228,3 +229,101 @@ def test_a_federation_of_one_set_refuses_a_client_of_the_other(
     assert {e.client_id for e in errors} == {"joint"}
     assert "channel 1 is 'q1', the federation's is 'x'" in errors[0].message
     assert eng.rejections[LAYOUT_MISMATCH] == 1
+
+
+# -- a wrist force/torque sensor ------------------------------------------------------------------
+WRIST = Station(wrench="wrist")  # noise-free, no bias
+
+
+@pytest.mark.parametrize("mount", ["floor", "ceiling"])
+def test_a_wrist_sensor_reads_the_contact_not_the_weight(sim: Simulator, mount: str) -> None:
+    """The sensor holds the part: in the hold its reading less the payload is the part's mass
+    spread only, the press is along the tool axis, an empty gripper reads the part's weight,
+    and it sees the contact the joint-torque estimate sees."""
+    st = dataclasses.replace(WRIST, mount=mount, tool_mass=0.6)
+    run = _run(sim, "P2", "normal", st, "task", QUIET, run=0)
+    est = _run(sim, "P2", "normal", dataclasses.replace(st, wrench="estimate"), "task", QUIET,
+               run=0)
+    np.testing.assert_allclose(run[:, :6], est[:, :6])  # the pose does not come from the sensor
+    hold = slice(0, 20)
+    weight = get_task("P2").mass * 9.81
+    assert np.abs(run[hold, 6:9]).max() < 0.3 * weight and np.abs(run[hold, 9:]).max() < 0.05
+    f = run[:, 6:9]
+    peak = int(np.argmax(np.linalg.norm(f, axis=1)))
+    assert f[peak, 2] > 50.0 and f[peak, 2] > 3.0 * np.hypot(f[peak, 0], f[peak, 1])
+    assert 0.9 < f[peak, 2] / est[:, 8].max() < 1.1  # measured: within 0.1 %
+    empty = _run(sim, "P2", "missing", st, "task", QUIET)
+    np.testing.assert_allclose(empty[:, 8], weight, rtol=1e-3)
+    np.testing.assert_allclose(empty[:, [6, 7, 9, 10, 11]], 0.0, atol=1e-3)
+
+
+def test_a_wrist_sensor_does_not_read_the_joint_torques(sim: Simulator) -> None:
+    """A motor-current cell's gain, offset and friction go into its joint-torque estimate but
+    not into a wrist sensor's reading."""
+    current = dict(sensor="current", torque_gain=(1.05,) * 6, torque_offset=(0.5,) * 6,
+                   friction=(1.0,) * 6)
+    a = _run(sim, "P2", "normal", WRIST, "task", QUIET)
+    b = _run(sim, "P2", "normal", dataclasses.replace(WRIST, **current), "task", QUIET)
+    np.testing.assert_array_equal(a[:, 6:], b[:, 6:])
+
+
+def test_the_wrist_sensor_noise_and_bias(sim: Simulator) -> None:
+    """An empty gripper reads the payload, the sensor's bias and its noise: σ on the forces,
+    σ × the lever on the moments."""
+    from kcfed.sim.params import WRIST_MOMENT_LEVER
+
+    bias = (0.4, -0.3, 0.2, 0.01, -0.02, 0.005)
+    st = dataclasses.replace(WRIST, wrist_noise=1.5, wrist_bias=bias)
+    run = _run(sim, "P2", "missing", st, "task", QUIET).astype(np.float64)
+    quiet = _run(sim, "P2", "missing", WRIST, "task", QUIET).astype(np.float64)
+    err = run[:, 6:] - quiet[:, 6:]
+    sigma = 1.5 * np.array([1.0] * 3 + [WRIST_MOMENT_LEVER] * 3)
+    n = len(err)
+    assert n > 200
+    assert np.all(np.abs(err.mean(0) - bias) < 5.0 * sigma / np.sqrt(n))
+    assert np.all(np.abs(err.std(0) / sigma - 1.0) < 0.25)
+
+
+def test_a_wrist_station_is_drawn_beside_the_rest() -> None:
+    """``wrench="wrist"`` adds the sensor's draws and changes nothing else of the station; a
+    station without one keeps the fields it had before the sensor existed (its digest)."""
+    from kcfed.sim.params import draw_station, station_for
+
+    for copy in range(6):
+        est, wrist = draw_station(0, "G2", copy), draw_station(0, "G2", copy, "wrist")
+        assert dataclasses.replace(wrist, wrench="estimate", wrist_noise=0.0,
+                                   wrist_bias=(0.0,) * 6) == est
+        assert 0.06 <= wrist.wrist_noise <= 3.5 and max(map(abs, wrist.wrist_bias)) < 2.0
+        assert "wrench" not in est.to_dict() and wrist.to_dict()["wrench"] == "wrist"
+        assert Station.from_dict(wrist.to_dict()) == wrist
+        assert Station.from_dict(est.to_dict()) == est
+    assert station_for("same", 0, "P2", 3) == Station()
+    same = station_for("same", 0, "P2", 3, "wrist")
+    assert same.wrench == "wrist" and same.wrist_noise > 0 and not any(same.wrist_bias)
+    with pytest.raises(ValueError, match="wrench must be one of estimate, wrist"):
+        Station(wrench="ati")
+    with pytest.raises(ValueError, match="wrench must be one of"):
+        station_for("distinct", 0, "P2", 0, "ati")
+
+
+def test_a_wrist_sensor_goes_with_the_task_channels(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from kcfed.sim.cli import app
+
+    kw = dict(runs=3, train_runs=1, test_runs=1, test_pool=1, seed=0)
+    with pytest.raises(ValueError, match="use it with channels 'task'"):
+        generate(tmp_path / "j", ["P2"], wrench="wrist", **kw)  # type: ignore[arg-type]
+    res = CliRunner().invoke(app, ["generate", "--out", str(tmp_path / "c"), "--tasks", "P2",
+                                   "--runs", "3", "--wrench", "wrist"])
+    assert res.exit_code == 2 and "use it with channels 'task'" in res.output
+    (folder,) = generate(tmp_path / "w", ["P2"], channels="task", wrench="wrist",
+                         stations="distinct", **kw)  # type: ignore[arg-type]
+    station = read_manifest(folder).meta["station"]
+    assert station["wrench"] == "wrist" and station["wrist_noise"] > 0
+    (other,) = generate(tmp_path / "w2", ["P2"], channels="task", stations="distinct",
+                        **kw)  # type: ignore[arg-type]
+    assert "wrench" not in read_manifest(other).meta["station"]
+    run = "train/normal/" + next((folder / "train" / "normal").iterdir()).name
+    assert not np.array_equal(read_run(folder / run, TASK_CHANNELS),
+                              read_run(other / run, TASK_CHANNELS))

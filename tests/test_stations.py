@@ -202,6 +202,7 @@ def test_experiments_carry_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
     for name in EXPERIMENTS:
         for preset in sizes(name).values():
             assert preset["stations"] == "distinct", name
+            assert preset["channels"] == "joint" and preset["wrench"] == "estimate", name
     seen: dict[str, Any] = {}
 
     def fake(out: Path, tasks: list[str], **kw: Any) -> list[Path]:
@@ -212,6 +213,10 @@ def test_experiments_carry_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
     size = {**sizes("fig5")["quick"], "stations": "same"}
     factories(Context("fig5", tmp_path, size), "x", ["P1"])
     assert seen["stations"] == "same"
+    assert seen["channels"] == "joint" and seen["wrench"] == "estimate"
+    size = {**size, "channels": "task", "wrench": "wrist"}
+    factories(Context("fig5", tmp_path, size), "y", ["P1"])
+    assert seen["channels"] == "task" and seen["wrench"] == "wrist"
 
 
 def test_the_demo_takes_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
@@ -228,13 +233,17 @@ def test_the_demo_takes_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
         pass
 
     def fake_generate(*args: object, **kw: object) -> list[Path]:
-        seen.append(str(kw["stations"]))
+        seen.append(f"{kw['stations']} {kw['channels']} {kw['wrench']}")
         raise _StopError
 
     monkeypatch.setattr(gen, "generate", fake_generate)
     for mode in ("distinct", "same"):
         with pytest.raises(_StopError):
             run_demo(tmp_path / mode, stations=mode)
-    assert seen == ["distinct", "same"]
+    with pytest.raises(_StopError):
+        run_demo(tmp_path / "task", stations="distinct", channels="task", wrench="wrist")
+    assert seen == ["distinct joint estimate", "same joint estimate", "distinct task wrist"]
     res = CliRunner().invoke(app, ["demo", "--stations", "mixed", "--out", str(tmp_path)])
     assert res.exit_code != 0 and "--stations" in res.output
+    res = CliRunner().invoke(app, ["demo", "--wrench", "wrist", "--out", str(tmp_path)])
+    assert res.exit_code != 0 and "use it with channels 'task'" in res.output

@@ -11,7 +11,11 @@ Every experiment's simulated runs share one cache (``ctx.cache``, default
 ``<out>/sim-cache``): a factory set is written to ``<out>/data/<set>/`` with its ``.cache`` a
 link to the shared one, so the same runs are simulated once per (knobs, seed, station), whatever
 the split. The size's ``stations`` (``distinct`` by default) gives every factory folder its own
-assembly cell (``docs/simulator.md``, Stations) or, with ``same``, the reference cell to all.
+assembly cell (``docs/simulator.md``, Stations) or, with ``same``, the reference cell to all;
+its ``channels`` (``joint`` by default, or ``task``) the channel set the runs record, and its
+``wrench`` (``estimate`` by default, or ``wrist``) how the task set's wrench is measured. With
+``channels: task`` every federation's server trains on the task layout (``--data-layout
+kcfed-task``).
 """
 
 from __future__ import annotations
@@ -103,7 +107,8 @@ def factories(
     """Factory folders ``<out>/data/<name>/<task>-<letter>``, task → its copies' folders.
 
     ``runs``, ``test_pool``, ``train_runs``, ``test_runs`` come from the size unless given, and
-    ``stations`` (``distinct``: every folder its own assembly cell; ``same``: one cell for all).
+    ``stations`` (``distinct``: every folder its own assembly cell; ``same``: one cell for all),
+    ``channels`` and ``wrench`` (see the module docstring).
     """
     root = ctx.out / "data" / name
     root.mkdir(parents=True, exist_ok=True)
@@ -120,6 +125,7 @@ def factories(
         train_runs=train_runs or ctx["train_runs"], test_runs=test_runs or ctx["test_runs"],
         test_pool=ctx["test_pool"], seed=ctx.seed, workers=ctx.workers,
         stations=ctx.size.get("stations", "distinct"),
+        channels=ctx.size.get("channels", "joint"), wrench=ctx.size.get("wrench", "estimate"),
     )  # fmt: skip
     by_task: dict[str, list[Path]] = {}
     for f in folders:
@@ -162,6 +168,8 @@ def federate(
     from kcfed.launch import run_federation
 
     seed = ctx.seed if seed is None else seed
+    if ctx.size.get("channels", "joint") == "task" and "--data-layout" not in server_args:
+        server_args = [*server_args, "--data-layout", "kcfed-task"]
     client_args = [
         "--augment", str(ctx["augment"]), "--seed", str(seed),
         "--local-epochs", str(ctx.size.get("local_epochs", 1)),

@@ -19,7 +19,7 @@ from typing import Any
 
 from kcfed.experiments.common import Context, Report, write_json
 
-__all__ = ["EXPERIMENTS", "run_experiment", "sizes"]
+__all__ = ["DATA_KNOBS", "EXPERIMENTS", "run_experiment", "sizes"]
 
 #: name → (module, one-line description)
 EXPERIMENTS: dict[str, tuple[str, str]] = {
@@ -35,11 +35,18 @@ EXPERIMENTS: dict[str, tuple[str, str]] = {
 }
 
 
+#: size knobs every experiment has, for the simulated factories it trains on: the channel set
+#: their runs record and how the task set's wrench is measured (``docs/simulator.md``).
+DATA_KNOBS: dict[str, Any] = {"channels": "joint", "wrench": "estimate"}
+
+
 def sizes(name: str) -> dict[str, dict[str, Any]]:
-    """The ``quick`` and ``default`` size presets of experiment ``name``."""
+    """The ``quick`` and ``default`` size presets of experiment ``name`` (with
+    :data:`DATA_KNOBS` where the experiment does not set them)."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose from {', '.join(EXPERIMENTS)}")
-    return importlib.import_module(EXPERIMENTS[name][0]).SIZES
+    presets = importlib.import_module(EXPERIMENTS[name][0]).SIZES
+    return {which: {**DATA_KNOBS, **knobs} for which, knobs in presets.items()}
 
 
 def run_experiment(

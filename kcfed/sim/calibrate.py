@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from kcfed.sim.generate import RunStore, cache_root, simulate_runs
-from kcfed.sim.params import CHANNEL_SETS, STATION_MODES, SimParams, station_for
+from kcfed.sim.params import CHANNEL_SETS, STATION_MODES, SimParams, check_wrench, station_for
 from kcfed.sim.tasks import STATES, get_task
 
 __all__ = ["CalibrationConfig", "format_report", "run_calibration"]
@@ -70,8 +70,11 @@ class CalibrationConfig:
     stations: str = "same"
     #: the channel set the runs record: ``joint`` or ``task`` (see the module docstring).
     channels: str = "joint"
+    #: how the task channels' wrench is obtained: ``estimate`` or ``wrist``.
+    wrench: str = "estimate"
 
     def __post_init__(self) -> None:
+        check_wrench(self.wrench, self.channels)
         if self.channels not in CHANNEL_SETS:
             raise ValueError(f"channels must be one of {', '.join(CHANNEL_SETS)}, "
                              f"got {self.channels!r}")
@@ -154,7 +157,7 @@ def run_calibration(
         get_task(t)
     root = (cache_root(cache, params, config.seed, config.channels) if cache is not None
             else None)
-    at = {t: station_for(config.stations, config.seed, t, 0) for t in tasks}
+    at = {t: station_for(config.stations, config.seed, t, 0, config.wrench) for t in tasks}
     store = simulate_runs(tasks, config.runs, params, config.seed, workers=workers, cache=root,
                           stations=at, channels=config.channels)
 

@@ -43,6 +43,22 @@ ChannelsOpt = Annotated[str, typer.Option(
     " tool frame fx,fy,fz,mx,my,mz (docs/simulator.md#channels).")]
 
 
+WrenchOpt = Annotated[str, typer.Option(
+    help="--channels task: estimate: the wrench estimated from the joint torques through the"
+    " arm's model; wrist: measured by a six-axis force/torque sensor between flange and tool at"
+    " every station, each with its own noise and bias (docs/simulator.md#wrist-sensor).")]
+
+
+def _wrench(wrench: str, channels: str) -> str:
+    from kcfed.sim.params import check_wrench
+
+    try:
+        check_wrench(wrench, channels)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--wrench") from exc
+    return wrench
+
+
 def _channels(name: str) -> str:
     from kcfed.sim.params import CHANNEL_SETS
 
@@ -120,6 +136,7 @@ def generate(
     param: ParamOpt = None,
     stations: StationsOpt = "distinct",
     channels: ChannelsOpt = "joint",
+    wrench: WrenchOpt = "estimate",
     cache: Annotated[bool, typer.Option(
         "--cache/--no-cache", help="Read and write the simulated-run cache (<out>/.cache/).")]
     = True,
@@ -135,6 +152,7 @@ def generate(
     names = _tasks(tasks)
     mode = _stations(stations)
     chans = _channels(channels)
+    wrench = _wrench(wrench, chans)
     if fmt not in ("npz", "csv", "rosbag"):
         raise typer.BadParameter("must be npz, csv or rosbag", param_hint="--format")
     if bag_storage not in ("mcap", "sqlite3"):
@@ -148,7 +166,7 @@ def generate(
                 fmt=fmt,  # type: ignore[arg-type]
                 workers=workers, use_cache=cache, bag_rate_hz=bag_rate,
                 bag_storage=bag_storage,  # type: ignore[arg-type]
-                stations=mode, channels=chans,
+                stations=mode, channels=chans, wrench=wrench,
                 progress=lambda done, total: bar.update(job, completed=done, total=total))
         except (ValueError, FileExistsError, KcfedError) as exc:
             typer.echo(f"error: {exc}", err=True)
@@ -161,7 +179,7 @@ def generate(
 
         run_cache = cache_root(out, params, seed, chans) if cache else None
         for name in names:
-            at = {name: station_for(mode, seed, name, 0)}
+            at = {name: station_for(mode, seed, name, 0, wrench)}
             store = simulate_runs([name], 1, params, seed, cache=run_cache, stations=at,
                                   channels=chans)
             png = plot_states({s: v[0] for (_, s), v in store.items()}, Path(out) / f"{name}.png",
@@ -181,6 +199,7 @@ def show(
     copy: Annotated[int, typer.Option(min=0, max=25, help="--stations distinct: whose station"
                                       " (factory copy 0 = <task>-a).")] = 0,
     channels: ChannelsOpt = "joint",
+    wrench: WrenchOpt = "estimate",
 ) -> None:
     """Draw one run of each state of a task (12 channels and the 36×36 images) to a PNG."""
     from kcfed.sim.generate import factory_name
@@ -194,8 +213,8 @@ def show(
     if len(names) != 1:
         raise typer.BadParameter("name one task", param_hint="--task")
     t = get_task(names[0])
-    st = station_for(_stations(stations), seed, t.name, copy)
     chans = _channels(channels)
+    st = station_for(_stations(stations), seed, t.name, copy, _wrench(wrench, chans))
     with Simulator() as sim:
         runs = {s: sim.run(t, s, params, run_seed(seed, t.name, s, run), st, chans)
                 for s in STATES}
@@ -223,6 +242,7 @@ def calibrate(
     param: ParamOpt = None,
     stations: StationsOpt = "distinct",
     channels: ChannelsOpt = "joint",
+    wrench: WrenchOpt = "estimate",
 ) -> None:
     """Train the paper's CNN on 5 vs 15 vs 25 runs per state, and across tasks; print a table."""
     from kcfed.sim.calibrate import CalibrationConfig, format_report, run_calibration
@@ -237,7 +257,8 @@ def calibrate(
         sizes=(5, 15, 25) if full else tuple(size_list),
         splits=3 if full else splits, epochs=epochs, cross=cross,
         cross_tasks=tuple(_tasks("all")) if full else ("P1", "P2", "G1", "G2", "R1"),
-        seed=seed, stations=_stations(stations), channels=_channels(channels))
+        seed=seed, stations=_stations(stations), channels=_channels(channels),
+        wrench=_wrench(wrench, channels))
     with _progress_bar() as bar:
         job = bar.add_task("calibrating", total=None)
         report = run_calibration(

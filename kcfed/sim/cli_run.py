@@ -61,16 +61,28 @@ def demo(
     stations: Annotated[str, typer.Option(
         help="same: every factory the reference cell; distinct: each its own cell (workpiece"
         " place, arm mounting, tool, torque sensing; docs/simulator.md#stations).")] = "same",
+    channels: Annotated[str, typer.Option(
+        help="joint (the paper's joint positions and torques) or task (the TCP pose and the"
+        " wrench at it; docs/simulator.md#channels).")] = "joint",
+    wrench: Annotated[str, typer.Option(
+        help="--channels task: estimate (from the joint torques) or wrist (a force/torque"
+        " sensor at every station; docs/simulator.md#wrist-sensor).")] = "estimate",
 ) -> None:
     """The whole federation in one command: simulate, train base models, federate, report."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from kcfed.cli.common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
     from kcfed.sim.demo import run_demo
-    from kcfed.sim.params import STATION_MODES
+    from kcfed.sim.params import CHANNEL_SETS, STATION_MODES, check_wrench
 
     if stations not in STATION_MODES:
         raise typer.BadParameter(f"must be {' or '.join(STATION_MODES)}", param_hint="--stations")
+    if channels not in CHANNEL_SETS:
+        raise typer.BadParameter(f"must be {' or '.join(CHANNEL_SETS)}", param_hint="--channels")
+    try:
+        check_wrench(wrench, channels)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--wrench") from exc
     setup_logging("WARNING")
     terminate_as_interrupt()
     args = parse_pairs(strategy_arg, "--strategy-arg")
@@ -96,7 +108,8 @@ def demo(
 
     with user_errors(), bars:
         res = run_demo(out, strategy=strategy, strategy_args=args or None, workers=workers,
-                       seed=seed, stations=stations, progress=progress, on_round=on_round, **kw)
+                       seed=seed, stations=stations, channels=channels, wrench=wrench,
+                       progress=progress, on_round=on_round, **kw)
     if res.cleared:
         typer.echo(f"started afresh: removed the kept models an earlier demo run left for"
                    f" {', '.join(res.cleared)} (image caches kept)")

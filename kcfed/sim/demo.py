@@ -138,6 +138,8 @@ def run_demo(
     workers: int = 2,
     seed: int = 0,
     stations: str = "same",
+    channels: str = "joint",
+    wrench: str = "estimate",
     progress: StepProgress | None = None,
     on_round: Callable[[dict[str, Any]], None] | None = None,
 ) -> DemoResult:
@@ -149,7 +151,8 @@ def run_demo(
     copy's. ``newcomers`` are factory folders from elsewhere (real recordings, or another
     robot's) that join the federation as clients beside the simulated ones, ids their folder
     names. ``stations`` is :func:`~kcfed.sim.generate.generate`'s: ``same`` (every factory the
-    reference cell) or ``distinct`` (each its own).
+    reference cell) or ``distinct`` (each its own), and so are ``channels`` (``joint`` or
+    ``task``; with ``task`` the server trains on the task layout) and ``wrench``.
     """
     from kcfed.sim.generate import factory_name, generate
 
@@ -174,20 +177,22 @@ def run_demo(
         ref_runs = test_pool + train_runs + reference_runs
         for p in generate(fdir, refs, runs=ref_runs, copies=2, test_pool=test_pool,
                           train_runs=(train_runs, reference_runs), test_runs=test_runs,
-                          seed=seed, workers=workers, stations=stations, progress=sim):
+                          seed=seed, workers=workers, stations=stations, channels=channels,
+                          wrench=wrench, progress=sim):
             folders[p.name] = p
     others = [t for t in tasks if t not in refs]
     if others:
         for p in generate(fdir, others, runs=runs, copies=1, train_runs=train_runs,
                           test_pool=test_pool, test_runs=test_runs, seed=seed, workers=workers,
-                          stations=stations, progress=sim):
+                          stations=stations, channels=channels, wrench=wrench,
+                          progress=sim):
             folders[p.name] = p
     clients = [folders[factory_name(t, 0)] for t in tasks] + [Path(f) for f in newcomers]
     cleared = _clear_kept_state(clients)
     if cleared:
         log.info("starting afresh: removed the kept models of an earlier run for %s",
                  ", ".join(cleared))
-    server_args: list[str] = []
+    server_args: list[str] = ["--data-layout", "kcfed-task"] if channels == "task" else []
     if refs:
         registry = out / "registry"
         if registry.exists():  # a fresh registry per demo run: KAM results are per run

@@ -14,8 +14,10 @@ reference is part of a run's cache key (``<task>@<station digest>/`` in the cach
 
 ``channels`` is the channel set the runs record (:data:`~kcfed.sim.params.CHANNEL_SETS`):
 ``joint`` (the paper's joint positions and torques) or ``task`` (the tool's pose in the fixture
-frame and the estimated wrench at it); a folder's manifest names it, and the task set's runs are
-cached in their own folder (``<digest>-task``).
+frame and the wrench at it); a folder's manifest names it, and the task set's runs are cached in
+their own folder (``<digest>-task``). ``wrench`` says how the task set's wrench is obtained
+(:data:`~kcfed.sim.params.WRENCH_SOURCES`): estimated from the joint torques, or measured by a
+wrist force/torque sensor at every station (part of the station, so of its cache key).
 
 Factory folders (``docs/DATA_FORMAT.md``) use the explicit split. Per task, the runs of each state
 are split once, by seed, into a train pool and a test pool (paper section 6.3); factory copy ``k``
@@ -47,6 +49,7 @@ from kcfed.sim.params import (
     STATION_MODES,
     SimParams,
     Station,
+    check_wrench,
     params_digest,
     station_for,
 )
@@ -431,6 +434,7 @@ def generate(
     bag_storage: Literal["mcap", "sqlite3"] = "mcap",
     stations: str = "same",
     channels: str = "joint",
+    wrench: str = "estimate",
 ) -> list[Path]:
     """Simulate (or read from the cache) and write ``copies`` factory folders per task.
 
@@ -441,7 +445,7 @@ def generate(
     (every folder the reference cell, the default here so that callers keep their recordings)
     or ``distinct`` (every folder its own station; only the runs a folder uses are simulated).
     ``channels``: ``joint`` or ``task`` (see the module docstring; a bag of ``/joint_states``
-    carries the joint set only).
+    carries the joint set only). ``wrench``: ``estimate`` or ``wrist`` (task channels only).
     """
     params = params or SimParams()
     if fmt not in ("npz", "csv", "rosbag"):
@@ -449,6 +453,7 @@ def generate(
     if stations not in STATION_MODES:
         raise ValueError(f"stations must be one of {', '.join(STATION_MODES)}, got {stations!r}")
     _check_channels(channels)
+    check_wrench(wrench, channels)
     if fmt == "rosbag" and channels != "joint":
         raise ValueError("a ROS 2 bag of /joint_states records the joint channels only; "
                          "use --format npz or csv for the task channels")
@@ -456,7 +461,7 @@ def generate(
     plans = [p for t in tasks for p in plan_factories(
         t, runs=runs, copies=copies, train_runs=train_runs, test_runs=test_runs,
         test_pool=pool, seed=seed)]
-    at = {(p.task, p.copy): station_for(stations, seed, p.task, p.copy) for p in plans}
+    at = {(p.task, p.copy): station_for(stations, seed, p.task, p.copy, wrench) for p in plans}
     cache = cache_root(out, params, seed, channels) if use_cache else None
     keys = [(p.task, at[(p.task, p.copy)], s, r)
             for p in plans for split in (p.train, p.test) for s in STATES for r in split[s]]

@@ -10,7 +10,8 @@ definition and of the cache key.
 
 :class:`Station` is what differs between real assembly cells beyond the workpiece: where the
 fixture stands in the arm's workspace, how the arm is mounted, the tool's mass and how joint
-torque is measured. A factory folder is one cell: :func:`draw_station` draws its station once,
+torque is measured (and, for the task channels, how the wrench at the tool is measured). A
+factory folder is one cell: :func:`draw_station` draws its station once,
 seeded by ``(seed, task, copy)``; ``Station()`` is the reference cell (floor-mounted arm, the
 family's nominal fixture place, a massless tool, joint-torque sensors).
 """
@@ -35,8 +36,10 @@ __all__ = [
     "SIM_VERSION",
     "SOLVER",
     "STATION_MODES",
+    "WRENCH_SOURCES",
     "SimParams",
     "Station",
+    "check_wrench",
     "draw_station",
     "params_digest",
     "station_for",
@@ -139,6 +142,16 @@ MOUNTS: tuple[str, ...] = ("floor", "wall", "ceiling")
 #: How joint torque is measured: a torque sensor in the joint, or the motor current times a
 #: torque constant (what most industrial arms report).
 SENSORS: tuple[str, ...] = ("torque", "current")
+#: How the task channels' wrench at the tool is obtained: ``estimate``, from the joint torques
+#: through the arm's model (what an arm without a force sensor gives), or ``wrist``, a six-axis
+#: force/torque sensor between flange and tool (what force-controlled assembly cells fit).
+WRENCH_SOURCES: tuple[str, ...] = ("estimate", "wrist")
+#: ``wrist``: the moment noise's σ is the force noise's times this lever (m), the ratio of a
+#: six-axis sensor's moment and force resolutions (ATI Mini45 about 0.012 m, UR e-Series' flange
+#: sensor about 0.06 m).
+WRIST_MOMENT_LEVER = 0.03
+#: ``wrist``: the force noise (N) of the reference cell's sensor (``--stations same``).
+WRIST_REFERENCE_NOISE = 0.5
 #: ``--stations``: every factory its own cell, or every factory the reference cell.
 STATION_MODES: tuple[str, ...] = ("distinct", "same")
 #: The xArm6's joint effort limits (N·m, from its URDF), the scale of a motor's torque errors.
@@ -172,6 +185,14 @@ class Station:
     friction: tuple[float, ...] = _ZERO6
     #: ``current`` only: σ of the current measurement's noise (N·m), on top of ``torque_noise``.
     current_noise: float = 0.0
+    #: one of :data:`WRENCH_SOURCES` (matters for the task channels only).
+    wrench: str = "estimate"
+    #: ``wrist`` only: σ of the sensor's force noise (N); the moment's is this times
+    #: :data:`WRIST_MOMENT_LEVER`.
+    wrist_noise: float = 0.0
+    #: ``wrist`` only: the sensor's bias left after the program tares it (fx, fy, fz in N,
+    #: mx, my, mz in N·m; thermal drift).
+    wrist_bias: tuple[float, ...] = _ZERO6
 
     def __post_init__(self) -> None:
         if self.mount not in MOUNTS:
@@ -180,11 +201,15 @@ class Station:
             raise ValueError(f"sensor must be one of {', '.join(SENSORS)}, got {self.sensor!r}")
         if len(self.workpiece) != 3:
             raise ValueError("workpiece must be (x, y, z)")
-        for name in ("torque_gain", "torque_offset", "friction"):
+        if self.wrench not in WRENCH_SOURCES:
+            raise ValueError(f"wrench must be one of {', '.join(WRENCH_SOURCES)}, "
+                             f"got {self.wrench!r}")
+        for name in ("torque_gain", "torque_offset", "friction", "wrist_bias"):
             if len(getattr(self, name)) != 6:
                 raise ValueError(f"{name} must have 6 values (one per joint)")
-        if self.tool_mass < 0 or self.current_noise < 0 or min(self.friction) < 0:
-            raise ValueError("tool_mass, current_noise and friction must be >= 0")
+        if (self.tool_mass < 0 or self.current_noise < 0 or min(self.friction) < 0
+                or self.wrist_noise < 0):
+            raise ValueError("tool_mass, current_noise, friction and wrist_noise must be >= 0")
 
     @property
     def is_reference(self) -> bool:
@@ -192,7 +217,13 @@ class Station:
         return self == Station()
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The station's fields; a station without a wrist sensor leaves the sensor's fields
+        out (so its manifest entry and digest are those of a station before they existed)."""
+        d = dataclasses.asdict(self)
+        if self.wrench == "estimate" and not self.wrist_noise and not any(self.wrist_bias):
+            for name in ("wrench", "wrist_noise", "wrist_bias"):
+                del d[name]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Station:
@@ -205,10 +236,13 @@ class Station:
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-def draw_station(seed: int, task: str, copy: int) -> Station:
+def draw_station(seed: int, task: str, copy: int, wrench: str = "estimate") -> Station:
     """The station of factory copy ``copy`` of ``task``: one seeded draw per factory folder.
 
-    Every value is drawn every time, in a fixed order, whatever the mount and sensor come out as.
+    Every value is drawn every time, in a fixed order, whatever the mount and sensor come out as;
+    the wrist sensor's values come last, so ``wrench`` changes nothing else. ``wrench`` is the
+    federation's choice (:data:`WRENCH_SOURCES`): cells built for force-controlled assembly all
+    carry a wrist sensor; which one, and its noise and bias, differ per cell.
     """
     rng = np.random.default_rng([seed, zlib.crc32(task.encode()), copy, 23])
     dxy = rng.uniform(-0.05, 0.05, size=2)
@@ -221,7 +255,12 @@ def draw_station(seed: int, task: str, copy: int) -> Station:
     offset = rng.normal(0.0, 0.01, size=6) * effort
     friction = rng.uniform(0.02, 0.05, size=6) * effort
     noise = rng.uniform(0.5, 2.0)
+    # from an ATI Mini45's resolution (about 0.06 N) to a UR e-Series flange sensor's
+    # precision (3.5 N), log-uniform; the bias σ 0.3 N, 0.01 N·m
+    wrist_noise = float(np.exp(rng.uniform(np.log(0.06), np.log(3.5))))
+    wrist_bias = rng.normal(0.0, 1.0, size=6) * np.array([0.3] * 3 + [0.01] * 3)
     current = sensor == "current"
+    wrist = wrench == "wrist"
     return Station(
         workpiece=(round(float(dxy[0]), 6), round(float(dxy[1]), 6), round(float(dz), 6)),
         mount=mount,
@@ -231,13 +270,33 @@ def draw_station(seed: int, task: str, copy: int) -> Station:
         torque_offset=tuple(round(float(o), 4) for o in offset) if current else _ZERO6,
         friction=tuple(round(float(f), 4) for f in friction) if current else _ZERO6,
         current_noise=round(float(noise), 4) if current else 0.0,
+        wrench=wrench,
+        wrist_noise=round(wrist_noise, 4) if wrist else 0.0,
+        wrist_bias=tuple(round(float(b), 4) for b in wrist_bias) if wrist else _ZERO6,
     )
 
 
-def station_for(mode: str, seed: int, task: str, copy: int) -> Station:
-    """``distinct``: :func:`draw_station`; ``same``: the reference cell for every factory."""
+def check_wrench(wrench: str, channels: str) -> None:
+    """Refuse an unknown ``wrench``, and a wrist sensor with the ``joint`` channels (which do
+    not record the wrench)."""
+    if wrench not in WRENCH_SOURCES:
+        raise ValueError(f"wrench must be one of {', '.join(WRENCH_SOURCES)}, got {wrench!r}")
+    if wrench == "wrist" and channels != "task":
+        raise ValueError("a wrist force/torque sensor gives the task channels' wrench: "
+                         "use it with channels 'task'")
+
+
+def station_for(mode: str, seed: int, task: str, copy: int,
+                wrench: str = "estimate") -> Station:
+    """``distinct``: :func:`draw_station`; ``same``: the reference cell for every factory (with
+    ``wrench="wrist"``, a wrist sensor of force noise :data:`WRIST_REFERENCE_NOISE` and no
+    bias)."""
+    if wrench not in WRENCH_SOURCES:
+        raise ValueError(f"wrench must be one of {', '.join(WRENCH_SOURCES)}, got {wrench!r}")
     if mode == "same":
+        if wrench == "wrist":
+            return Station(wrench="wrist", wrist_noise=WRIST_REFERENCE_NOISE)
         return Station()
     if mode == "distinct":
-        return draw_station(seed, task, copy)
+        return draw_station(seed, task, copy, wrench)
     raise ValueError(f"stations must be one of {', '.join(STATION_MODES)}, got {mode!r}")

@@ -5,7 +5,9 @@ simulated in DIRECT mode at 240 Hz and recorded every 2nd step (120 Hz): the six
 positions and the six applied joint torques, 12 channels (the ``joint`` set). The ``task`` set
 is computed from those as a cell's controller would (:meth:`Simulator._task_channels`): the tool
 centre point's pose in the fixture frame and the external wrench at it, estimated from the
-measured joint torques minus the controller's model of the arm and its payload.
+measured joint torques minus the controller's model of the arm and its payload, or, at a station
+with a wrist force/torque sensor (``station.wrench="wrist"``), measured between flange and part
+(the gripper's hold on the part, with the sensor's noise and bias) minus the payload.
 
 The controller (one per task, shared by its four states) is a guarded, position-controlled
 insertion, run at every step as damped-least-squares IK to a straight-down flange target followed
@@ -54,6 +56,7 @@ from kcfed.sim.params import (
     RECORD_EVERY,
     SAMPLE_RATE_HZ,
     SOLVER,
+    WRIST_MOMENT_LEVER,
     SimParams,
     Station,
 )
@@ -245,6 +248,8 @@ class Simulator:
         # the last run's arm, fixture place and joint velocities (for the task channels)
         self._robot, self._fixture_pos = -1, (0.0, 0.0, 0.0)
         self._velocities = np.empty((0, 6))
+        # the last run's wrench on the part at the TCP in the tool frame (wrist stations only)
+        self._wrist = np.empty((0, 6))
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
 
     def close(self) -> None:
@@ -281,10 +286,16 @@ class Simulator:
             out[:, 6:] = _current_torque(raw, station) + noise[:, 6:] + rng.normal(
                 0.0, station.current_noise, size=(raw.shape[0], 6))
         if channels == "task":
-            out = self._task_channels(out, task)
+            wrist = None
+            if station.wrench == "wrist":
+                sigma = station.wrist_noise * np.array([1.0] * 3 + [WRIST_MOMENT_LEVER] * 3)
+                wrist = self._wrist + np.asarray(station.wrist_bias) + sigma * rng.normal(
+                    0.0, 1.0, size=self._wrist.shape)
+            out = self._task_channels(out, task, wrist)
         return out.astype(np.float32)
 
-    def _task_channels(self, measured: np.ndarray, task: TaskSpec) -> np.ndarray:
+    def _task_channels(self, measured: np.ndarray, task: TaskSpec,
+                       wrist: np.ndarray | None = None) -> np.ndarray:
         """The last run's task channels from its measured joint channels (T, 12): what the
         controller computes from its encoders and its torque measurement.
 
@@ -296,7 +307,9 @@ class Simulator:
         minus the configured payload's weight, in the tool frame (:func:`_payload_wrench`).
         ``tau_model`` is pybullet's inverse dynamics of the station's arm (its mounting, its tool
         mass) at the measured positions and the simulated joint velocities (the controller's
-        filtered velocity estimate), the accelerations their differences.
+        filtered velocity estimate), the accelerations their differences. ``wrist`` (T, 6): the
+        wrench a wrist sensor measured (tool frame, about the TCP) replaces the estimate; the
+        payload is taken off it the same way.
         """
         c, robot = self._client, self._robot
         q_meas, tau_meas = measured[:, :6], measured[:, 6:]
@@ -321,6 +334,12 @@ class Simulator:
                                 physicsClientId=c)
             tcp, orn = p.multiplyTransforms(ls[4], ls[5], (0.0, 0.0, task.grasp),
                                             (0, 0, 0, 1))
+            rot[k] = np.reshape(p.getMatrixFromQuaternion(orn), (3, 3))
+            local_pos, local_orn = p.multiplyTransforms(fix_pos, fix_orn, tcp, orn)
+            out[k, :3] = local_pos
+            out[k, 3:6] = _rotation_vector(local_orn)
+            if wrist is not None:
+                continue
             # calculateJacobian takes the point in the link's centre-of-mass frame.
             com_inv = p.invertTransform(ls[2], ls[3])
             local, _ = p.multiplyTransforms(*com_inv, (0.0, 0.0, task.grasp), (0, 0, 0, 1))
@@ -329,16 +348,17 @@ class Simulator:
             jac[k, :3], jac[k, 3:] = lin, ang
             model[k] = p.calculateInverseDynamics(robot, qk, [float(v) for v in qd[k]],
                                                   [float(v) for v in qdd[k]], physicsClientId=c)
-            rot[k] = np.reshape(p.getMatrixFromQuaternion(orn), (3, 3))
-            local_pos, local_orn = p.multiplyTransforms(fix_pos, fix_orn, tcp, orn)
-            out[k, :3] = local_pos
-            out[k, 3:6] = _rotation_vector(local_orn)
-        # the wrench in the base frame, then in the tool's: rot is the tool in the base frame
-        wrench = np.linalg.solve(np.transpose(jac, (0, 2, 1)), (tau_meas - model)[:, :, None])
+        # rot is the tool in the base frame
         rot = np.einsum("ij,njk->nik", base_rot.T, rot)
         tool = np.transpose(rot, (0, 2, 1))
-        out[:, 6:9] = (tool @ wrench[:, :3])[:, :, 0]
-        out[:, 9:] = (tool @ wrench[:, 3:])[:, :, 0]
+        if wrist is not None:
+            out[:, 6:] = wrist
+        else:
+            # the wrench in the base frame, then in the tool's
+            wrench = np.linalg.solve(np.transpose(jac, (0, 2, 1)),
+                                     (tau_meas - model)[:, :, None])
+            out[:, 6:9] = (tool @ wrench[:, :3])[:, :, 0]
+            out[:, 9:] = (tool @ wrench[:, 3:])[:, :, 0]
         out[:, 6:] -= _payload_wrench(task, tool @ base_rot.T)
         return out
 
@@ -394,10 +414,11 @@ class Simulator:
             for j, q in zip(_JOINTS, q0, strict=True):
                 p.resetJointState(robot, j, q, physicsClientId=c)
 
-        part = -1
+        part, hold = -1, -1
         if state != "missing":
-            part = self._grasp_part(robot, task, state, draw,
-                                    (tcp_x, tcp_y + task.traverse, z_start))
+            part, hold = self._grasp_part(robot, task, state, draw,
+                                          (tcp_x, tcp_y + task.traverse, z_start))
+        wrist = station.wrench == "wrist"
         contact_bodies = [part] if part >= 0 else []
         if state == "repeated":
             seated = p.createMultiBody(task.mass, _compound(c, _part_shapes(task)), -1,
@@ -410,6 +431,7 @@ class Simulator:
         y_off, yaw = task.traverse, 0.0
         rows: list[list[float]] = []
         velocities: list[list[float]] = []
+        wrenches: list[np.ndarray] = []
         info: dict[str, float] = {"contact_height": math.nan}
         self.last_info = info
         for step in range(_MAX_STEPS):
@@ -460,13 +482,36 @@ class Simulator:
                 js = p.getJointStates(robot, _JOINTS, physicsClientId=c)
                 rows.append([s[0] for s in js] + [s[3] for s in js])
                 velocities.append([s[1] for s in js])
+                if wrist:
+                    wrenches.append(self._hold_wrench(robot, task, part, hold))
         self._robot, self._fixture_pos = robot, (sx, sy, wz)
         self._velocities = np.asarray(velocities, dtype=np.float64)
+        self._wrist = np.asarray(wrenches, dtype=np.float64).reshape(-1, 6)
         return np.asarray(rows, dtype=np.float64)
 
+    def _hold_wrench(self, robot: int, task: TaskSpec, part: int, hold: int) -> np.ndarray:
+        """The wrench the gripper exerts on the part (force; moment about the TCP), in the
+        tool frame: what a wrist sensor between flange and part reads, the tool's own weight
+        tared. Zero with an empty gripper (``part < 0``)."""
+        if part < 0:
+            return np.zeros(6)
+        c = self._client
+        # pybullet: the force the part puts on the flange, in the world frame, and the moment
+        # about the part's centre of mass, in the part's frame
+        react = np.asarray(p.getConstraintState(hold, physicsClientId=c), dtype=np.float64)
+        com, com_orn = p.getBasePositionAndOrientation(part, physicsClientId=c)
+        ls = p.getLinkState(robot, _EE_LINK, computeForwardKinematics=True, physicsClientId=c)
+        tcp, orn = p.multiplyTransforms(ls[4], ls[5], (0.0, 0.0, task.grasp), (0, 0, 0, 1))
+        force = -react[:3]
+        part_rot = np.reshape(p.getMatrixFromQuaternion(com_orn), (3, 3))
+        moment = -(part_rot @ react[3:]) + np.cross(np.subtract(com, tcp), force)
+        to_tool = np.reshape(p.getMatrixFromQuaternion(orn), (3, 3)).T
+        return np.concatenate([to_tool @ force, to_tool @ moment])
+
     def _grasp_part(self, robot: int, task: TaskSpec, state: str, draw: _Draw,
-                    tcp: tuple[float, float, float]) -> int:
-        """Create the workpiece in the gripper (tilted about the TCP in ``tilt``)."""
+                    tcp: tuple[float, float, float]) -> tuple[int, int]:
+        """Create the workpiece in the gripper (tilted about the TCP in ``tilt``); returns the
+        part's body and the constraint that holds it."""
         c = self._client
         if state == "tilt":
             axis_a = draw.tilt_azimuth
@@ -488,7 +533,7 @@ class Simulator:
         cid = p.createConstraint(robot, _EE_LINK, part, -1, p.JOINT_FIXED, (0, 0, 0), rel_pos,
                                  (0, 0, 0), rel_orn, physicsClientId=c)
         p.changeConstraint(cid, maxForce=2000.0, physicsClientId=c)
-        return part
+        return part, cid
 
     def _contact_force_z(self, bodies: list[int]) -> float:
         """Vertical contact force on the held part (what a wrist force sensor would read)."""
