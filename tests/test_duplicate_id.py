@@ -290,3 +290,51 @@ def test_a_client_restarted_after_a_kill_is_welcomed(fed: Federation, tmp_path: 
     rounds = [r for r in read_metrics(state) if r["event"] == "round"]
     assert rounds[0]["failures"] == {"disconnected": 1}
     assert set(rounds[-1]["fit_clients"]) == {"c"}
+
+
+class Timed(Feed):
+    """A feed whose events come after a pause each, ``(seconds, message)``, on a clock of its
+    own (``now``: the client loop's ``time.monotonic`` in the test below)."""
+
+    def __init__(self, timed: list[tuple[float, Any]]) -> None:
+        super().__init__([])
+        self.timed = deque(timed)
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def next_event(self, timeout: float) -> Event | None:
+        if not self.timed:
+            return None
+        pause, msg = self.timed.popleft()
+        self.now += pause
+        return Event("message", message=msg, key="status")
+
+
+def _waiting(server: str = "s") -> Status:
+    return Status(server_id=server, state="waiting", server_round=3, num_rounds=5, num_clients=1)
+
+
+def test_a_welcomed_client_says_hello_again_when_its_server_waits_for_clients(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """If the server lost this client (its token went and came back unseen here), the server
+    waits for clients while this one waits for tasks; a hello on the server's ``waiting`` makes
+    it ready again. At most one a hello interval, and only for the server that welcomed it."""
+    import types
+
+    from kcfed.client import runtime
+
+    client = Counting()
+    feed = Timed([(0.0, None), (1.5, _waiting()), (0.0, _waiting()), (1.5, _waiting("other")),
+                  (1.5, _waiting()), (0.0, _task(4)),
+                  (0.0, Status(server_id="s", state="finished", server_round=5, num_rounds=5,
+                               num_clients=1))])
+    monkeypatch.setattr(runtime, "time", types.SimpleNamespace(monotonic=feed.monotonic))
+    loop = ClientLoop(client, feed, "a", join_timeout=5, hello_interval=1.0)
+    feed.timed[0] = (0.0, Welcome(client_id="a", server_id="s", server_round=3,
+                                  instance=loop.instance))
+    assert loop.run() == 1
+    assert len(feed.hellos) == 3, feed.hellos  # the first, then one per waiting of its server
+    assert {h.instance for h in feed.hellos} == {loop.instance}
+    assert client.fits == 1

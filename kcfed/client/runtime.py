@@ -9,7 +9,11 @@ KCFed paper does; the client's own data never leaves it.
 :class:`ClientLoop` runs over a :class:`~kcfed.protocol.transport.ClientTransport`: it says hello
 until the server welcomes it (again after every server restart: the server's liveliness token
 tells it), handles tasks one at a time on its own thread, drops stale and duplicate tasks, and
-exits when the server reports the federation finished (unless told to stay). A task with
+exits when the server reports the federation finished (unless told to stay). A welcomed client
+that sees its server publish ``waiting`` says hello again (at most once a ``hello_interval``):
+the server waits for clients it counts as ready, and if it has lost this one (its liveliness
+token went away and came back while this side saw nothing), the hello makes it ready again
+instead of both sides waiting for each other. A task with
 ``hold_reply`` is answered by :class:`HeldReplies`: the encoded answer is kept and a short
 ``held`` reply says it is ready; the server's ``upload`` task for it sends it. Every message it
 refuses is counted by reason in :attr:`ClientLoop.rejections` (logged one by one for the first few
@@ -364,6 +368,7 @@ class ClientLoop:
         self.rejections: Counter[str] = Counter()
         self._recent: deque[str] = deque(maxlen=256)
         self._server: str | None = None
+        self._last_hello = 0.0
         self._warn = RateLimitedWarnings(log)
         self.held = HeldReplies()
         self.secure = SecureRounds(client_id)
@@ -373,6 +378,7 @@ class ClientLoop:
         self._warn(reason, msg, *args)
 
     def _hello(self) -> None:
+        self._last_hello = time.monotonic()
         fields = self.transport.hello_fields()
         msg = Hello(
             client_id=self.client_id, properties=self.properties, software=f"kcfed {__version__}",
@@ -495,6 +501,11 @@ class ClientLoop:
             if msg.state == "finished" and self.exit_on_finish and self.welcomed:
                 log.info("the server finished the federation after round %d", msg.server_round)
                 return True
+            if (msg.state == "waiting" and self.welcomed and msg.server_id == self._server
+                    and time.monotonic() - self._last_hello >= self.hello_interval):
+                # it waits for clients: if it has lost this one, this makes it ready again
+                log.debug("the server is waiting for clients; saying hello again")
+                self._hello()
         else:
             self._reject("unexpected_kind", "a %s message on the task key", type(msg).__name__)
         return False
