@@ -72,17 +72,11 @@ def demo(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from kcfed.cli.common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
+    from kcfed.sim.cli import _channels, _stations, _wrench
     from kcfed.sim.demo import run_demo
-    from kcfed.sim.params import CHANNEL_SETS, STATION_MODES, check_wrench
 
-    if stations not in STATION_MODES:
-        raise typer.BadParameter(f"must be {' or '.join(STATION_MODES)}", param_hint="--stations")
-    if channels not in CHANNEL_SETS:
-        raise typer.BadParameter(f"must be {' or '.join(CHANNEL_SETS)}", param_hint="--channels")
-    try:
-        check_wrench(wrench, channels)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--wrench") from exc
+    stations, channels = _stations(stations), _channels(channels)
+    wrench = _wrench(wrench, channels)
     setup_logging("WARNING")
     terminate_as_interrupt()
     args = parse_pairs(strategy_arg, "--strategy-arg")
