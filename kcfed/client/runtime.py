@@ -403,7 +403,6 @@ class ClientLoop:
 
     def _run(self) -> int:
         start = time.monotonic()
-        last_hello = 0.0
         while True:
             now = time.monotonic()
             if not self.welcomed:
@@ -416,16 +415,15 @@ class ClientLoop:
                         f"no kcfed server welcomed client {self.client_id!r} within"
                         f" {self.join_timeout:g} s (is the server running, on this federation?)"
                     )
-                if now - last_hello >= self.hello_interval:
+                if now - self._last_hello >= self.hello_interval:
                     self._hello()
-                    last_hello = now
             ev = self.transport.next_event(self.hello_interval)
             if ev is None:
                 continue
             if ev.kind == "server_up":
                 log.info("server is up; saying hello")
                 self.welcomed = False
-                last_hello = 0.0
+                self._last_hello = 0.0
             elif ev.kind == "server_down":
                 log.warning("server went away; waiting for it to come back")
                 self.welcomed = False
