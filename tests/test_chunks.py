@@ -188,8 +188,13 @@ def test_tasks_and_replies_travel_in_chunks_over_zenoh() -> None:
                 got = ev.message.models["m"]
                 assert {k: v.tobytes() for k, v in got.items()} == {
                     k: v.tobytes() for k, v in arrays.items()}
-            # round-robin: the clients' chunks alternate
-            assert len(seen) >= 60 and seen[:4] == [keys.task("c0"), keys.task("c1")] * 2
+            # round-robin: the clients' chunks alternate (the spy's callback runs on a thread
+            # of its own, so its count may trail what the clients already assembled)
+            end = time.monotonic() + 20
+            while len(seen) < 60 and time.monotonic() < end:
+                time.sleep(0.05)
+            assert len(seen) >= 60, len(seen)
+            assert seen[:4] == [keys.task("c0"), keys.task("c1")] * 2
             reply = Reply(task_id="t", server_round=1, client_id="c1", op="fit",
                           results={"m": ModelResult(num_examples=3, arrays=_arrays(4),
                                                     arrays_kind="delta")})
