@@ -522,8 +522,8 @@ def test_cli_flags_say_one_line_errors(tmp_path: Path) -> None:
     out = _cli("kcfed.server.cli", "--dp", "noise_multiplier=1.0", "--rounds", "1")
     assert out.returncode != 0
     assert out.stderr.strip() == "error: --dp: clip_norm=... is required"
-    out = _cli("kcfed.server.cli", "--strategy", "kcfed", "--rounds", "1",
-               "--dp", "noise_multiplier=1.0,clip_norm=0.5")  # refused before zenoh opens
+    out = _cli("kcfed.server.cli", "--strategy", "kcfed", "--strategy-arg", "kam=true",
+               "--rounds", "1", "--dp", "noise_multiplier=1.0,clip_norm=0.5")  # before zenoh
     assert out.returncode != 0
     assert out.stderr.strip().splitlines()[-1] == (
         "error: --dp: KCFed's knowledge accumulation uploads a client's un-noised best model;"

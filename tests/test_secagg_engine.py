@@ -237,6 +237,17 @@ def test_dp_server_placement_and_kam_are_refused() -> None:
     check_secure(KCFed(kam=False), "none")
 
 
+def test_kam_is_off_under_privacy_unless_named() -> None:
+    from kcfed.server.app import private_strategy_args
+    from kcfed.server.strategy import KCFed
+
+    assert private_strategy_args(KCFed(), None) == {"kam": False}
+    assert private_strategy_args(KCFed(), {"patience": 5}) == {"patience": 5, "kam": False}
+    assert private_strategy_args(KCFed(kam=True), {"kam": "true"}) is None  # refused later
+    assert private_strategy_args(KCFed(kam=False), {"kam": False}) is None
+    assert private_strategy_args(FedAvg(), {}) is None
+
+
 def test_parse_secagg() -> None:
     s = parse_secagg("threshold=3,clip=0.25,bits=16,neighbours=4,timeout=30")
     assert s == SecureSettings(threshold=3, clip=0.25, bits=16, neighbours=4, timeout=30.0)

@@ -31,6 +31,16 @@ log = logging.getLogger(__name__)
 __all__ = ["run_server"]
 
 
+def private_strategy_args(strategy: Any, args: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The arguments to rebuild ``strategy`` with under DP or secure aggregation: ``kam=false``
+    added when it accumulates knowledge (KAM uploads a Tag=0 client's own model, which both
+    exist to keep from the server) and ``args`` do not name ``kam``; ``None``: keep it as built
+    (an explicit ``kam=true`` is then refused with the reason)."""
+    if not getattr(strategy, "kam", False) or "kam" in (args or {}):
+        return None
+    return {**(args or {}), "kam": False}
+
+
 def run_server(
     strategy: str | Strategy = "fedavg",
     *,
@@ -91,10 +101,20 @@ def run_server(
     arguments as ``dp``, so a resume must give the same). ``secure`` turns on secure aggregation
     (:mod:`kcfed.server.secure`; recorded as ``secagg``): a strategy, codec or ``dp`` that needs
     single deltas is refused (:class:`~kcfed.errors.StrategyError`) before anything is opened.
+    Under ``dp`` or ``secure``, KCFed's knowledge accumulation is off (``kam=false``, recorded
+    with the arguments) unless ``strategy_args`` names ``kam``; ``kam=true`` is refused.
     """
     malloc.tune()
     codec = parse_codec(compress)  # a bad spec fails before anything is opened
     strat = load_strategy(strategy, strategy_args)
+    private = "--secure-aggregation" if secure is not None else "--dp" if dp is not None else ""
+    if private and isinstance(strategy, str):
+        kam_off = private_strategy_args(strat, strategy_args)
+        if kam_off is not None:
+            log.warning("%s: KCFed's knowledge accumulation is off (kam=false): it would upload"
+                        " Tag=0 clients' own models to the server", private)
+            strategy_args = kam_off
+            strat = load_strategy(strategy, strategy_args)
     if dp is not None:
         from kcfed.server.strategy.dp import DPStrategy
 
