@@ -247,3 +247,41 @@ def test_the_demo_takes_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
     assert res.exit_code != 0 and "--stations" in res.output
     res = CliRunner().invoke(app, ["demo", "--wrench", "wrist", "--out", str(tmp_path)])
     assert res.exit_code != 0 and "use it with channels 'task'" in res.output
+
+
+def test_the_demo_pools_a_base_model_from_several_reference_cells(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import importlib
+
+    from kcfed.sim import demo
+    from kcfed.sim.demo import run_demo
+    from kcfed.sim.generate import factory_name
+
+    gen = importlib.import_module("kcfed.sim.generate")
+    calls: list[dict] = []
+    trained: dict = {}
+
+    class _StopError(Exception):
+        pass
+
+    def fake_generate(out: Path, tasks: list[str], **kw: object) -> list[Path]:
+        calls.append({"tasks": list(tasks), **kw})
+        return [Path(out) / factory_name(t, k) for t in tasks for k in range(kw["copies"])]
+
+    def fake_train(references: dict, *args: object, **kw: object) -> None:
+        trained.update(references)
+        raise _StopError
+
+    monkeypatch.setattr(gen, "generate", fake_generate)
+    monkeypatch.setattr(demo, "train_base_models", fake_train)
+    with pytest.raises(_StopError):
+        run_demo(tmp_path, stations="distinct", reference_cells=3, runs=20, train_runs=5,
+                 reference_runs=25)
+    refs = calls[0]
+    assert refs["tasks"] == ["P2", "G2"] and refs["copies"] == 4
+    assert refs["train_runs"] == (5, 9, 9, 9)  # ceil(25 / 3) a cell
+    assert refs["runs"] == 6 + 5 + 27  # the test pool, the client's, the cells'
+    fdir = tmp_path / "factories"
+    assert trained == {t: [fdir / factory_name(t, k) for k in (1, 2, 3)] for t in ("P2", "G2")}
+    with pytest.raises(ValueError, match="reference_cells"):
+        run_demo(tmp_path, reference_cells=0)

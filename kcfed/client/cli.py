@@ -297,7 +297,10 @@ def main_command(
 
 @app.command("train-base")
 def train_base_command(
-    data: Path = typer.Option(..., "--data", "-d", help="The reference factory's data folder."),
+    data: list[Path] = typer.Option(
+        ..., "--data", "-d",
+        help="The reference factory's data folder; repeat it to pool one task's recordings"
+             " from several cells (each folder normalised by its own statistics)."),
     out: Path = typer.Option(..., "--out", "-o", help="Where to write the base model (.npz)."),
     epochs: int = typer.Option(30, "--epochs", min=1, help="Local training epochs."),
     test_fraction: float = typer.Option(0.25, "--test-fraction", help="Runs held out per state."),
@@ -311,7 +314,7 @@ def train_base_command(
     from kcfed.client.fault import train_base
 
     with user_errors():
-        meta = train_base(data, out, epochs=epochs, test_fraction=test_fraction,
+        meta = train_base(list(data), out, epochs=epochs, test_fraction=test_fraction,
                           augment=augment, lr=lr, seed=seed)
     typer.echo(f"base model of task {meta.get('task')} written to {out}"
                f" (test accuracy {meta['accuracy']:.4f});"

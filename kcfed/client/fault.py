@@ -32,6 +32,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,7 @@ import torch
 from kcfed.client.api import Arrays, Config, Metrics, NumPyClient
 from kcfed.data import CLIENT_DIR_NAME, FactoryData, load_factory
 from kcfed.data.cache import CACHE_DIR_NAME, cached_dataset
+from kcfed.data.pipeline import Dataset
 from kcfed.errors import DataError
 from kcfed.nn import (
     FaultCNN,
@@ -351,29 +353,84 @@ def make_client(data_dir: str, **kwargs: Any) -> FaultDiagnosisClient:
     return FaultDiagnosisClient(data_dir, **kwargs)
 
 
+def pool_datasets(datasets: Sequence[Dataset], names: Sequence[str]) -> Dataset:
+    """One dataset of several factories' images, each normalised by its own statistics (the
+    way a client normalises a received base model's input: with its own data's), run keys
+    ``<name>/<key>``; the statistics kept are the first's."""
+    if len(datasets) != len(names) or not datasets:
+        raise ValueError("pool_datasets needs one name per dataset, and at least one")
+
+    def ids(part: str) -> np.ndarray:
+        out, offset = [], 0
+        for ds in datasets:
+            out.append(getattr(ds, f"{part}_run_ids") + offset)
+            offset += len(getattr(ds, f"{part}_keys"))
+        return np.concatenate(out)
+
+    def keys(part: str) -> tuple[str, ...]:
+        return tuple(f"{n}/{k}" for n, ds in zip(names, datasets, strict=True)
+                     for k in getattr(ds, f"{part}_keys"))
+
+    return Dataset(
+        x_train=np.concatenate([ds.x_train for ds in datasets]),
+        y_train=np.concatenate([ds.y_train for ds in datasets]),
+        x_test=np.concatenate([ds.x_test for ds in datasets]),
+        y_test=np.concatenate([ds.y_test for ds in datasets]),
+        stats=datasets[0].stats,
+        train_run_ids=ids("train"),
+        test_run_ids=ids("test"),
+        train_keys=keys("train"),
+        test_keys=keys("test"),
+    )
+
+
 def train_base(
-    data_dir: str | os.PathLike[str],
+    data_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
     *,
     epochs: int = 30,
     state_dir: str | os.PathLike[str] | None = None,
     **kwargs: Any,
 ) -> dict[str, Any]:
-    """Train a base model on one reference factory's folder (local training only).
+    """Train a base model on reference factory folders (local training only).
 
     How prior knowledge enters KCFed (the paper's base models for P2 and G2): ``epochs`` local
     epochs from a fresh CNN, keeping the best test-accuracy model (A_max), written to ``out`` in
     the kept-model format (arrays, normalisation statistics, metadata with the task and
     accuracy), ready for ``kcfed-server base add``. Returns that metadata.
+
+    Several folders (one task's recordings from several cells) train one model on all their
+    runs, each folder's images normalised by its own statistics and its own runs held out for
+    the test accuracy; the folders must record the same task and channels. The model keeps the
+    first folder's statistics.
     """
     import tempfile
 
     if epochs < 1:
         raise ValueError(f"epochs must be >= 1, got {epochs}")
+    dirs = ([Path(data_dir)] if isinstance(data_dir, (str, os.PathLike))
+            else [Path(d) for d in data_dir])
+    if not dirs:
+        raise DataError("train-base needs at least one data folder")
     with tempfile.TemporaryDirectory(prefix="kcfed-train-base-") as tmp:
-        client = FaultDiagnosisClient(
-            data_dir, state_dir=state_dir if state_dir is not None else tmp, **kwargs
-        )
+        clients = [FaultDiagnosisClient(
+            d, state_dir=state_dir if state_dir is not None and i == 0 else Path(tmp) / str(i),
+            **kwargs) for i, d in enumerate(dirs)]
+        client = clients[0]
+        if len(clients) > 1:
+            first = client.manifest
+            for d, other in zip(dirs[1:], clients[1:], strict=True):
+                m = other.manifest
+                if (m.task, tuple(m.channels)) != (first.task, tuple(first.channels)):
+                    raise DataError(
+                        f"{d}: task {m.task!r} with {len(m.channels)} channels, but {dirs[0]}"
+                        f" records task {first.task!r} with {len(first.channels)}: a base"
+                        " model is trained on one task's recordings in one channel set")
+            client.dataset = pool_datasets([c.dataset for c in clients],
+                                           [d.name for d in dirs])
+            logger.info("base model of %s from %d folders: %d train images, %d test images",
+                        first.task, len(dirs), len(client.dataset.y_train),
+                        len(client.dataset.y_test))
         params = client.get_parameters({})
         metrics: Metrics = {}
         for epoch in range(1, epochs + 1):
@@ -382,6 +439,7 @@ def train_base(
                         metrics["test_accuracy"], metrics["best_test_accuracy"])
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         arrays, stats, meta = load_model(client.best_model_path)
-        meta = {**meta, "origin": "prior", "epochs": epochs, "source": str(data_dir)}
+        source: Any = str(dirs[0]) if len(dirs) == 1 else [str(d) for d in dirs]
+        meta = {**meta, "origin": "prior", "epochs": epochs, "source": source}
         save_model(out, arrays, stats, meta)
     return {**meta, "last_test_accuracy": metrics.get("test_accuracy")}

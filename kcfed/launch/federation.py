@@ -204,7 +204,7 @@ def _epochs_done(output: str) -> int:
 
 
 def train_base_models(
-    references: Mapping[str, str | Path],
+    references: Mapping[str, str | Path | Sequence[str | Path]],
     registry: str | Path,
     *,
     workdir: str | Path,
@@ -215,7 +215,8 @@ def train_base_models(
     progress: Callable[[int, int], None] | None = None,
     poll: float = 0.5,
 ) -> dict[str, Path]:
-    """Train one base model per reference factory and add it to ``registry`` under its name.
+    """Train one base model per reference factory and add it to ``registry`` under its name
+    (a sequence of folders: one model on all of them, ``train-base --data A --data B``).
 
     Runs ``kcfed-client train-base`` for every reference at once (separate processes, one torch
     thread each), then ``kcfed-server base add``. A name already in the registry is skipped.
@@ -227,7 +228,8 @@ def train_base_models(
 
     reg = BaseModelRegistry(registry)
     have = reg.entries()
-    todo = {name: Path(folder) for name, folder in references.items() if name not in have}
+    todo = {name: [Path(folder)] if isinstance(folder, str | Path) else [Path(f) for f in folder]
+            for name, folder in references.items() if name not in have}
     out: dict[str, Path] = {}
     if not todo:
         return out
@@ -238,7 +240,8 @@ def train_base_models(
             model = Path(workdir) / "base-models-trained" / f"{name}.npz"
             out[name] = model
             procs[name] = fed.spawn(f"train-base-{name}", [
-                "-m", "kcfed.client.cli", "train-base", "--data", str(folder.resolve()),
+                "-m", "kcfed.client.cli", "train-base",
+                *[a for f in folder for a in ("--data", str(f.resolve()))],
                 "--out", str(model.resolve()), "--epochs", str(epochs),
                 "--augment", str(augment), "--seed", str(seed)])
         deadline = time.monotonic() + timeout

@@ -67,6 +67,9 @@ def demo(
     wrench: Annotated[str, typer.Option(
         help="--channels task: estimate (from the joint torques) or wrist (a force/torque"
         " sensor at every station; docs/simulator.md#wrist-sensor).")] = "estimate",
+    reference_cells: Annotated[int, typer.Option(
+        min=1, help="Cells each base model's prior knowledge is recorded in (with --stations"
+        " distinct, each its own; the reference runs split between them).")] = 1,
 ) -> None:
     """The whole federation in one command: simulate, train base models, federate, report."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -103,7 +106,7 @@ def demo(
     with user_errors(), bars:
         res = run_demo(out, strategy=strategy, strategy_args=args or None, workers=workers,
                        seed=seed, stations=stations, channels=channels, wrench=wrench,
-                       progress=progress, on_round=on_round, **kw)
+                       reference_cells=reference_cells, progress=progress, on_round=on_round, **kw)
     if res.cleared:
         typer.echo(f"started afresh: removed the kept models an earlier demo run left for"
                    f" {', '.join(res.cleared)} (image caches kept)")

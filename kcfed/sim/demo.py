@@ -131,6 +131,7 @@ def run_demo(
     train_runs: int = 5,
     test_runs: int = 5,
     reference_runs: int = 25,
+    reference_cells: int = 1,
     newcomers: Sequence[str | Path] = (),
     rounds: int = 10,
     base_epochs: int = 20,
@@ -148,11 +149,14 @@ def run_demo(
     ``runs`` runs per task and state are simulated for the client tasks (a third held out as
     the test pool), ``train_runs`` of them train each client; a reference task gets as many
     more runs as its reference factory's ``reference_runs`` need, disjoint from its client
-    copy's. ``newcomers`` are factory folders from elsewhere (real recordings, or another
-    robot's) that join the federation as clients beside the simulated ones, ids their folder
-    names. ``stations`` is :func:`~kcfed.sim.generate.generate`'s: ``same`` (every factory the
-    reference cell) or ``distinct`` (each its own), and so are ``channels`` (``joint`` or
-    ``task``; with ``task`` the server trains on the task layout) and ``wrench``.
+    copy's; with ``reference_cells`` N > 1 a reference task's prior knowledge is recorded in N
+    cells (copies 1..N, each its own cell at ``stations="distinct"``) of ``ceil(reference_runs
+    / N)`` training runs each, pooled into one base model. ``newcomers`` are factory folders
+    from elsewhere (real recordings, or another robot's) that join the federation as clients
+    beside the simulated ones, ids their folder names. ``stations`` is
+    :func:`~kcfed.sim.generate.generate`'s: ``same`` (every factory the reference cell) or
+    ``distinct`` (each its own), and so are ``channels`` (``joint`` or ``task``; with ``task``
+    the server trains on the task layout) and ``wrench``.
     """
     from kcfed.sim.generate import factory_name, generate
 
@@ -162,8 +166,11 @@ def run_demo(
         # The demo's clusters have two or three clients, where the paper's Mean - 2 Std rule
         # provably cannot flag anyone; leave-one-out statistics can (see kcfed.server.strategy.scm).
         strategy_args = {"threshold_rule": "loo"}
+    if reference_cells < 1:
+        raise ValueError(f"reference_cells must be >= 1, got {reference_cells}")
     fdir = out / "factories"
     refs = [t for t in references if strategy == "kcfed"]
+    per_cell = -(-reference_runs // reference_cells)
 
     def step(name: str) -> Callable[[int, int], None] | None:
         return None if progress is None else (lambda done, total: progress(name, done, total))
@@ -172,11 +179,12 @@ def run_demo(
     sim = step("simulate")
     folders: dict[str, Path] = {}
     if refs:
-        # copy 0 (the client) and copy 1 (the reference) of each reference task, disjoint
-        # train runs; the same test pool size as the other clients'
-        ref_runs = test_pool + train_runs + reference_runs
-        for p in generate(fdir, refs, runs=ref_runs, copies=2, test_pool=test_pool,
-                          train_runs=(train_runs, reference_runs), test_runs=test_runs,
+        # copy 0 (the client) and copies 1..N (the reference cells) of each reference task,
+        # disjoint train runs; the same test pool size as the other clients'
+        ref_runs = test_pool + train_runs + per_cell * reference_cells
+        for p in generate(fdir, refs, runs=ref_runs, copies=1 + reference_cells,
+                          test_pool=test_pool, test_runs=test_runs,
+                          train_runs=(train_runs, *[per_cell] * reference_cells),
                           seed=seed, workers=workers, stations=stations, channels=channels,
                           wrench=wrench, progress=sim):
             folders[p.name] = p
@@ -197,7 +205,9 @@ def run_demo(
         registry = out / "registry"
         if registry.exists():  # a fresh registry per demo run: KAM results are per run
             shutil.rmtree(registry)
-        train_base_models({t: folders[factory_name(t, 1)] for t in refs}, registry,
+        cells = range(1, 1 + reference_cells)
+        train_base_models({t: [folders[factory_name(t, k)] for k in cells] for t in refs},
+                          registry,
                           workdir=out, epochs=base_epochs, augment=augment, seed=seed,
                           progress=step("base-models"))
         server_args += ["--registry", str(registry.resolve())]
