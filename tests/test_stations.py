@@ -285,3 +285,47 @@ def test_the_demo_pools_a_base_model_from_several_reference_cells(
     assert trained == {t: [fdir / factory_name(t, k) for k in (1, 2, 3)] for t in ("P2", "G2")}
     with pytest.raises(ValueError, match="reference_cells"):
         run_demo(tmp_path, reference_cells=0)
+
+
+def test_calibration_trains_cross_models_in_other_reference_cells(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import importlib
+
+    from kcfed.data.synthetic import synthetic_run
+    from kcfed.sim import calibrate
+    from kcfed.sim.calibrate import CalibrationConfig, run_calibration
+    from kcfed.sim.tasks import STATES
+
+    def fake_run(task: str, station: Station, state: str, run: int) -> np.ndarray:
+        rng = np.random.default_rng([run, STATES.index(state), len(task),
+                                     int(station.digest()[:8], 16)])
+        return synthetic_run(state, rng, num_samples=200)
+
+    asked: list[tuple] = []
+
+    def fake_runs(tasks, runs, params, seed, *, stations, **kw):  # type: ignore[no-untyped-def]
+        return {(t, s): [fake_run(t, stations[t], s, r) for r in range(runs)]
+                for t in tasks for s in STATES}
+
+    def fake_keys(keys, params, seed, **kw):  # type: ignore[no-untyped-def]
+        asked.extend(keys)
+        return {k: fake_run(*k) for k in keys}
+
+    gen = importlib.import_module("kcfed.sim.generate")  # the module, not the function
+    monkeypatch.setattr(calibrate, "simulate_runs", fake_runs)
+    monkeypatch.setattr(gen, "simulate_keys", fake_keys)
+    config = CalibrationConfig(tasks=("P2",), sizes=(2,), splits=1, runs=4, test_runs=1,
+                               epochs=1, min_steps=1, augment=2, cross_tasks=("P2", "G2"),
+                               cross_size=3, stations="distinct", reference_cells=2)
+    report = run_calibration(config, SimParams(), workers=1)
+    assert report["config"]["reference_cells"] == 2
+    for task in ("P2", "G2"):
+        cells = [station_for("distinct", 0, task, k) for k in (1, 2)]
+        assert report["reference_stations"][task] == [c.to_dict() for c in cells]
+        mine = [(st, r) for t, st, s, r in asked if t == task and s == "normal"]
+        # ceil(3 / 2) = 2 runs a cell, run indices after the target's 4 and disjoint
+        assert mine == [(cells[0], 4), (cells[0], 5), (cells[1], 6), (cells[1], 7)]
+    assert set(report["cross"]) == {"P2", "G2"}
+    assert all(0.0 <= a <= 1.0 for row in report["cross"].values() for a in row.values())
+    with pytest.raises(ValueError, match="reference_cells"):
+        CalibrationConfig(reference_cells=0)

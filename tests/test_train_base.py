@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcfed.client.fault import FaultDiagnosisClient, pool_datasets, train_base
+from kcfed.client.fault import FaultDiagnosisClient, train_base
 from kcfed.data import write_synthetic_factory
+from kcfed.data.pipeline import pool_datasets
 from kcfed.errors import DataError
 from kcfed.nn import load_model
 

@@ -42,7 +42,7 @@ import torch
 from kcfed.client.api import Arrays, Config, Metrics, NumPyClient
 from kcfed.data import CLIENT_DIR_NAME, FactoryData, load_factory
 from kcfed.data.cache import CACHE_DIR_NAME, cached_dataset
-from kcfed.data.pipeline import Dataset
+from kcfed.data.pipeline import pool_datasets
 from kcfed.errors import DataError
 from kcfed.nn import (
     FaultCNN,
@@ -351,37 +351,6 @@ def warm_up(num_threads: int = 1) -> float:
 def make_client(data_dir: str, **kwargs: Any) -> FaultDiagnosisClient:
     """Build the default fault-diagnosis client on ``data_dir`` (keyword arguments as the class)."""
     return FaultDiagnosisClient(data_dir, **kwargs)
-
-
-def pool_datasets(datasets: Sequence[Dataset], names: Sequence[str]) -> Dataset:
-    """One dataset of several factories' images, each normalised by its own statistics (the
-    way a client normalises a received base model's input: with its own data's), run keys
-    ``<name>/<key>``; the statistics kept are the first's."""
-    if len(datasets) != len(names) or not datasets:
-        raise ValueError("pool_datasets needs one name per dataset, and at least one")
-
-    def ids(part: str) -> np.ndarray:
-        out, offset = [], 0
-        for ds in datasets:
-            out.append(getattr(ds, f"{part}_run_ids") + offset)
-            offset += len(getattr(ds, f"{part}_keys"))
-        return np.concatenate(out)
-
-    def keys(part: str) -> tuple[str, ...]:
-        return tuple(f"{n}/{k}" for n, ds in zip(names, datasets, strict=True)
-                     for k in getattr(ds, f"{part}_keys"))
-
-    return Dataset(
-        x_train=np.concatenate([ds.x_train for ds in datasets]),
-        y_train=np.concatenate([ds.y_train for ds in datasets]),
-        x_test=np.concatenate([ds.x_test for ds in datasets]),
-        y_test=np.concatenate([ds.y_test for ds in datasets]),
-        stats=datasets[0].stats,
-        train_run_ids=ids("train"),
-        test_run_ids=ids("test"),
-        train_keys=keys("train"),
-        test_keys=keys("test"),
-    )
 
 
 def train_base(

@@ -48,6 +48,7 @@ __all__ = [
     "images_from_data",
     "images_from_runs",
     "make_dataset",
+    "pool_datasets",
     "resample_indices",
     "resample_run",
     "split_runs",
@@ -288,6 +289,37 @@ class Dataset:
     @property
     def num_classes(self) -> int:
         return len(STATES)
+
+
+def pool_datasets(datasets: Sequence[Dataset], names: Sequence[str]) -> Dataset:
+    """One dataset of several factories' images, each normalised by its own statistics (the
+    way a client normalises a received base model's input: with its own data's), run keys
+    ``<name>/<key>``; the statistics kept are the first's."""
+    if len(datasets) != len(names) or not datasets:
+        raise ValueError("pool_datasets needs one name per dataset, and at least one")
+
+    def ids(part: str) -> np.ndarray:
+        out, offset = [], 0
+        for ds in datasets:
+            out.append(getattr(ds, f"{part}_run_ids") + offset)
+            offset += len(getattr(ds, f"{part}_keys"))
+        return np.concatenate(out)
+
+    def keys(part: str) -> tuple[str, ...]:
+        return tuple(f"{n}/{k}" for n, ds in zip(names, datasets, strict=True)
+                     for k in getattr(ds, f"{part}_keys"))
+
+    return Dataset(
+        x_train=np.concatenate([ds.x_train for ds in datasets]),
+        y_train=np.concatenate([ds.y_train for ds in datasets]),
+        x_test=np.concatenate([ds.x_test for ds in datasets]),
+        y_test=np.concatenate([ds.y_test for ds in datasets]),
+        stats=datasets[0].stats,
+        train_run_ids=ids("train"),
+        test_run_ids=ids("test"),
+        train_keys=keys("train"),
+        test_keys=keys("test"),
+    )
 
 
 def make_dataset(

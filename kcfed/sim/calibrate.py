@@ -21,6 +21,13 @@ first factory folder gets (:func:`~kcfed.sim.params.station_for` of ``(seed, tas
 cross-task matrix measures base models carried to another cell; ``"same"`` puts every task at
 the reference cell.
 
+Reference cells: with ``reference_cells`` N > 1 a cross-matrix source model is trained on
+``ceil(cross_size / N)`` runs per state from each of N other cells (the stations of the task's
+copies 1..N, run indices after the target's), each cell's images normalised by its own
+statistics, and tested on the targets' held-out runs at their own cells, as a base model pooled
+from several reference cells (``kcfed-client train-base --data A --data B``) meets a client
+in yet another cell. The diagonal then measures a task carried to a cell it was not trained in.
+
 Channels: ``channels="task"`` measures the same with the task channel set (the tool's pose in
 the fixture frame and the estimated wrench at it) instead of the joint set.
 """
@@ -72,6 +79,8 @@ class CalibrationConfig:
     channels: str = "joint"
     #: how the task channels' wrench is obtained: ``estimate`` or ``wrist``.
     wrench: str = "estimate"
+    #: cells a cross-matrix source model is trained in (see the module docstring).
+    reference_cells: int = 1
 
     def __post_init__(self) -> None:
         check_wrench(self.wrench, self.channels)
@@ -81,6 +90,8 @@ class CalibrationConfig:
         if self.stations not in STATION_MODES:
             raise ValueError(f"stations must be one of {', '.join(STATION_MODES)}, "
                              f"got {self.stations!r}")
+        if self.reference_cells < 1:
+            raise ValueError(f"reference_cells must be >= 1, got {self.reference_cells}")
         if max(self.sizes) + self.test_runs > self.runs:
             raise ValueError(f"sizes up to {max(self.sizes)} plus {self.test_runs} test runs "
                              f"need runs >= {max(self.sizes) + self.test_runs}, got {self.runs}")
@@ -206,9 +217,14 @@ def run_calibration(
     }
     if config.cross:
         targets = {t: _dataset(config, store, t, 0, config.cross_size) for t in config.cross_tasks}
+        sources = dict(targets)
+        if config.reference_cells > 1:
+            sources, cells_at = _reference_sources(config, params, root, workers)
+            report["reference_stations"] = {
+                t: [st.to_dict() for st in cells_at[t]] for t in config.cross_tasks}
         cross: dict[str, dict[str, float]] = {}
         for src in config.cross_tasks:
-            model, _ = _train(config, targets[src], seed=config.seed * 1000 + 99)
+            model, _ = _train(config, sources[src], seed=config.seed * 1000 + 99)
             # Each target is scored with its own train-split statistics (see module docstring).
             cross[src] = {dst: round(evaluate(model, d.x_test, d.y_test)[1], 4)
                           for dst, d in targets.items()}
@@ -221,6 +237,34 @@ def run_calibration(
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(report, indent=1) + "\n")
     return report
+
+
+def _reference_sources(config: CalibrationConfig, params: SimParams, cache: Path | None,
+                       workers: int) -> tuple[dict[str, Any], dict[str, list[Any]]]:
+    """Per cross task: the pooled training set of its ``reference_cells`` cells, and their
+    stations (see the module docstring)."""
+    from kcfed.data import Run, make_dataset
+    from kcfed.data.pipeline import pool_datasets
+    from kcfed.sim.generate import simulate_keys
+
+    n = config.reference_cells
+    per = -(-config.cross_size // n)
+    cells_at = {t: [station_for(config.stations, config.seed, t, k, config.wrench)
+                    for k in range(1, n + 1)] for t in config.cross_tasks}
+    ids = {k: range(config.runs + k * per, config.runs + (k + 1) * per) for k in range(n)}
+    keys = [(t, cells_at[t][k], s, r) for t in config.cross_tasks for k in range(n)
+            for s in STATES for r in ids[k]]
+    done = simulate_keys(keys, params, config.seed, workers=workers, cache=cache,
+                         channels=config.channels)
+    sources = {}
+    for t in config.cross_tasks:
+        parts = []
+        for k in range(n):
+            runs = [Run(data=done[(t, cells_at[t][k], s, r)], label=STATES.index(s), state=s,
+                        path=Path(f"run_{r:03d}.npz")) for s in STATES for r in ids[k]]
+            parts.append(make_dataset(runs, runs[:1], augment=config.augment, seed=config.seed))
+        sources[t] = pool_datasets(parts, [f"cell{k + 1}" for k in range(n)])
+    return sources, cells_at
 
 
 def _cross_summary(cross: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
@@ -253,6 +297,9 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append("")
         lines.append("cross-task accuracy: rows = trained on, columns = tested on "
                      "(target's own normalisation)")
+        cells = report.get("config", {}).get("reference_cells", 1)
+        if cells > 1:
+            lines.append(f"each row's model trained in {cells} other cells of its task, pooled")
         lines.append("       " + "".join(f"{n:>7}" for n in names))
         for src in names:
             lines.append(f"{src:<7}" + "".join(f"{cross[src][d]:>7.3f}" for d in names))

@@ -243,6 +243,9 @@ def calibrate(
     stations: StationsOpt = "distinct",
     channels: ChannelsOpt = "joint",
     wrench: WrenchOpt = "estimate",
+    reference_cells: Annotated[int, typer.Option(
+        min=1, help="Train each cross-matrix model in this many other cells (their runs"
+        " split between them), as a base model pooled from several reference cells.")] = 1,
 ) -> None:
     """Train the paper's CNN on 5 vs 15 vs 25 runs per state, and across tasks; print a table."""
     from kcfed.sim.calibrate import CalibrationConfig, format_report, run_calibration
@@ -258,7 +261,7 @@ def calibrate(
         splits=3 if full else splits, epochs=epochs, cross=cross,
         cross_tasks=tuple(_tasks("all")) if full else ("P1", "P2", "G1", "G2", "R1"),
         seed=seed, stations=_stations(stations), channels=_channels(channels),
-        wrench=_wrench(wrench, channels))
+        wrench=_wrench(wrench, channels), reference_cells=reference_cells)
     with _progress_bar() as bar:
         job = bar.add_task("calibrating", total=None)
         report = run_calibration(
