@@ -219,6 +219,30 @@ def test_experiments_carry_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
     assert seen["channels"] == "task" and seen["wrench"] == "wrist"
 
 
+def test_experiments_pool_base_models_from_their_reference_cells(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import importlib
+
+    from kcfed.experiments import fig5
+    from kcfed.experiments.common import Context
+    from kcfed.experiments.runner import sizes
+    from kcfed.sim.generate import factory_name
+
+    for name in ("fig5", "baselines", "kam"):
+        assert all(p["reference_cells"] == 1 for p in sizes(name).values()), name
+
+    def fake(out: Path, tasks: list[str], **kw: Any) -> list[Path]:
+        return [Path(out) / factory_name(t, k) for t in tasks for k in range(kw["copies"])]
+
+    monkeypatch.setattr(importlib.import_module("kcfed.sim.generate"), "generate", fake)
+    size = {**sizes("fig5")["default"], "copies": 2}
+    _, refs = fig5.setup(Context("fig5", tmp_path, size))
+    assert refs == {t: tmp_path / "data" / "refs" / f"{t}-c" for t in ("P2", "G2")}
+    _, refs = fig5.setup(Context("fig5", tmp_path, {**size, "reference_cells": 3}))
+    assert refs == {t: [tmp_path / "data" / "refs" / f"{t}-{x}" for x in "cde"]
+                    for t in ("P2", "G2")}
+
+
 def test_the_demo_takes_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
                                              tmp_path: Path) -> None:
     import importlib

@@ -46,10 +46,11 @@ from kcfed.experiments.fig5 import setup
 from kcfed.experiments.table2 import TASKS8
 
 SIZES = {
-    "quick": {"stations": "distinct", "tasks": ["P1", "G1"], "copies": 1, "rounds": 2, "runs": 3,
+    "quick": {"stations": "distinct", "reference_cells": 1, "tasks": ["P1", "G1"], "copies": 1,
+              "rounds": 2, "runs": 3,
               "test_pool": 1, "train_runs": 1, "test_runs": 1, "augment": 2, "base_epochs": 2,
               "seeds": 1, "target": 0.9, "threshold_rule": "paper", "patience": 5},
-    "default": {"stations": "distinct",
+    "default": {"stations": "distinct", "reference_cells": 1,
                 "tasks": TASKS8, "copies": 2, "rounds": 30, "runs": 30, "test_pool": 10,
                 "train_runs": 5, "test_runs": 5, "augment": 5, "base_epochs": 15, "seeds": 3,
                 "target": 0.9, "threshold_rule": "paper", "patience": 30},

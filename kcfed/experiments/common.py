@@ -287,9 +287,11 @@ def local_assignment(folders: Sequence[Path]) -> dict[str, Any]:
 
 
 def train_references(
-    ctx: Context, references: Mapping[str, Path], registry: Path, *, seed: int | None = None
+    ctx: Context, references: Mapping[str, Path | Sequence[Path]], registry: Path, *,
+    seed: int | None = None
 ) -> dict[str, float]:
-    """Train base models (``kcfed-client train-base``) into a fresh ``registry``.
+    """Train base models (``kcfed-client train-base``) into a fresh ``registry`` (a sequence of
+    folders: one model pooled from all of them).
 
     Returns name → the base model's own test accuracy on its reference factory.
     """

@@ -38,10 +38,11 @@ from kcfed.experiments.common import (
 from kcfed.experiments.table2 import TASKS8
 
 SIZES = {
-    "quick": {"stations": "distinct", "tasks": ["P1", "G1"], "copies": 1, "rounds": 2, "runs": 3,
+    "quick": {"stations": "distinct", "reference_cells": 1, "tasks": ["P1", "G1"], "copies": 1,
+              "rounds": 2, "runs": 3,
               "test_pool": 1, "train_runs": 1, "test_runs": 1, "augment": 2, "base_epochs": 2,
               "threshold_rule": "paper", "patience": 5, "compress": "none"},
-    "default": {"stations": "distinct",
+    "default": {"stations": "distinct", "reference_cells": 1,
                 "tasks": TASKS8, "copies": 2, "rounds": 100, "runs": 30, "test_pool": 10,
                 "train_runs": 5, "test_runs": 5, "augment": 5, "base_epochs": 15,
                 "threshold_rule": "paper", "patience": 20, "compress": "none"},
@@ -53,11 +54,16 @@ PAPER = ("Fig. 5 (curves only): both clusters (Cluster0 = peg base model, Cluste
 
 
 def setup(ctx: Context) -> tuple[list[Any], dict[str, Any]]:
-    """The 16 clients and the reference factories of P2 and G2 (copy ``copies``, disjoint)."""
+    """The 16 clients and the reference factories of P2 and G2 (copy ``copies``, disjoint; with
+    ``reference_cells`` N > 1, copies ``copies`` to ``copies + N - 1``, pooled into one base
+    model: prior knowledge recorded in N cells)."""
     by_task = factories(ctx, "fed16", ctx["tasks"], copies=ctx["copies"])
     clients = [f for fs in by_task.values() for f in fs]
-    refs = factories(ctx, "refs", ["P2", "G2"], copies=ctx["copies"] + 1)
-    return clients, {t: fs[-1] for t, fs in refs.items()}
+    cells = int(ctx.size.get("reference_cells", 1))
+    refs = factories(ctx, "refs", ["P2", "G2"], copies=ctx["copies"] + cells)
+    if cells == 1:
+        return clients, {t: fs[-1] for t, fs in refs.items()}
+    return clients, {t: fs[ctx["copies"]:] for t, fs in refs.items()}
 
 
 def cluster_curves(res: Any, clusters: list[str]) -> dict[str, list[float | None]]:

@@ -14,6 +14,11 @@ monotone) reaches ``target`` (0.92, the paper's), and their mean A_max at the en
 Fig. 6: each client's accuracy on P2's base model (x) against G2's (y), before KAM; after KAM the
 accuracy on the new base model colours the points.
 
+**Reference cells.** ``reference_cells`` N > 1 trains each base model on copies ``peers`` to
+``peers + N - 1`` of its task, pooled (``kcfed-client train-base --data A --data B``): prior
+knowledge recorded in N cells (each its own at ``stations="distinct"``), N times a client's
+runs.
+
 **Threshold rule.** The paper's ``Mean − 2·Std`` can flag no one in a cluster of five or fewer
 (``kcfed/server/strategy/scm.py``): with ``peers`` G2 clients plus R_i it needs ``peers >= 5`` and
 tight accuracies among the G2 clients. To keep the runs affordable the default size uses
@@ -44,12 +49,12 @@ from kcfed.experiments.common import (
 )
 
 SIZES = {
-    "quick": {"stations": "distinct",
+    "quick": {"stations": "distinct", "reference_cells": 1,
               "rings": ["R1"], "peers": 1, "newcomers": 1, "rounds": 2, "runs": 3,
               "test_pool": 1, "train_runs": 1, "test_runs": 1, "augment": 2, "base_epochs": 2,
               "threshold_rule": "loo", "patience": 5, "target": 0.92,
               "extra_targets": [0.8]},
-    "default": {"stations": "distinct",
+    "default": {"stations": "distinct", "reference_cells": 1,
                 "rings": ["R1", "R2", "R3"], "peers": 3, "newcomers": 3, "rounds": 120,
                 "runs": 30, "test_pool": 10, "train_runs": 5, "test_runs": 5, "augment": 5,
                 "base_epochs": 15, "threshold_rule": "loo", "patience": 30, "target": 0.92,
@@ -89,11 +94,14 @@ def _ring_stats(
 
 def run(ctx: Context) -> Report:
     peers, newcomers = int(ctx["peers"]), int(ctx["newcomers"])
-    known = factories(ctx, "kam", ["P2", "G2"], copies=peers + 1)
+    cells = int(ctx.size.get("reference_cells", 1))
+    known = factories(ctx, "kam", ["P2", "G2"], copies=peers + cells)
     rings = factories(ctx, "kam", list(ctx["rings"]), copies=newcomers + 1)
     base = [f for t in ("P2", "G2") for f in known[t][:peers]]
     prior = ctx.out / "runs" / "kam-registry-prior"
-    base_acc = train_references(ctx, {t: known[t][peers] for t in ("P2", "G2")}, prior)
+    refs: dict[str, Any] = {t: known[t][peers] if cells == 1 else known[t][peers:]
+                            for t in ("P2", "G2")}
+    base_acc = train_references(ctx, refs, prior)
     args = {"threshold_rule": ctx["threshold_rule"], "patience": ctx["patience"]}
     per: dict[str, Any] = {}
     for ring in ctx["rings"]:
