@@ -136,7 +136,7 @@ def test_copies_that_wrap_round_the_train_pool_are_warned_about(
                                test_pool=10, seed=0)
     (rec,) = caplog.records
     msg = rec.getMessage()
-    assert "share training runs" in msg and "copies a=e, b=f, c=g are identical" in msg
+    assert "share training runs" in msg and "copies a=e, b=f, c=g take the same runs" in msg
     assert "raise runs to at least 45" in msg
     assert plans[4].train == plans[0].train and plans[4].test == plans[0].test  # as it says
     caplog.clear()

@@ -327,7 +327,8 @@ def _warn_overlap(task: str, train_pool: int, test_pool: int, starts: Sequence[i
         "%s: %d copies of %s training runs per state need %d, but the train pool has %d "
         "(runs - test_pool): copies share training runs%s; raise runs to at least %d",
         task, len(sizes), "/".join(map(str, sorted(set(sizes)))), need, train_pool,
-        f", and copies {', '.join(same)} are identical" if same else "",
+        f", and copies {', '.join(same)} take the same runs (the same factory twice, unless"
+        " stations are distinct: then the same draws in other cells)" if same else "",
         need + test_pool,
     )
 
