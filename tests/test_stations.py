@@ -269,8 +269,25 @@ def test_the_demo_takes_the_stations_setting(monkeypatch: pytest.MonkeyPatch,
     assert seen == ["distinct joint estimate", "same joint estimate", "distinct task wrist"]
     res = CliRunner().invoke(app, ["demo", "--stations", "mixed", "--out", str(tmp_path)])
     assert res.exit_code != 0 and "--stations" in res.output
-    res = CliRunner().invoke(app, ["demo", "--wrench", "wrist", "--out", str(tmp_path)])
+    res = CliRunner().invoke(app, ["demo", "--channels", "joint", "--wrench", "wrist",
+                                   "--out", str(tmp_path)])
     assert res.exit_code != 0 and "use it with channels 'task'" in res.output
+    # the command's defaults: distinct cells, the task channels with a wrist sensor
+    from kcfed.sim import demo as demo_module
+
+    got: dict[str, object] = {}
+
+    def fake_run_demo(out: Path, **kw: object) -> object:
+        got.update(kw)
+        raise _StopError
+
+    monkeypatch.setattr(demo_module, "run_demo", fake_run_demo)
+    res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path)])
+    assert isinstance(res.exception, _StopError)
+    assert {k: got[k] for k in ("stations", "channels", "wrench", "reference_cells")} == {
+        "stations": "distinct", "channels": "task", "wrench": "wrist", "reference_cells": 3}
+    CliRunner().invoke(app, ["demo", "--channels", "joint", "--out", str(tmp_path)])
+    assert (got["channels"], got["wrench"]) == ("joint", "estimate")
 
 
 def test_the_demo_pools_a_base_model_from_several_reference_cells(

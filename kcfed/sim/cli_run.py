@@ -59,19 +59,25 @@ def demo(
         "--strategy-arg", help="key=value for the strategy (repeatable).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of simulation, splits and training.")] = 0,
     stations: Annotated[str, typer.Option(
-        help="same: every factory the reference cell; distinct: each its own cell (workpiece"
-        " place, arm mounting, tool, torque sensing; docs/simulator.md#stations).")] = "same",
+        help="distinct: each factory its own cell (workpiece place, arm mounting, tool, torque"
+        " sensing; docs/simulator.md#stations); same: every factory the reference cell.")]
+    = "distinct",
     channels: Annotated[str, typer.Option(
-        help="joint (the paper's joint positions and torques) or task (the TCP pose and the"
-        " wrench at it; docs/simulator.md#channels).")] = "joint",
-    wrench: Annotated[str, typer.Option(
-        help="--channels task: estimate (from the joint torques) or wrist (a force/torque"
-        " sensor at every station; docs/simulator.md#wrist-sensor).")] = "estimate",
+        help="task (the TCP pose and the wrench at it; docs/simulator.md#channels) or joint"
+        " (the paper's joint positions and torques).")] = "task",
+    wrench: Annotated[str | None, typer.Option(
+        help="--channels task: wrist (a force/torque sensor at every station;"
+        " docs/simulator.md#wrist-sensor) or estimate (from the joint torques)."
+        "  [default: wrist with --channels task]", show_default=False)] = None,
     reference_cells: Annotated[int, typer.Option(
         min=1, help="Cells each base model's prior knowledge is recorded in (with --stations"
-        " distinct, each its own; the reference runs split between them).")] = 1,
+        " distinct, each its own; the reference runs split between them).")] = 3,
 ) -> None:
-    """The whole federation in one command: simulate, train base models, federate, report."""
+    """The whole federation in one command: simulate, train base models, federate, report.
+
+    Its defaults are the set-up whose story holds at the demo's size (docs/simulator.md#demo):
+    every factory its own cell, a wrist force/torque sensor, each base model recorded in three
+    reference cells."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from kcfed.cli.common import parse_pairs, setup_logging, terminate_as_interrupt, user_errors
@@ -79,7 +85,7 @@ def demo(
     from kcfed.sim.demo import run_demo
 
     stations, channels = _stations(stations), _channels(channels)
-    wrench = _wrench(wrench, channels)
+    wrench = _wrench(wrench or ("wrist" if channels == "task" else "estimate"), channels)
     setup_logging("WARNING")
     terminate_as_interrupt()
     args = parse_pairs(strategy_arg, "--strategy-arg")

@@ -8,7 +8,11 @@
    datasets "selected by prior knowledge", not on a few-shot client's handful, and a base model
    trained on 5 runs per state is too weak and too variable to tell the families apart (its
    accuracy on a client of the other family can come within a few points of its own family's,
-   and which family wins then flips with the CPU's floating-point kernels).
+   and which family wins then flips with the CPU's floating-point kernels). The function's
+   defaults are one reference cell at the reference station with the joint channels; the
+   ``kcfed-sim demo`` command's are every factory its own cell (``stations="distinct"``) with a
+   wrist sensor (``channels="task"``, ``wrench="wrist"``) and three reference cells per base
+   model (``reference_cells=3``), the set-up in which its story held at every seed measured.
 2. Train a base model on each reference factory (``kcfed-client train-base``) and add it to the
    registry (``kcfed-server base add``): the paper's base models for P2 and G2.
 3. Run ``kcfed-server --strategy kcfed`` and one ``kcfed-client`` per factory on loopback: SCM
