@@ -32,12 +32,16 @@ import shutil
 import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
+
+STOP_GRACE_S = 15
+"""Seconds a fleet's clients get to end after the SIGTERM it forwards; then they are killed."""
 
 __all__ = ["Prefetch", "Slots", "TakingTurns", "default_slots", "run_fleet"]
 
@@ -318,8 +322,9 @@ def run_fleet(
     ``run_kwargs`` (connect, federation, join_timeout, ...). At most ``slots`` children run
     ``fit``/``evaluate`` at once (``None``: :func:`default_slots`, the cores; ``0``: no limit).
     Start nothing that owns threads (a zenoh session, a torch thread pool in use) in the parent
-    before calling this. SIGTERM or SIGINT to the parent is passed on to every child; when the
-    last is gone this raises :class:`~kcfed.cli.common.Interrupted` with that signal.
+    before calling this. SIGTERM or SIGINT to the parent is passed on to every child as SIGTERM
+    (a child still running :data:`STOP_GRACE_S` seconds later is killed); when the last is gone
+    this raises :class:`~kcfed.cli.common.Interrupted` with that signal.
     """
     paths = [Path(f) for f in folders]
     if len(paths) != len(client_ids):
@@ -365,7 +370,20 @@ def _fork_all(
 
     stopped_by: list[int] = []
 
+    def kill_rest() -> None:
+        # a child that has not ended STOP_GRACE_S after the forwarded SIGTERM (one stuck where
+        # no Python signal handler runs) is killed, so stopping a fleet is always bounded
+        for pid, cid in list(children.items()):
+            log.warning("client %s (pid %d) still running %d s after SIGTERM: killing it",
+                        cid, pid, STOP_GRACE_S)
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
     def forward(signum: int, frame: Any) -> None:
+        if not stopped_by:
+            killer.start()
         stopped_by.append(signum)
         for pid in list(children):
             try:
@@ -373,6 +391,8 @@ def _fork_all(
             except ProcessLookupError:
                 pass
 
+    killer = threading.Timer(STOP_GRACE_S, kill_rest)  # started once the children are forked
+    killer.daemon = True
     old = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT)}
     status: dict[str, int] = {}
     try:
@@ -387,6 +407,7 @@ def _fork_all(
             if gone is not None:
                 status[gone] = os.waitstatus_to_exitcode(st)
     finally:
+        killer.cancel()
         for s, h in old.items():
             signal.signal(s, h)
         deadline = time.monotonic() + 5
